@@ -1,0 +1,1 @@
+"""TensorDict-ready neural modules: encoders, aggregators, fusion and policy heads."""
