@@ -12,7 +12,7 @@ class AttentionPool(nn.Module):
     """A learnable query attends over a masked set with multi-head attention, giving one token.
 
     Keys and values are projections of the layer-normalised inputs; padded entries get exactly
-    zero attention. A row with no valid entry gives a zero token (never NaN).
+    zero attention (whatever they hold, even NaN). A row with no valid entry gives a zero token (never NaN).
 
     Args:
         dim (int): feature width of the inputs.
@@ -86,6 +86,7 @@ class AttentionPool(nn.Module):
                 f"{list(x.shape)} and mask {mask.dtype} {list(mask.shape)}."
             )
         heads, head_dim = self.num_heads, self.dim // self.num_heads
+        x = torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
         keys, values = self.to_kv(self.norm(x)).chunk(2, dim=-1)
         keys = keys.unflatten(-1, (heads, head_dim))  # [..., N, H, Dh]
         values = values.unflatten(-1, (heads, head_dim))

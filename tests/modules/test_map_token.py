@@ -1,0 +1,105 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from sbp_rl.modules.aggregators import PointNetAggregator
+from sbp_rl.modules.attention_pool import AttentionPool
+from sbp_rl.modules.map_token import MapTokenEncoder, make_map_token_module
+from sbp_rl.modules.point_transformer import PointTransformerAggregator
+
+LATENT, EMB = 4, 10
+
+
+def _decoder():
+    return nn.Sequential(nn.Linear(LATENT, 16), nn.Dropout(0.5), nn.ReLU(), nn.Linear(16, EMB))
+
+
+def _encoder(kind="pointnet"):
+    torch.manual_seed(0)
+    if kind == "pointnet":
+        agg = PointNetAggregator(EMB, out_dim=16, hidden_dims=(16,))
+    else:
+        agg = PointTransformerAggregator(EMB, dims=(8, 16), num_samples=(12, 5), num_neighbors=4)
+    return MapTokenEncoder(_decoder(), agg, AttentionPool(16, num_heads=2, out_dim=12))
+
+
+def _map(batch=3, m=30, counts=(30, 9, 0), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    latent = torch.randn(batch, m, LATENT, generator=g)
+    coords = torch.randn(batch, m, 3, generator=g)
+    mask = torch.arange(m).expand(batch, m) < torch.tensor(counts).unsqueeze(-1)
+    return latent, coords, mask
+
+
+@pytest.mark.parametrize("kind", ["pointnet", "point_transformer"])
+def test_token_shape_padding_and_empty_mask(kind):
+    enc = _encoder(kind)
+    latent, coords, mask = _map()
+    token = enc(latent, coords, mask)
+    assert token.shape == (3, 12) and enc.get_out_dim() == 12
+    assert token[2].abs().sum() == 0 and torch.isfinite(token).all()
+    junk_l, junk_c = latent.clone(), coords.clone()
+    junk_l[~mask], junk_c[~mask] = 1e3, -7.0
+    torch.testing.assert_close(enc(junk_l, junk_c, mask), token)
+    # Env 1 holds 9 vertices: padding to 30 or not gives the same token.
+    torch.testing.assert_close(enc(latent[1:2, :9], coords[1:2, :9], mask[1:2, :9]), token[1:2])
+
+
+@pytest.mark.parametrize("kind", ["pointnet", "point_transformer"])
+def test_token_invariant_to_vertex_order(kind):
+    enc = _encoder(kind)
+    latent, coords, mask = _map()
+    perm = torch.randperm(30, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(
+        enc(latent[:, perm], coords[:, perm], mask[:, perm]), enc(latent, coords, mask)
+    )
+
+
+def test_decoder_frozen_and_no_gradient_to_latents():
+    enc = _encoder()
+    enc.train()
+    assert not enc.decoder.training and enc.aggregator.training
+    assert not any(p.requires_grad for p in enc.decoder.parameters())
+    latent, coords, mask = _map()
+    latent.requires_grad_(True)
+    coords.requires_grad_(True)
+    t1 = enc(latent, coords, mask)
+    t2 = enc(latent, coords, mask)
+    torch.testing.assert_close(t1, t2)  # the decoder's dropout is off: it stays in eval mode
+    t1.square().sum().backward()
+    assert latent.grad is None and coords.grad is None
+    assert all(p.grad is None for p in enc.decoder.parameters())
+    assert all(p.grad is not None for p in enc.aggregator.parameters())
+    assert all(p.grad is not None for p in enc.pool.parameters())
+
+
+def test_empty_map_backward_is_finite():
+    enc = _encoder("point_transformer")
+    latent, coords, mask = _map(counts=(0, 0, 0))
+    token = enc(latent, coords, mask)
+    assert token.abs().sum() == 0
+    (token.sum() + 0.0).backward()
+    assert all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
+
+
+def test_attention_map_for_pictures():
+    enc = _encoder("point_transformer")
+    latent, coords, mask = _map()
+    points = enc.attention_map(latent, coords, mask)
+    assert points.coords.shape == (3, 5, 3) and points.features.shape == (3, 5, 2)
+    torch.testing.assert_close(points.features[0].sum(0), torch.ones(2))
+
+
+def test_tensordict_module_keys():
+    enc = _encoder()
+    module = make_map_token_module(enc)
+    assert module.in_keys == [("map", "latent"), ("map", "coords"), ("map", "mask")]
+    latent, coords, mask = _map()
+    td = TensorDict({"map": {"latent": latent, "coords": coords, "mask": mask}}, [3])
+    torch.testing.assert_close(module(td)["map_token"], enc(latent, coords, mask))
+    custom = make_map_token_module(enc, in_keys=["l", "c", "m"], out_key=("policy", "tok"))
+    td2 = custom(TensorDict({"l": latent, "c": coords, "m": mask}, [3]))
+    assert td2["policy", "tok"].shape == (3, 12)
+    with pytest.raises(ValueError, match="latent, coords, mask"):
+        make_map_token_module(enc, in_keys=["l", "c"])
