@@ -1,0 +1,5 @@
+"""Environments: ManiSkill3 as TorchRL envs, and sbp-rl's own ManiSkill tasks."""
+
+from sbp_rl.envs.maniskill import ManiSkillEnv, MissingAssetError, NoRenderDeviceError
+
+__all__ = ["ManiSkillEnv", "MissingAssetError", "NoRenderDeviceError"]
