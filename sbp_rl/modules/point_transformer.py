@@ -73,7 +73,7 @@ def farthest_point_sample(
         >>> sorted(idx[0].tolist()), valid.tolist()
         ([0, 1], [[True, True]])
     """
-    batch, num_points, _ = coords.shape
+    batch = coords.shape[0]
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}.")
     coords = coords.float()
@@ -83,15 +83,15 @@ def farthest_point_sample(
     start_dist = ((coords - centroid) ** 2).sum(-1).masked_fill(~mask, -1.0)
     current = start_dist.argmax(-1)
     # Padded points sit at -1 forever, below any real distance, so argmax never picks them.
-    min_dist = torch.full((batch, num_points), float("inf"), device=coords.device)
-    min_dist.masked_fill_(~mask, -1.0)
-    index = torch.empty(batch, num_samples, dtype=torch.long, device=coords.device)
-    rows = torch.arange(batch, device=coords.device)
-    for s in range(num_samples):
-        index[:, s] = current
-        dist = ((coords - coords[rows, current].unsqueeze(1)) ** 2).sum(-1)
-        torch.minimum(min_dist, dist, out=min_dist)
+    # (Out-of-place updates only, so that the loop also runs under torch.vmap.)
+    min_dist = torch.full_like(start_dist, float("inf")).masked_fill(~mask, -1.0)
+    chosen = []
+    for _ in range(num_samples):
+        chosen.append(current)
+        centre = coords.gather(1, current.view(batch, 1, 1).expand(batch, 1, 3))
+        min_dist = torch.minimum(min_dist, ((coords - centre) ** 2).sum(-1))
         current = min_dist.argmax(-1)
+    index = torch.stack(chosen, dim=1)
     valid = torch.arange(num_samples, device=coords.device) < num_valid.unsqueeze(-1)
     return index, valid
 
@@ -141,10 +141,11 @@ def knn_query(
     padded = ~points_mask.unsqueeze(1)
     indices, dists = [], []
     for start in range(0, num_queries, rows):
-        block = torch.cdist(query[:, start : start + rows], points)
-        block.masked_fill_(padded, float("inf"))
+        block = torch.cdist(query[:, start : start + rows], points).masked_fill(
+            padded, float("inf")
+        )
         if radius is not None:
-            block.masked_fill_(block > radius, float("inf"))
+            block = block.masked_fill(block > radius, float("inf"))
         dist, idx = block.topk(k, dim=-1, largest=False, sorted=True)
         indices.append(idx)
         dists.append(dist)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import torch
+import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
@@ -14,14 +15,24 @@ from sbp_rl._keys import TASK_EMBEDDING, TASK_ID
 __all__ = ["CommandEmbedding", "TaskEmbedding", "make_task_embedding_module"]
 
 
-def _check_task_id(task_id: torch.Tensor, num_tasks: int, name: str) -> None:
+def _check_task_id(task_id: torch.Tensor, name: str) -> None:
     if task_id.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8):
         raise ValueError(f"{name}: task_id must be an integer tensor, got {task_id.dtype}.")
-    if task_id.numel() and (int(task_id.min()) < 0 or int(task_id.max()) >= num_tasks):
-        raise ValueError(
-            f"{name}: task_id must lie in [0, {num_tasks - 1}], got values in "
-            f"[{int(task_id.min())}, {int(task_id.max())}]."
-        )
+
+
+def _lookup(table: torch.Tensor, task_id: torch.Tensor, name: str) -> torch.Tensor:
+    """Rows of ``table`` for ``task_id``; no host sync (vmap- and CUDA-friendly).
+
+    Out-of-range ids raise an ``IndexError`` naming the valid range on CPU; on CUDA they trigger
+    the usual device-side assertion.
+    """
+    _check_task_id(task_id, name)
+    try:
+        return F.embedding(task_id.long(), table)
+    except IndexError as err:
+        raise IndexError(
+            f"{name}: task_id must lie in [0, {table.shape[0] - 1}] ({table.shape[0]} tasks)."
+        ) from err
 
 
 class TaskEmbedding(nn.Module):
@@ -63,8 +74,7 @@ class TaskEmbedding(nn.Module):
 
     def forward(self, task_id: torch.Tensor) -> torch.Tensor:
         """Embed ``task_id [...]`` into ``[..., dim]``."""
-        _check_task_id(task_id, self.num_tasks, type(self).__name__)
-        return self.table(task_id.long())
+        return _lookup(self.table.weight, task_id, type(self).__name__)
 
 
 class CommandEmbedding(nn.Module):
@@ -145,8 +155,7 @@ class CommandEmbedding(nn.Module):
 
     def forward(self, task_id: torch.Tensor) -> torch.Tensor:
         """Embed ``task_id [...]`` into ``[..., dim]``."""
-        _check_task_id(task_id, self.num_tasks, type(self).__name__)
-        return self.proj(self.table[task_id.long()])
+        return self.proj(_lookup(self.table, task_id, type(self).__name__))
 
 
 def make_task_embedding_module(

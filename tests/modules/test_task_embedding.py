@@ -13,8 +13,10 @@ def test_task_embedding_shapes_and_range_check():
     emb = TaskEmbedding(3, 8)
     assert emb(torch.tensor([0, 2, 1])).shape == (3, 8) and emb.get_out_dim() == 8
     assert emb(torch.tensor([[0, 1], [2, 2]])).shape == (2, 2, 8)
-    with pytest.raises(ValueError, match=r"\[0, 2\]"):
+    with pytest.raises(IndexError, match=r"\[0, 2\]"):
         emb(torch.tensor([3]))
+    with pytest.raises(IndexError, match=r"\[0, 2\]"):
+        emb(torch.tensor([-1]))
     with pytest.raises(ValueError, match="integer"):
         emb(torch.tensor([0.0]))
 
@@ -41,7 +43,7 @@ def test_command_embedding_from_table_and_errors():
     table = torch.randn(4, 6)
     emb = CommandEmbedding(table, dim=3)
     assert emb(torch.tensor([3])).shape == (1, 3)
-    with pytest.raises(ValueError, match=r"\[0, 3\]"):
+    with pytest.raises(IndexError, match=r"\[0, 3\]"):
         emb(torch.tensor([4]))
     with pytest.raises(ValueError, match=r"\[num_tasks, k\]"):
         CommandEmbedding(torch.randn(6), dim=3)
