@@ -1,0 +1,347 @@
+"""ACT-style action chunking (Zhao et al. 2023) over the policy's embedding tokens, and its loss.
+
+Differences from ACT: no CVAE (the style variable ``z`` is dropped, a deterministic policy), and
+the observation tokens are the library's features (image features, proprioception, task
+embedding, map token) rather than ResNet feature maps: each input key becomes one token through
+its own linear projection plus a learned token-type embedding. Separate tokens let the encoder
+attend across modalities (rather than reading one concatenated vector), and the map token enters
+without the RL gate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+from sbp_rl._keys import IMAGE_FEATURES, MAP_TOKEN, PROPRIO, TASK_EMBEDDING
+
+__all__ = ["ACTLoss", "ACTPolicy", "TemporalEnsemble", "chunk_step_weights"]
+
+
+def chunk_step_weights(chunk_size: int, decay: float, *, device=None, dtype=None) -> torch.Tensor:
+    """Weights ``exp(-decay * i)`` of the future steps ``i = 0 .. chunk_size - 1``.
+
+    Examples:
+        >>> chunk_step_weights(4, 0.5)
+        tensor([1.0000, 0.6065, 0.3679, 0.2231])
+    """
+    steps = torch.arange(chunk_size, device=device, dtype=dtype or torch.get_default_dtype())
+    return torch.exp(-decay * steps)
+
+
+class ACTPolicy(TensorDictModuleBase):
+    """Transformer encoder-decoder predicting an action chunk ``[..., H, A]`` from feature tokens.
+
+    Each entry of ``token_keys`` (a ``[..., E_i]`` vector) is projected to ``d_model`` and gets a
+    learned token-type embedding; a pre-norm transformer encoder (``num_encoder_layers``) runs over
+    these tokens; a decoder (``num_decoder_layers``) with ``chunk_size`` learned queries
+    cross-attends to them; a linear head gives one action per query. The chunk is written to
+    ``chunk_key`` and its first step to ``action_key`` (what is executed; see
+    :class:`TemporalEnsemble` for ACT's averaging over overlapping chunks).
+
+    Args:
+        token_dims (Sequence[int]): last-dimension size of each ``token_keys`` entry.
+        action_dim (int): action size ``A``.
+
+    Keyword Args:
+        token_keys (Sequence[NestedKey]): the token inputs. Defaults to
+            ``("image_features", "proprio", "task_embedding", "map_token")``.
+        chunk_size (int): predicted steps ``H``. Defaults to ``16``.
+        d_model (int): transformer width. Defaults to ``256``.
+        num_heads (int): attention heads. Defaults to ``8``.
+        num_encoder_layers (int): encoder layers. Defaults to ``4``.
+        num_decoder_layers (int): decoder layers. Defaults to ``6``.
+        dim_feedforward (int): feed-forward width. Defaults to ``1024``.
+        dropout (float): dropout. Defaults to ``0.1``.
+        chunk_key (NestedKey): where the chunk goes. Defaults to ``"action_chunk"``.
+        action_key (NestedKey): where the first action goes. Defaults to ``"action"``.
+        device (torch.device, optional): device of the parameters. Defaults to ``None``.
+        dtype (torch.dtype, optional): dtype of the parameters. Defaults to ``None``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> policy = ACTPolicy([6, 3], 2, token_keys=["image_features", "proprio"], chunk_size=4,
+        ...                    d_model=16, num_heads=2, num_encoder_layers=1, num_decoder_layers=1,
+        ...                    dim_feedforward=32)
+        >>> td = policy(TensorDict({"image_features": torch.randn(5, 6), "proprio": torch.randn(5, 3)}, [5]))
+        >>> td["action_chunk"].shape, td["action"].shape
+        (torch.Size([5, 4, 2]), torch.Size([5, 2]))
+    """
+
+    def __init__(
+        self,
+        token_dims: Sequence[int],
+        action_dim: int,
+        *,
+        token_keys: Sequence[NestedKey] = (IMAGE_FEATURES, PROPRIO, TASK_EMBEDDING, MAP_TOKEN),
+        chunk_size: int = 16,
+        d_model: int = 256,
+        num_heads: int = 8,
+        num_encoder_layers: int = 4,
+        num_decoder_layers: int = 6,
+        dim_feedforward: int = 1024,
+        dropout: float = 0.1,
+        chunk_key: NestedKey = "action_chunk",
+        action_key: NestedKey = "action",
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        token_keys, token_dims = list(token_keys), [int(d) for d in token_dims]
+        if not token_keys or len(token_keys) != len(token_dims):
+            raise ValueError(
+                f"token_dims must give one size per token key: {len(token_keys)} keys "
+                f"{token_keys}, {len(token_dims)} sizes {token_dims}."
+            )
+        if chunk_size < 1 or action_dim < 1:
+            raise ValueError(
+                f"chunk_size and action_dim must be >= 1, got {chunk_size} and {action_dim}."
+            )
+        factory = {"device": device, "dtype": dtype}
+        self.token_keys = token_keys
+        self.token_dims = token_dims
+        self.action_dim = action_dim
+        self.chunk_size = chunk_size
+        self.in_keys = token_keys
+        self.out_keys = [chunk_key, action_key]
+        self.token_proj = nn.ModuleList(nn.Linear(d, d_model, **factory) for d in token_dims)
+        self.token_type = nn.Parameter(torch.randn(len(token_dims), d_model, **factory) * 0.02)
+        self.queries = nn.Parameter(torch.randn(chunk_size, d_model, **factory) * 0.02)
+        layer_kwargs = {
+            "d_model": d_model,
+            "nhead": num_heads,
+            "dim_feedforward": dim_feedforward,
+            "dropout": dropout,
+            "batch_first": True,
+            "norm_first": True,
+            **factory,
+        }
+        self.encoder = nn.TransformerEncoder(
+            nn.TransformerEncoderLayer(**layer_kwargs),
+            num_encoder_layers,
+            norm=nn.LayerNorm(d_model, **factory),
+            enable_nested_tensor=False,
+        )
+        self.decoder = nn.TransformerDecoder(
+            nn.TransformerDecoderLayer(**layer_kwargs),
+            num_decoder_layers,
+            norm=nn.LayerNorm(d_model, **factory),
+        )
+        self.head = nn.Linear(d_model, action_dim, **factory)
+
+    def predict(self, *tokens: torch.Tensor) -> torch.Tensor:
+        """The chunk ``[..., H, A]`` from the token inputs ``[..., E_i]`` (in ``token_keys`` order)."""
+        if len(tokens) != len(self.token_keys):
+            raise ValueError(
+                f"ACTPolicy expected {len(self.token_keys)} tokens, got {len(tokens)}."
+            )
+        for key, dim, value in zip(self.token_keys, self.token_dims, tokens, strict=True):
+            if value.shape[-1] != dim:
+                raise ValueError(
+                    f"ACTPolicy: {key!r} must have last dimension {dim}, got {list(value.shape)}."
+                )
+        lead = tokens[0].shape[:-1]
+        x = torch.stack(
+            [
+                proj(t.reshape(-1, t.shape[-1]))
+                for proj, t in zip(self.token_proj, tokens, strict=True)
+            ],
+            dim=1,
+        )  # [N, T, d_model]
+        memory = self.encoder(x + self.token_type)
+        queries = self.queries.expand(x.shape[0], -1, -1)
+        chunk = self.head(self.decoder(queries, memory))
+        return chunk.reshape(*lead, self.chunk_size, self.action_dim)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the chunk and its first action."""
+        chunk = self.predict(*(tensordict.get(key) for key in self.token_keys))
+        tensordict.set(self.out_keys[0], chunk)
+        tensordict.set(self.out_keys[1], chunk[..., 0, :])
+        return tensordict
+
+
+class ACTLoss(LossModule):
+    """Exponentially weighted smooth-L1 loss on predicted action chunks, masked beyond episode end.
+
+    ``loss = sum_{b,i} w_i m_bi l_bi / sum_{b,i} w_i m_bi`` with ``w_i = exp(-decay * i)`` over the
+    future steps ``i`` of the chunk, ``l_bi`` the smooth-L1 error averaged over action dimensions,
+    and ``m_bi = not pad_mask[b, i]`` (a batch with every step padded gives ``0``).
+
+    The expert chunk and the actor's prediction share the ``action`` key (as in TorchRL's
+    :class:`~torchrl.objectives.BCLoss`): the actor runs on a shallow copy of the data.
+
+    Args:
+        actor_network (TensorDictModuleBase): writes the predicted chunk ``[..., H, A]`` at the
+            ``action`` key (e.g. :class:`ACTPolicy`).
+
+    Keyword Args:
+        decay (float): ``w`` in ``exp(-w * i)``. Defaults to ``0.3``.
+        beta (float): smooth-L1 threshold. Defaults to ``1.0``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> policy = ACTPolicy([3], 2, token_keys=["proprio"], chunk_size=4, d_model=16, num_heads=2,
+        ...                    num_encoder_layers=1, num_decoder_layers=1, dim_feedforward=32)
+        >>> loss = ACTLoss(policy, decay=0.3)
+        >>> data = TensorDict({"proprio": torch.randn(5, 3), "action_chunk": torch.randn(5, 4, 2),
+        ...                    "action_is_pad": torch.zeros(5, 4, dtype=torch.bool)}, [5])
+        >>> out = loss(data)
+        >>> out["loss_act"].shape
+        torch.Size([])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (change them with :meth:`set_keys`).
+
+        Attributes:
+            action (NestedKey): the expert chunk ``[..., H, A]`` in the data, and where the actor
+                writes its prediction. Defaults to ``"action_chunk"``.
+            pad_mask (NestedKey): ``[..., H]`` bool, ``True`` for padded steps (beyond the
+                episode end). Missing from the data means no padding. Defaults to
+                ``"action_is_pad"``.
+        """
+
+        action: NestedKey = "action_chunk"
+        pad_mask: NestedKey = "action_is_pad"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_act"]
+
+    actor_network: TensorDictModuleBase
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    def __init__(
+        self, actor_network: TensorDictModuleBase, *, decay: float = 0.3, beta: float = 1.0
+    ) -> None:
+        super().__init__()
+        self._in_keys = None
+        self.convert_to_functional(actor_network, "actor_network")
+        self.decay = float(decay)
+        self.beta = float(beta)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            keys = [self.tensor_keys.action, self.tensor_keys.pad_mask, *self.actor_network.in_keys]
+            self._in_keys = list(dict.fromkeys(keys))
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def set_keys(self, **kwargs) -> None:
+        super().set_keys(**kwargs)
+        self._in_keys = None
+
+    def step_weights(self, chunk_size: int, *, device=None, dtype=None) -> torch.Tensor:
+        """The weights ``exp(-decay * i)`` of the ``chunk_size`` future steps."""
+        return chunk_step_weights(chunk_size, self.decay, device=device, dtype=dtype)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Compute ``"loss_act"`` on a batch of expert chunks."""
+        tensordict = tensordict.copy()
+        expert = tensordict.get(self.tensor_keys.action)
+        if expert.ndim < 2:
+            raise ValueError(
+                f"ACTLoss: {self.tensor_keys.action!r} must be a chunk [..., H, A], "
+                f"got {list(expert.shape)}."
+            )
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            tensordict = self.actor_network(tensordict)
+        pred = tensordict.get(self.tensor_keys.action)
+        if pred is expert or pred.shape != expert.shape:
+            raise RuntimeError(
+                f"ACTLoss: the actor must write a prediction of shape {list(expert.shape)} at "
+                f"{self.tensor_keys.action!r}; got {'none' if pred is expert else list(pred.shape)}."
+            )
+        per_step = F.smooth_l1_loss(pred, expert, reduction="none", beta=self.beta).mean(-1)
+        weights = self.step_weights(per_step.shape[-1], device=pred.device, dtype=pred.dtype)
+        pad = tensordict.get(self.tensor_keys.pad_mask, default=None)
+        weights = weights.expand_as(per_step)
+        if pad is not None:
+            if pad.shape != per_step.shape:
+                raise ValueError(
+                    f"ACTLoss: {self.tensor_keys.pad_mask!r} must have shape "
+                    f"{list(per_step.shape)}, got {list(pad.shape)}."
+                )
+            weights = weights * (~pad).to(weights.dtype)
+        loss = (weights * per_step).sum() / weights.sum().clamp_min(torch.finfo(weights.dtype).tiny)
+        return TensorDict({"loss_act": loss})
+
+
+class TemporalEnsemble(nn.Module):
+    """ACT's temporal ensembling: average the actions that overlapping chunks predict for now.
+
+    At each step the chunk predicted now is added to running sums over the next ``H`` steps;
+    the executed action averages every prediction made for the current step with weights
+    ``exp(-m * i)``, ``i = 0`` for the oldest one (Zhao et al. 2023, sec. IV-B). The state is two
+    buffers sized on first use; rows are cleared by :meth:`reset` or by passing ``is_init``
+    (TorchRL's :class:`~torchrl.envs.transforms.InitTracker` key) to :meth:`forward`.
+
+    Args:
+        m (float): ensembling temperature; ``0`` is a plain average. Defaults to ``0.01``.
+
+    Examples:
+        >>> import torch
+        >>> ens = TemporalEnsemble(m=0.0)
+        >>> ens(torch.tensor([[[1.0], [3.0]]])).tolist()  # only one chunk so far
+        [[1.0]]
+        >>> ens(torch.tensor([[[5.0], [7.0]]])).tolist()  # mean of 3 (old) and 5 (new)
+        [[4.0]]
+    """
+
+    def __init__(self, m: float = 0.01) -> None:
+        super().__init__()
+        self.m = float(m)
+        self.register_buffer("_sums", torch.zeros(0), persistent=False)
+        self.register_buffer("_weights", torch.zeros(0), persistent=False)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Forget the past chunks of the rows where ``mask`` is ``True`` (all rows if ``None``)."""
+        if mask is None:
+            self._sums.zero_()
+            self._weights.zero_()
+        elif self._sums.numel():
+            mask = mask.reshape(self._weights.shape[0], -1).any(-1)
+            self._sums[mask] = 0.0
+            self._weights[mask] = 0.0
+
+    def forward(self, chunk: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
+        """The action ``[B, A]`` to execute, given the chunk ``[B, H, A]`` predicted now."""
+        if chunk.ndim != 3:
+            raise ValueError(
+                f"TemporalEnsemble expected a chunk [B, H, A], got {list(chunk.shape)}."
+            )
+        if self._sums.shape != chunk.shape or self._sums.dtype != chunk.dtype:
+            self._sums = torch.zeros_like(chunk)
+            self._weights = torch.zeros(chunk.shape[:2], device=chunk.device, dtype=chunk.dtype)
+        if is_init is not None:
+            self.reset(is_init)
+        # Older predictions gain weight exp(m) per step relative to the newest one.
+        age = math.exp(self.m)
+        sums = self._sums * age + chunk.detach()
+        weights = self._weights * age + 1.0
+        action = sums[:, 0] / weights[:, :1]
+        self._sums = torch.cat([sums[:, 1:], torch.zeros_like(sums[:, :1])], dim=1)
+        self._weights = torch.cat([weights[:, 1:], torch.zeros_like(weights[:, :1])], dim=1)
+        return action
