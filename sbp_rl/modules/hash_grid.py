@@ -1,0 +1,761 @@
+"""Multi-resolution voxel feature grids (dense or spatially hashed), one or many maps per module.
+
+The map ``F_psi`` of SBP: ``L`` levels from coarse to fine, each a lattice of feature vectors of
+size ``c`` over an axis-aligned box; a query point reads the trilinear interpolation of the 8
+corner vertices of its voxel at every level, and the levels are concatenated (``d = L * c``).
+
+Speed notes (CPU, pure PyTorch): corner ids are built from per-axis terms and written as
+``(B, 8)`` int32 columns, never as ``(N, 8, 3)`` int64 coordinates; the weighted gather is one
+``F.embedding_bag(mode="sum")`` call over all levels; the backward sorts the touched row ids once
+and reduces each row's contributions with a second ``embedding_bag``, so the gradient is
+row-sparse (unique rows + summed row gradients) and never a dense tensor the size of the table.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+__all__ = ["GridConfig", "HashGridMap", "SparseMap"]
+
+# Instant-NGP's spatial-hash primes (Mueller et al. 2022, eq. 4): h(x) = (XOR_i x_i * pi_i) mod T.
+HASH_PRIMES = (1, 2654435761, 805459861)
+_INT32_MAX = 2**31 - 1
+_FLOAT_TOL = 1e-9
+
+MapIds = Tensor | Sequence[int] | int | None
+
+
+def _floats3(name: str, value: Sequence[float]) -> tuple[float, float, float]:
+    vals = tuple(float(v) for v in value)
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{name} must be 3 finite numbers (x, y, z), got {value!r}.")
+    return vals  # type: ignore[return-value]
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, float | int) and isinstance(b, float | int) and not isinstance(a, bool):
+        return math.isclose(float(a), float(b), rel_tol=_FLOAT_TOL, abs_tol=_FLOAT_TOL)
+    if isinstance(a, tuple | list) and isinstance(b, tuple | list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The geometry and storage layout of a :class:`HashGridMap` (everything but ``num_maps``).
+
+    Two grids with equal configs have the same rows, vertices and features, so a map exported
+    from one can be loaded into the other.
+
+    Args:
+        bounds_min (tuple[float, float, float]): lower corner of the box, in metres.
+        bounds_max (tuple[float, float, float]): upper corner of the box, in metres.
+        resolutions (tuple[float, ...]): voxel size of each level, coarse to fine, in metres.
+        features_per_level (int): feature size ``c`` of every level.
+        hashed (bool): rows are a spatial hash of the vertex coordinates.
+        table_size (int, optional): rows per level when ``hashed``; ``None`` for dense grids.
+
+    Examples:
+        >>> cfg = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)
+        >>> cfg.differences(GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (0.24, 0.12), 32, False, None))
+        {'bounds_max': ((1.0, 1.0, 1.0), (1.0, 1.0, 2.0))}
+    """
+
+    bounds_min: tuple[float, float, float]
+    bounds_max: tuple[float, float, float]
+    resolutions: tuple[float, ...]
+    features_per_level: int
+    hashed: bool
+    table_size: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain Python values (lists, floats, ints, bools), e.g. for a file or a log."""
+        return {
+            "bounds_min": list(self.bounds_min),
+            "bounds_max": list(self.bounds_max),
+            "resolutions": list(self.resolutions),
+            "features_per_level": self.features_per_level,
+            "hashed": self.hashed,
+            "table_size": self.table_size,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> GridConfig:
+        """Inverse of :meth:`to_dict`."""
+        return cls(
+            bounds_min=_floats3("bounds_min", data["bounds_min"]),
+            bounds_max=_floats3("bounds_max", data["bounds_max"]),
+            resolutions=tuple(float(r) for r in data["resolutions"]),
+            features_per_level=int(data["features_per_level"]),
+            hashed=bool(data["hashed"]),
+            table_size=None if data["table_size"] is None else int(data["table_size"]),
+        )
+
+    def differences(self, other: GridConfig) -> dict[str, tuple[Any, Any]]:
+        """Fields that differ, as ``{name: (self's value, other's value)}`` (floats to 1e-9)."""
+        out = {}
+        for name in self.__dataclass_fields__:
+            a, b = getattr(self, name), getattr(other, name)
+            if not _same(a, b):
+                out[name] = (a, b)
+        return out
+
+
+@dataclass(frozen=True)
+class SparseMap:
+    """The observed part of one map: per-level row ids and row values, plus observed vertices.
+
+    A compact, device-movable snapshot that :meth:`HashGridMap.reset_maps` writes into a map slot
+    (rows not listed get a fresh initialisation). Keep it in memory (``.to(device, dtype)`` once)
+    to apply the same prior at every episode reset.
+
+    Args:
+        config (GridConfig): the grid the rows belong to.
+        rows (tuple[Tensor, ...]): per level, int64 ``[n_l]`` sorted unique row ids inside that
+            level's table (lattice vertex ids for dense grids, hash buckets for hashed grids).
+        values (tuple[Tensor, ...]): per level, ``[n_l, c]`` row values.
+        observed (tuple[Tensor, ...]): per level, int64 ``[m_l]`` sorted unique ids of the observed
+            lattice vertices (dense lattice order, see :meth:`HashGridMap.vertex_coords`).
+        encoder_name (str, optional): which patch encoder the latents encode. Defaults to ``None``.
+        embed_dim (int, optional): that encoder's embedding size. Defaults to ``None``.
+        decoder_fingerprint (str, optional): :meth:`LatentDecoder.fingerprint` of the decoder
+            the map was fitted with. Defaults to ``None``.
+
+    Examples:
+        >>> import torch
+        >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), resolutions=(0.5,), features_per_level=2)
+        >>> grid.mark_observed(torch.tensor([[0.1, 0.1, 0.1]]))
+        >>> sparse = grid.export_sparse(0)
+        >>> sparse.rows[0].tolist(), sparse.num_rows
+        ([0, 1, 3, 4, 9, 10, 12, 13], 8)
+    """
+
+    config: GridConfig
+    rows: tuple[Tensor, ...]
+    values: tuple[Tensor, ...]
+    observed: tuple[Tensor, ...]
+    encoder_name: str | None = None
+    embed_dim: int | None = None
+    decoder_fingerprint: str | None = field(default=None)
+
+    @property
+    def num_rows(self) -> int:
+        """Total number of stored rows over all levels."""
+        return sum(int(r.numel()) for r in self.rows)
+
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> SparseMap:
+        """A copy with tensors on ``device`` and values in ``dtype`` (ids stay int64)."""
+        return SparseMap(
+            config=self.config,
+            rows=tuple(r.to(device=device) for r in self.rows),
+            values=tuple(v.to(device=device, dtype=dtype) for v in self.values),
+            observed=tuple(o.to(device=device) for o in self.observed),
+            encoder_name=self.encoder_name,
+            embed_dim=self.embed_dim,
+            decoder_fingerprint=self.decoder_fingerprint,
+        )
+
+
+def _row_sparse_grad(
+    ids: Tensor, weights: Tensor, valid: Tensor, grad_bags: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Unique rows and summed row gradients of ``sum_j weights[b, j] * table[ids[b, j]]``.
+
+    ``ids``/``weights`` are ``[B, 8]``; ``valid`` ``[P]`` marks the points (``B = P * L`` bags in
+    point-major order) whose bags count; ``grad_bags`` is ``[B, c]``. The ids are sorted once (int32
+    when they fit); each row's contributions are then reduced by an ``embedding_bag`` over the sorted
+    order, which needs no ``[8 B, c]`` temporary.
+    """
+    flat = ids.reshape(-1)
+    n_valid = int(valid.sum())
+    per_point = flat.numel() // valid.numel()
+    if n_valid < valid.numel():
+        keep = valid[:, None].expand(valid.numel(), per_point).reshape(-1)
+        flat = flat.masked_fill(~keep, torch.iinfo(flat.dtype).max)
+    sorted_ids, perm = torch.sort(flat, stable=True)
+    if n_valid < valid.numel():
+        sorted_ids, perm = sorted_ids[: n_valid * per_point], perm[: n_valid * per_point]
+    rows, counts = torch.unique_consecutive(sorted_ids, return_counts=True)
+    offsets = counts.cumsum(0) - counts
+    row_grads = F.embedding_bag(
+        perm >> 3,  # entry index -> bag index (8 entries per bag)
+        grad_bags,
+        offsets,
+        per_sample_weights=weights.reshape(-1)[perm],
+        mode="sum",
+    )
+    return rows.long(), row_grads
+
+
+class _TrilinearGather(torch.autograd.Function):
+    """``out[b] = sum_j w[b, j] * table[ids[b, j]]`` with a row-sparse (or dense) table gradient."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, table: Tensor, ids: Tensor, weights: Tensor, valid: Tensor, sparse: bool
+    ) -> Tensor:
+        c = table.shape[-1]
+        out = F.embedding_bag(ids, table.view(-1, c), per_sample_weights=weights, mode="sum")
+        ctx.save_for_backward(ids, weights, valid)
+        ctx.table_shape = table.shape
+        ctx.sparse = sparse
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, None, None, None, None]:
+        if not ctx.needs_input_grad[0]:
+            return None, None, None, None, None
+        ids, weights, valid = ctx.saved_tensors
+        shape = ctx.table_shape
+        c = shape[-1]
+        rows, row_grads = _row_sparse_grad(ids, weights, valid, grad_out.reshape(-1, c))
+        if ctx.sparse:
+            per_map = shape[1]
+            index = torch.stack((rows // per_map, rows % per_map))
+            grad = torch.sparse_coo_tensor(
+                index, row_grads, shape, is_coalesced=True, check_invariants=False
+            )
+        else:
+            grad = row_grads.new_zeros(shape)
+            grad.view(-1, c).index_copy_(0, rows, row_grads)
+        return grad, None, None, None, None
+
+
+class HashGridMap(nn.Module):
+    """Multi-resolution trilinear feature grids over a box, ``num_maps`` independent maps at once.
+
+    Level ``l`` (coarse to fine) has voxels of ``resolutions[l]`` metres, ``n_l = ceil(extent /
+    res)`` voxels per axis from ``bounds_min`` and a lattice of ``(n_x + 1)(n_y + 1)(n_z + 1)``
+    vertices (the lattice may reach past ``bounds_max`` by less than a voxel). A point reads the
+    trilinear blend of its voxel's 8 corner vertices at every level; the levels are concatenated,
+    so features have ``d = L * c`` channels (:meth:`get_out_dim`).
+
+    Storage: one parameter ``table`` of shape ``[num_maps, R, c]`` holding every level's rows one
+    after the other (level ``l`` at ``level_offsets[l] : level_offsets[l + 1]``, see
+    :meth:`level_table`). A dense level has one row per lattice vertex (row id = lattice vertex id,
+    x-major order); a hashed level has ``table_size`` rows and vertex ``(i, j, k)`` (integer
+    coordinates from ``bounds_min``) lives in row ``(i * p0 ^ j * p1 ^ k * p2) mod table_size``
+    with Instant-NGP's primes ``(1, 2654435761, 805459861)``.
+
+    Points outside ``[bounds_min, bounds_max]`` (inclusive) or with a NaN/inf coordinate give zero
+    features, a ``False`` validity flag and no gradient, in both modes; pad ragged batches with NaN.
+
+    Gradients reach the table only (not the points). By default they are row-sparse
+    ``torch.sparse_coo`` tensors (rows touched by valid points only), meant for
+    :class:`~sbp_rl.modules.row_adam.RowSparseAdam`; ``sparse_grad=False`` gives dense gradients
+    for any optimiser (a dense gradient of a ``2**21``-row table is ~0.5 GB per step).
+
+    The observed-vertex masks (:meth:`observed_mask`) are only updated on request: call
+    :meth:`mark_observed` (or ``forward(..., observe=True)``) with the points used for fitting.
+
+    Args:
+        bounds_min (Sequence[float]): lower corner ``(x, y, z)`` of the box, in metres.
+        bounds_max (Sequence[float]): upper corner, in metres (each > ``bounds_min``).
+        resolutions (Sequence[float]): voxel size per level, strictly decreasing (coarse to fine),
+            in metres. Defaults to ``(0.24, 0.12)``.
+        features_per_level (int): feature size ``c`` of each level. Defaults to ``32``.
+        num_maps (int): independent maps in the module (one per env or scene). Defaults to ``1``.
+        hashed (bool): hash vertices into ``table_size`` rows per level instead of one row per
+            vertex. Defaults to ``False``.
+        table_size (int): rows per hashed level, a power of two. Defaults to ``2**21``.
+        init_scale (float): rows start uniform in ``[-init_scale, init_scale]`` (``0`` gives zeros,
+            which makes :meth:`reset_maps` a plain memset). Defaults to ``1e-4`` (Instant-NGP).
+        sparse_grad (bool): row-sparse COO gradients for ``table``. Defaults to ``True``.
+
+    Keyword Args:
+        device (torch.device, optional): device of the table and buffers. Defaults to ``None``.
+        dtype (torch.dtype, optional): ``torch.float32`` or ``torch.float64``. Defaults to
+            ``None`` (the default dtype).
+
+    Examples:
+        >>> import torch
+        >>> grid = HashGridMap((-1, -1, 0), (1, 1, 1), resolutions=(0.5, 0.25),
+        ...                    features_per_level=4, num_maps=2)
+        >>> grid.get_out_dim(), tuple(grid.table.shape)
+        (8, (2, 480, 4))
+        >>> points = torch.tensor([[[0.1, 0.2, 0.3], [5.0, 0.0, 0.0]],
+        ...                        [[0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]]])
+        >>> features, valid = grid(points)
+        >>> features.shape, valid.tolist()
+        (torch.Size([2, 2, 8]), [[True, False], [True, False]])
+        >>> bool(features[0, 1].abs().sum() == 0)
+        True
+        >>> grid.mark_observed(points)
+        >>> grid.vertex_coords().shape, grid.observed_mask().sum(-1).tolist()
+        (torch.Size([405, 3]), [8, 8])
+    """
+
+    def __init__(
+        self,
+        bounds_min: Sequence[float],
+        bounds_max: Sequence[float],
+        resolutions: Sequence[float] = (0.24, 0.12),
+        features_per_level: int = 32,
+        num_maps: int = 1,
+        hashed: bool = False,
+        table_size: int = 2**21,
+        init_scale: float = 1e-4,
+        sparse_grad: bool = True,
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        lo, hi = _floats3("bounds_min", bounds_min), _floats3("bounds_max", bounds_max)
+        if not all(h > low for low, h in zip(lo, hi, strict=True)):
+            raise ValueError(f"bounds_max {hi} must exceed bounds_min {lo} on every axis.")
+        res = tuple(float(r) for r in resolutions)
+        if not res or not all(math.isfinite(r) and r > 0 for r in res):
+            raise ValueError(f"resolutions must be positive numbers, got {resolutions!r}.")
+        if any(b >= a for a, b in zip(res, res[1:], strict=False)):
+            raise ValueError(
+                f"resolutions must be strictly decreasing (coarse to fine), got {res}."
+            )
+        if int(features_per_level) < 1:
+            raise ValueError(f"features_per_level must be >= 1, got {features_per_level}.")
+        if int(num_maps) < 1:
+            raise ValueError(f"num_maps must be >= 1, got {num_maps}.")
+        table_size = int(table_size)
+        if hashed and (table_size < 1 or table_size & (table_size - 1)):
+            raise ValueError(f"table_size must be a power of two, got {table_size}.")
+        if not (init_scale >= 0 and math.isfinite(init_scale)):
+            raise ValueError(f"init_scale must be a finite number >= 0, got {init_scale}.")
+        dtype = torch.get_default_dtype() if dtype is None else dtype
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}.")
+
+        self.bounds_min, self.bounds_max, self.resolutions = lo, hi, res
+        self.features_per_level = int(features_per_level)
+        self.num_maps = int(num_maps)
+        self.hashed = bool(hashed)
+        self.table_size = table_size if self.hashed else None
+        self.init_scale = float(init_scale)
+        self.sparse_grad = bool(sparse_grad)
+
+        # Voxels per axis and level (tolerant to float noise in extent / res).
+        self.cells = tuple(
+            tuple(max(1, math.ceil((h - low) / r - 1e-6)) for low, h in zip(lo, hi, strict=True))
+            for r in res
+        )
+        self.lattice_shapes = tuple(tuple(n + 1 for n in cells) for cells in self.cells)
+        self.vertices_per_level = tuple(math.prod(s) for s in self.lattice_shapes)
+        self.rows_per_level = (table_size,) * len(res) if self.hashed else self.vertices_per_level
+        self.level_offsets = tuple(sum(self.rows_per_level[:i]) for i in range(len(res) + 1))
+        self.vertex_offsets = tuple(sum(self.vertices_per_level[:i]) for i in range(len(res) + 1))
+        rows, verts = self.level_offsets[-1], self.vertex_offsets[-1]
+        self._index_dtype = torch.int32 if self.num_maps * rows < _INT32_MAX else torch.int64
+        self._vertex_index_dtype = (
+            torch.int32 if self.num_maps * verts < _INT32_MAX else torch.int64
+        )
+
+        factory = {"device": device, "dtype": dtype}
+        self.table = nn.Parameter(
+            torch.empty(self.num_maps, rows, self.features_per_level, **factory)
+        )
+        self.register_buffer(
+            "observed", torch.zeros(self.num_maps, verts, dtype=torch.bool, device=device)
+        )
+        self.register_buffer("_lo", torch.tensor(lo, **factory), persistent=False)
+        self.register_buffer("_hi", torch.tensor(hi, **factory), persistent=False)
+        self.register_buffer(
+            "_inv_res", torch.tensor([1.0 / r for r in res], **factory), persistent=False
+        )
+        # Largest voxel index per (axis, level), for the clamp at the upper faces.
+        self.register_buffer(
+            "_max_cell",
+            torch.tensor([[c[a] - 1 for c in self.cells] for a in range(3)], **factory)[:, None],
+            persistent=False,
+        )
+        # Per-(axis, level) multipliers: lattice strides (x-major) and hash primes.
+        strides = [(s[1] * s[2], s[2], 1) for s in self.lattice_shapes]
+        long = {"device": device, "dtype": torch.long}
+        self.register_buffer(
+            "_strides",
+            torch.tensor([[st[a] for st in strides] for a in range(3)], **long)[:, None],
+            persistent=False,
+        )
+        self.register_buffer(
+            "_primes", torch.tensor(HASH_PRIMES, **long)[:, None, None], persistent=False
+        )
+        self.register_buffer(
+            "_row_level_offsets", torch.tensor(self.level_offsets[:-1], **long), persistent=False
+        )
+        self.register_buffer(
+            "_vertex_level_offsets",
+            torch.tensor(self.vertex_offsets[:-1], **long),
+            persistent=False,
+        )
+        self.reset_maps()
+
+    # ------------------------------------------------------------------ configuration
+    @classmethod
+    def from_config(
+        cls,
+        config: GridConfig,
+        num_maps: int = 1,
+        *,
+        init_scale: float = 1e-4,
+        sparse_grad: bool = True,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> HashGridMap:
+        """A grid with ``config``'s geometry (e.g. ``load_map(path).config``) and ``num_maps`` maps."""
+        return cls(
+            config.bounds_min,
+            config.bounds_max,
+            config.resolutions,
+            config.features_per_level,
+            num_maps=num_maps,
+            hashed=config.hashed,
+            table_size=config.table_size or 2**21,
+            init_scale=init_scale,
+            sparse_grad=sparse_grad,
+            device=device,
+            dtype=dtype,
+        )
+
+    @property
+    def config(self) -> GridConfig:
+        """This grid's :class:`GridConfig`."""
+        return GridConfig(
+            self.bounds_min,
+            self.bounds_max,
+            self.resolutions,
+            self.features_per_level,
+            self.hashed,
+            self.table_size,
+        )
+
+    @property
+    def num_levels(self) -> int:
+        """Number of levels ``L``."""
+        return len(self.resolutions)
+
+    def get_out_dim(self) -> int:
+        """Feature size ``d = L * c`` of a query."""
+        return self.num_levels * self.features_per_level
+
+    def level_table(self, level: int = -1) -> Tensor:
+        """The rows of one level, a view ``[num_maps, rows_per_level[level], c]`` of ``table``."""
+        lvl = self._level(level)
+        return self.table[:, self.level_offsets[lvl] : self.level_offsets[lvl + 1]]
+
+    def extra_repr(self) -> str:
+        mode = f"hashed, table_size={self.table_size}" if self.hashed else "dense"
+        return (
+            f"bounds_min={self.bounds_min}, bounds_max={self.bounds_max}, "
+            f"resolutions={self.resolutions}, lattices={self.lattice_shapes}, "
+            f"features_per_level={self.features_per_level}, num_maps={self.num_maps}, {mode}"
+        )
+
+    # ------------------------------------------------------------------ queries
+    def forward(
+        self, points: Tensor, map_ids: MapIds = None, *, observe: bool = False
+    ) -> tuple[Tensor, Tensor]:
+        """Interpolated features of ``points``.
+
+        Args:
+            points (Tensor): ``[K, N, 3]`` points in metres, row ``k`` read from map
+                ``map_ids[k]`` (``K = num_maps`` when ``map_ids`` is ``None``); or ``[N, 3]`` for
+                a single map (``map_ids`` an int, or ``None`` with ``num_maps == 1``).
+            map_ids (Tensor | Sequence[int] | int, optional): which maps the rows read. Defaults
+                to ``None`` (all maps, in order).
+
+        Keyword Args:
+            observe (bool): also mark the corner vertices of the valid points as observed
+                (:meth:`mark_observed`). Defaults to ``False``.
+
+        Returns:
+            tuple[Tensor, Tensor]: features ``[K, N, d]`` (zero for invalid points) and the
+            validity mask ``[K, N]`` (in bounds and finite); ``[N, d]`` and ``[N]`` for ``[N, 3]``
+            input.
+        """
+        pts, maps, squeeze = self._check_points(points, map_ids)
+        with torch.no_grad():
+            valid, base, frac = self._locate(pts)
+            ids = self._corner_ids(base, maps, lattice=False)
+            weights = self._corner_weights(frac, valid)
+            if observe:
+                self._mark(valid, base, maps, ids if not self.hashed else None)
+        out = _TrilinearGather.apply(self.table, ids, weights, valid, self.sparse_grad)
+        k, n = pts.shape[:2]
+        features, valid = out.view(k, n, self.get_out_dim()), valid.view(k, n)
+        if squeeze:
+            return features[0], valid[0]
+        return features, valid
+
+    @torch.no_grad()
+    def mark_observed(self, points: Tensor, map_ids: MapIds = None) -> None:
+        """Mark the 8 corner vertices, at every level, of each valid point as observed.
+
+        Call it with the points used to fit the maps (it costs about a third of a forward).
+
+        Args:
+            points (Tensor): ``[K, N, 3]`` or ``[N, 3]`` points, as in :meth:`forward`.
+            map_ids (Tensor | Sequence[int] | int, optional): as in :meth:`forward`.
+        """
+        pts, maps, _ = self._check_points(points, map_ids)
+        valid, base, _ = self._locate(pts)
+        self._mark(valid, base, maps, None)
+
+    def observed_mask(self, level: int = -1) -> Tensor:
+        """``[num_maps, M]`` bool: the level's lattice vertices marked observed (lattice order)."""
+        lvl = self._level(level)
+        return self.observed[:, self.vertex_offsets[lvl] : self.vertex_offsets[lvl + 1]]
+
+    def vertex_coords(self, level: int = -1) -> Tensor:
+        """``[M, 3]`` positions of the level's lattice vertices, x-major (id = (i * ny + j) * nz + k).
+
+        In hashed mode the lattice is the same; reading its features goes through the hash.
+        Vertices of the last layer may lie past ``bounds_max`` (see :meth:`vertex_in_bounds`).
+        """
+        lvl = self._level(level)
+        axes = [
+            torch.arange(n, device=self.table.device, dtype=self.table.dtype)
+            * self.resolutions[lvl]
+            + self.bounds_min[a]
+            for a, n in enumerate(self.lattice_shapes[lvl])
+        ]
+        return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+    def vertex_in_bounds(self, level: int = -1) -> Tensor:
+        """``[M]`` bool: lattice vertices inside the bounds (only those give nonzero features)."""
+        coords = self.vertex_coords(level)
+        return ((coords >= self._lo) & (coords <= self._hi)).all(-1)
+
+    # ------------------------------------------------------------------ map management
+    @torch.no_grad()
+    def reset_maps(
+        self,
+        map_ids: MapIds = None,
+        values: SparseMap | Sequence[SparseMap] | Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        """Re-initialise maps; every other map stays bit-identical.
+
+        The rows get a fresh initialisation (uniform in ``[-init_scale, init_scale]``), then the
+        rows of ``values`` are copied in; the observed masks are cleared, then set from ``values``.
+
+        Args:
+            map_ids (Tensor | Sequence[int] | int, optional): maps to reset. Defaults to ``None``
+                (all).
+            values (SparseMap | Sequence[SparseMap] | Tensor, optional): a prior for every reset
+                map, one prior per map, or full tables ``[len(map_ids), R, c]`` (observed masks
+                then stay cleared). Defaults to ``None`` (fresh maps).
+
+        Keyword Args:
+            generator (torch.Generator, optional): random source of the initialisation.
+        """
+        ids = self._map_list(map_ids)
+        if isinstance(values, Tensor):
+            expected = (len(ids), *self.table.shape[1:])
+            if tuple(values.shape) != expected:
+                raise ValueError(f"values must have shape {expected}, got {tuple(values.shape)}.")
+            priors: list[SparseMap | None] = [None] * len(ids)
+        elif values is None or isinstance(values, SparseMap):
+            priors = [values] * len(ids)
+        else:
+            priors = list(values)
+            if len(priors) != len(ids):
+                raise ValueError(f"got {len(priors)} priors for {len(ids)} maps.")
+        for prior in priors:
+            if prior is not None:
+                self._check_prior(prior)
+        for i, (m, prior) in enumerate(zip(ids, priors, strict=True)):
+            slot = self.table.data[m]
+            self.observed[m] = False
+            if isinstance(values, Tensor):
+                slot.copy_(values[i])
+                continue
+            if self.init_scale > 0:
+                slot.uniform_(-self.init_scale, self.init_scale, generator=generator)
+            else:
+                slot.zero_()
+            if prior is None:
+                continue
+            for lvl in range(self.num_levels):
+                rows = prior.rows[lvl].to(slot.device) + self.level_offsets[lvl]
+                slot.index_copy_(0, rows, prior.values[lvl].to(slot))
+                obs = prior.observed[lvl].to(slot.device) + self.vertex_offsets[lvl]
+                self.observed[m].index_fill_(0, obs, True)
+
+    @torch.no_grad()
+    def export_sparse(self, map_id: int = 0) -> SparseMap:
+        """The observed rows of one map (rows of the observed vertices), as a :class:`SparseMap`."""
+        (m,) = self._map_list(map_id)
+        rows, values, observed = [], [], []
+        for lvl in range(self.num_levels):
+            verts = self.observed_mask(lvl)[m].nonzero().flatten()
+            if self.hashed:
+                r = torch.unique(self._hash_vertices(verts, lvl))
+            else:
+                r = verts
+            rows.append(r)
+            values.append(self.table.data[m, r + self.level_offsets[lvl]].clone())
+            observed.append(verts)
+        return SparseMap(self.config, tuple(rows), tuple(values), tuple(observed))
+
+    # ------------------------------------------------------------------ internals
+    def _level(self, level: int) -> int:
+        if not -self.num_levels <= level < self.num_levels:
+            raise IndexError(
+                f"level must be in [-{self.num_levels}, {self.num_levels}), got {level}."
+            )
+        return level % self.num_levels
+
+    def _map_list(self, map_ids: MapIds) -> list[int]:
+        if map_ids is None:
+            return list(range(self.num_maps))
+        if isinstance(map_ids, Tensor):
+            ids = map_ids.reshape(-1).tolist()
+        elif isinstance(map_ids, int):
+            ids = [map_ids]
+        else:
+            ids = [int(i) for i in map_ids]
+        bad = [i for i in ids if not 0 <= i < self.num_maps]
+        if bad:
+            raise IndexError(f"map_ids must be in [0, {self.num_maps}), got {bad}.")
+        return ids
+
+    def _check_points(self, points: Tensor, map_ids: MapIds) -> tuple[Tensor, Tensor, bool]:
+        if not isinstance(points, Tensor) or points.dim() not in (2, 3) or points.shape[-1] != 3:
+            shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
+            raise ValueError(f"points must have shape [K, N, 3] or [N, 3], got {shape}.")
+        if self.table.dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"table dtype must be float32 or float64, got {self.table.dtype}.")
+        squeeze = points.dim() == 2
+        if squeeze:
+            if map_ids is None and self.num_maps != 1:
+                raise ValueError(
+                    f"points [N, 3] need an int map_ids with num_maps={self.num_maps} (or pass "
+                    "[num_maps, N, 3])."
+                )
+            points = points[None]
+            map_ids = 0 if map_ids is None else map_ids
+        device = self.table.device
+        if map_ids is None:
+            if points.shape[0] != self.num_maps:
+                raise ValueError(
+                    f"points has {points.shape[0]} rows of maps but num_maps={self.num_maps}; "
+                    "pass map_ids to read a subset."
+                )
+            maps = torch.arange(self.num_maps, device=device)
+        elif isinstance(map_ids, Tensor) and map_ids.device.type != "cpu":
+            maps = map_ids.reshape(-1).to(device=device, dtype=torch.long)  # unchecked, no sync
+        else:
+            maps = torch.tensor(self._map_list(map_ids), device=device, dtype=torch.long)
+        if maps.numel() != points.shape[0]:
+            raise ValueError(
+                f"map_ids has {maps.numel()} entries but points has {points.shape[0]} rows of maps."
+            )
+        return points.to(device=device, dtype=self.table.dtype), maps, squeeze
+
+    def _locate(self, pts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Validity ``[P]``, voxel index ``[3, P, L]`` (float) and fractions ``[3, P, L]``."""
+        q = pts.reshape(-1, 3).t()  # [3, P], axis-major so that per-axis ops stay contiguous
+        q = q.contiguous()
+        lo, hi = self._lo[:, None], self._hi[:, None]
+        inside = (q >= lo) & (q <= hi)  # NaN compares False
+        valid = inside[0] & inside[1] & inside[2]
+        q = torch.where(valid, q - lo, 0.0)
+        u = q[:, :, None] * self._inv_res  # [3, P, L], point-major bags (p, l)
+        base = torch.minimum(u.floor(), self._max_cell)
+        frac = u.sub_(base).clamp_(0.0, 1.0)
+        return valid, base, frac
+
+    def _corner_ids(self, base: Tensor, maps: Tensor, *, lattice: bool) -> Tensor:
+        """``[P * L, 8]`` row ids (or lattice vertex ids when ``lattice``) of the 8 corners."""
+        k = maps.numel()
+        b = base.long()
+        if lattice or not self.hashed:
+            if lattice:
+                per_map, level_off = self.vertex_offsets[-1], self._vertex_level_offsets
+                dtype = self._vertex_index_dtype
+            else:
+                per_map, level_off = self.level_offsets[-1], self._row_level_offsets
+                dtype = self._index_dtype
+            t0 = b * self._strides
+            t1 = t0 + self._strides
+            op = torch.add
+            off_axis = 0
+        else:
+            per_map, level_off, dtype = (
+                self.level_offsets[-1],
+                self._row_level_offsets,
+                self._index_dtype,
+            )
+            mask = self.table_size - 1
+            t0 = (b * self._primes) & mask
+            t1 = ((b + 1) * self._primes) & mask
+            op = torch.bitwise_xor  # offsets are multiples of table_size: add them on one axis
+            off_axis = 2
+        offset = (maps * per_map)[:, None, None] + level_off  # [K, 1, L]
+        for t in (t0, t1):
+            t[off_axis].view(k, -1, t.shape[-1]).add_(offset)
+        t0, t1 = t0.to(dtype), t1.to(dtype)
+        tx, ty, tz = ((t0[a].reshape(-1), t1[a].reshape(-1)) for a in range(3))
+        ids = torch.empty(tx[0].numel(), 8, dtype=dtype, device=base.device)
+        for i in range(2):
+            for j in range(2):
+                txy = op(tx[i], ty[j])
+                for kz in range(2):
+                    op(txy, tz[kz], out=ids[:, 4 * i + 2 * j + kz])
+        return ids
+
+    def _corner_weights(self, frac: Tensor, valid: Tensor) -> Tensor:
+        """``[P * L, 8]`` trilinear weights, zero for invalid points."""
+        w1 = frac
+        w0 = 1.0 - frac
+        v = valid.to(frac.dtype)[:, None]
+        w0[0].mul_(v)
+        w1[0].mul_(v)
+        wx, wy, wz = ((w0[a].reshape(-1), w1[a].reshape(-1)) for a in range(3))
+        weights = torch.empty(wx[0].numel(), 8, dtype=frac.dtype, device=frac.device)
+        for i in range(2):
+            for j in range(2):
+                wxy = wx[i] * wy[j]
+                for kz in range(2):
+                    torch.mul(wxy, wz[kz], out=weights[:, 4 * i + 2 * j + kz])
+        return weights
+
+    def _mark(self, valid: Tensor, base: Tensor, maps: Tensor, vertex_ids: Tensor | None) -> None:
+        if vertex_ids is None:
+            vertex_ids = self._corner_ids(base, maps, lattice=True)
+        per_point = vertex_ids.view(valid.numel(), -1)
+        if not bool(valid.all()):
+            per_point = per_point[valid]
+        self.observed.view(-1)[per_point.reshape(-1).long()] = True
+
+    def _hash_vertices(self, verts: Tensor, level: int) -> Tensor:
+        """Hash rows (inside the level's table) of lattice vertex ids ``verts``."""
+        _, ny, nz = self.lattice_shapes[level]
+        ijk = torch.stack((verts // (ny * nz), (verts // nz) % ny, verts % nz))
+        h = (ijk * self._primes[:, 0]) & (self.table_size - 1)
+        return h[0] ^ h[1] ^ h[2]
+
+    def _check_prior(self, prior: SparseMap) -> None:
+        diff = self.config.differences(prior.config)
+        if diff:
+            detail = "; ".join(f"{k}: expected {a!r}, found {b!r}" for k, (a, b) in diff.items())
+            raise ValueError(f"the prior's grid config does not match this grid: {detail}.")
+        if len(prior.rows) != self.num_levels or len(prior.observed) != self.num_levels:
+            raise ValueError(f"the prior must have {self.num_levels} levels of rows and vertices.")
+        for lvl in range(self.num_levels):
+            n = prior.rows[lvl].numel()
+            if tuple(prior.values[lvl].shape) != (n, self.features_per_level):
+                raise ValueError(
+                    f"prior level {lvl}: values must have shape ({n}, {self.features_per_level}), "
+                    f"got {tuple(prior.values[lvl].shape)}."
+                )

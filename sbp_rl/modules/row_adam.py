@@ -1,0 +1,187 @@
+"""Lazy, row-sparse Adam with per-row state, for large feature tables such as :class:`HashGridMap`."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = ["RowSparseAdam"]
+
+
+class RowSparseAdam(torch.optim.Optimizer):
+    """Adam that updates only the rows present in each step's gradient (lazy Adam).
+
+    A parameter of shape ``[*rows, c]`` (at least 2-D, contiguous) is a set of rows of size ``c``;
+    for a :class:`~sbp_rl.modules.hash_grid.HashGridMap` table ``[num_maps, R, c]`` a row is one
+    ``(map, row)`` pair. A sparse COO gradient with ``sparse_dim = dim - 1`` (what the grid's
+    backward produces) touches the rows it lists; a dense gradient touches every row. A step costs
+    in proportion to the rows touched, not to the size of the table.
+
+    How it differs from dense :class:`torch.optim.Adam`:
+
+    * Untouched rows do not move: their moments are neither decayed nor applied (dense Adam keeps
+      moving every row from stale momentum, and on a row-sparse problem spends its time there).
+    * Bias correction is per row: each row keeps its own step count ``t_r`` (the steps in which it
+      was touched) and uses ``1 - beta ** t_r``. A row touched for the first time after many
+      steps therefore takes an ordinary first Adam step (``~lr``), whatever the map's age.
+    * Because all state is per row, maps (dim 0) are independent: stepping all maps at once equals
+      stepping each map separately, and :meth:`reset_state` clears one map's moments and counts
+      without touching the others.
+    * When every row is touched in every step (e.g. dense gradients) the update equals
+      :class:`torch.optim.Adam` (no weight decay, no AMSGrad).
+
+    State per parameter: ``exp_avg`` and ``exp_avg_sq`` (shaped like the parameter) and ``step``
+    (int32, shaped ``[*rows]``); rows with ``step == 0`` hold zero moments.
+
+    Args:
+        params (Iterable): parameters or parameter groups.
+        lr (float): learning rate. Defaults to ``1e-3``.
+        betas (tuple[float, float]): moment decay rates. Defaults to ``(0.9, 0.999)``.
+        eps (float): denominator term. Defaults to ``1e-8``.
+
+    Examples:
+        >>> import torch
+        >>> table = torch.nn.Parameter(torch.zeros(2, 4, 3))  # 2 maps x 4 rows x 3 features
+        >>> opt = RowSparseAdam([table], lr=0.1)
+        >>> index = torch.tensor([[0, 1], [2, 0]])  # rows (map 0, row 2) and (map 1, row 0)
+        >>> table.grad = torch.sparse_coo_tensor(index, torch.ones(2, 3), table.shape,
+        ...                                      check_invariants=True)
+        >>> opt.step()
+        >>> (table != 0).any(-1).nonzero().tolist()
+        [[0, 2], [1, 0]]
+        >>> opt.reset_state([1])
+        >>> opt.state[table]["step"].tolist()
+        [[0, 0, 1, 0], [0, 0, 0, 0]]
+    """
+
+    def __init__(
+        self,
+        params: Iterable[Tensor] | Iterable[dict],
+        lr: float = 1e-3,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        if not lr >= 0.0:
+            raise ValueError(f"lr must be >= 0, got {lr}.")
+        if not (0.0 <= betas[0] < 1.0 and 0.0 <= betas[1] < 1.0):
+            raise ValueError(f"betas must be in [0, 1), got {betas}.")
+        if not eps >= 0.0:
+            raise ValueError(f"eps must be >= 0, got {eps}.")
+        super().__init__(params, {"lr": lr, "betas": tuple(betas), "eps": eps})
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.dim() < 2:
+                    raise ValueError(
+                        f"RowSparseAdam needs parameters of at least 2 dims [*rows, c], got shape "
+                        f"{tuple(p.shape)}; use torch.optim.Adam for vectors."
+                    )
+
+    def _state(self, p: Tensor) -> dict:
+        state = self.state[p]
+        if not state:
+            state["step"] = torch.zeros(p.shape[:-1], dtype=torch.int32, device=p.device)
+            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.contiguous_format)
+            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.contiguous_format)
+        elif state["step"].device != p.device:  # e.g. after load_state_dict onto another device
+            state["step"] = state["step"].to(p.device)
+        return state
+
+    @torch.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        """Update the rows touched by each parameter's gradient.
+
+        Args:
+            closure (Callable, optional): re-evaluates the model and returns the loss.
+        """
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                if not p.is_contiguous():
+                    raise ValueError("RowSparseAdam needs contiguous parameters.")
+                state = self._state(p)
+                c = p.shape[-1]
+                param, m, v = (
+                    p.view(-1, c),
+                    state["exp_avg"].view(-1, c),
+                    state["exp_avg_sq"].view(-1, c),
+                )
+                steps = state["step"].view(-1)
+                grad = p.grad
+                if grad.is_sparse:
+                    if grad.sparse_dim() != p.dim() - 1:
+                        raise ValueError(
+                            f"sparse gradients must have sparse_dim == {p.dim() - 1} (rows) for a "
+                            f"parameter of shape {tuple(p.shape)}, got {grad.sparse_dim()}."
+                        )
+                    grad = grad if grad.is_coalesced() else grad.coalesce()
+                    rows = _linear_rows(grad._indices(), p.shape[:-1])
+                    g = grad._values()
+                    t = steps.index_select(0, rows) + 1
+                    steps.index_copy_(0, rows, t)
+                    m_rows = m.index_select(0, rows).lerp_(g, 1.0 - beta1)
+                    v_rows = v.index_select(0, rows).mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
+                    m.index_copy_(0, rows, m_rows)
+                    v.index_copy_(0, rows, v_rows)
+                    update = _adam_update(m_rows, v_rows, t, lr, beta1, beta2, eps)
+                    param.index_add_(0, rows, update)
+                else:
+                    g = grad.view(-1, c)
+                    steps.add_(1)
+                    m.lerp_(g, 1.0 - beta1)
+                    v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
+                    param.add_(_adam_update(m, v, steps, lr, beta1, beta2, eps))
+        return loss
+
+    @torch.no_grad()
+    def reset_state(self, map_ids: Tensor | Sequence[int] | int) -> None:
+        """Clear the moments and step counts of the given indices along dim 0 (the maps).
+
+        Cost is proportional to the rows those maps have touched (found from the step counts).
+
+        Args:
+            map_ids (Tensor | Sequence[int] | int): indices along dim 0 of every parameter.
+        """
+        for group in self.param_groups:
+            for p in group["params"]:
+                state = self.state.get(p)
+                if not state:
+                    continue
+                state = self._state(p)
+                ids = torch.as_tensor(map_ids, dtype=torch.long, device=p.device).reshape(-1)
+                if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= p.shape[0]):
+                    raise IndexError(f"map_ids must be in [0, {p.shape[0]}), got {ids.tolist()}.")
+                steps = state["step"].view(p.shape[0], -1)
+                touched = (steps.index_select(0, ids) > 0).nonzero()
+                rows = ids[touched[:, 0]] * steps.shape[1] + touched[:, 1]
+                c = p.shape[-1]
+                state["step"].view(-1).index_fill_(0, rows, 0)
+                state["exp_avg"].view(-1, c).index_fill_(0, rows, 0.0)
+                state["exp_avg_sq"].view(-1, c).index_fill_(0, rows, 0.0)
+
+
+def _linear_rows(indices: Tensor, row_shape: torch.Size) -> Tensor:
+    """Row-major linear row ids of sparse ``indices`` ``[s, U]`` over ``row_shape``."""
+    rows = indices[0]
+    for d in range(1, indices.shape[0]):
+        rows = rows * row_shape[d] + indices[d]
+    return rows
+
+
+def _adam_update(
+    m: Tensor, v: Tensor, t: Tensor, lr: float, beta1: float, beta2: float, eps: float
+) -> Tensor:
+    """``-lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)`` with per-row bias corrections from ``t``."""
+    t = t.to(torch.float64)
+    bc1 = 1.0 - torch.pow(beta1, t)
+    bc2_sqrt = (1.0 - torch.pow(beta2, t)).sqrt_()
+    step_size = (-lr / bc1).to(m.dtype)[:, None]
+    denom = (v.sqrt() / bc2_sqrt.to(v.dtype)[:, None]).add_(eps)
+    return m.div(denom).mul_(step_size)
