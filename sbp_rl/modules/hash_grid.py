@@ -99,6 +99,32 @@ class GridConfig:
             table_size=None if data["table_size"] is None else int(data["table_size"]),
         )
 
+    @property
+    def cells(self) -> tuple[tuple[int, int, int], ...]:
+        """Voxels per axis and level: ``ceil(extent / res)`` (tolerant to float noise)."""
+        extent = [h - lo for lo, h in zip(self.bounds_min, self.bounds_max, strict=True)]
+        return tuple(
+            tuple(max(1, math.ceil(e / r - 1e-6)) for e in extent)  # type: ignore[misc]
+            for r in self.resolutions
+        )
+
+    @property
+    def lattice_shapes(self) -> tuple[tuple[int, int, int], ...]:
+        """Vertices per axis and level (voxels + 1)."""
+        return tuple(tuple(n + 1 for n in c) for c in self.cells)  # type: ignore[misc]
+
+    @property
+    def vertices_per_level(self) -> tuple[int, ...]:
+        """Lattice vertices per level."""
+        return tuple(math.prod(s) for s in self.lattice_shapes)
+
+    @property
+    def rows_per_level(self) -> tuple[int, ...]:
+        """Table rows per level: ``table_size`` when hashed, else one per lattice vertex."""
+        if self.hashed:
+            return (int(self.table_size),) * len(self.resolutions)  # type: ignore[arg-type]
+        return self.vertices_per_level
+
     def differences(self, other: GridConfig) -> dict[str, tuple[Any, Any]]:
         """Fields that differ, as ``{name: (self's value, other's value)}`` (floats to 1e-9)."""
         out = {}
@@ -343,14 +369,10 @@ class HashGridMap(nn.Module):
         self.init_scale = float(init_scale)
         self.sparse_grad = bool(sparse_grad)
 
-        # Voxels per axis and level (tolerant to float noise in extent / res).
-        self.cells = tuple(
-            tuple(max(1, math.ceil((h - low) / r - 1e-6)) for low, h in zip(lo, hi, strict=True))
-            for r in res
-        )
-        self.lattice_shapes = tuple(tuple(n + 1 for n in cells) for cells in self.cells)
-        self.vertices_per_level = tuple(math.prod(s) for s in self.lattice_shapes)
-        self.rows_per_level = (table_size,) * len(res) if self.hashed else self.vertices_per_level
+        # Lattice geometry, derived once from the config.
+        cfg = self.config
+        self.cells, self.lattice_shapes = cfg.cells, cfg.lattice_shapes
+        self.vertices_per_level, self.rows_per_level = cfg.vertices_per_level, cfg.rows_per_level
         self.level_offsets = tuple(sum(self.rows_per_level[:i]) for i in range(len(res) + 1))
         self.vertex_offsets = tuple(sum(self.vertices_per_level[:i]) for i in range(len(res) + 1))
         rows, verts = self.level_offsets[-1], self.vertex_offsets[-1]

@@ -1,0 +1,1 @@
+"""Offline mapping pipeline: scans, (x, y) datasets, map fitting, map files and queries."""
