@@ -1,0 +1,519 @@
+"""Online latent mapping (the paper's Algorithm 1) as a TorchRL transform."""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from tensordict import NestedKey, TensorDictBase
+from torch import Tensor, nn
+from torchrl.data import Categorical, TensorSpec, Unbounded
+from torchrl.envs import Transform
+from torchrl.envs.transforms.utils import _get_reset
+
+from sbp_rl import _keys
+from sbp_rl.geometry import backproject_patches
+from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap
+from sbp_rl.modules.patch_encoders import PatchEncoder
+from sbp_rl.modules.row_adam import RowSparseAdam
+
+__all__ = ["LatentMapTransform"]
+
+PriorLike = SparseMap | str | os.PathLike
+Priors = PriorLike | Mapping[int, PriorLike] | Sequence[PriorLike] | None
+
+_GRASP_KEYS: tuple[NestedKey, ...] = (_keys.IS_GRASPED, "is_grasped")
+_CAMERA_ENTRIES = (
+    (_keys.SENSOR_DATA, _keys.RGB),
+    (_keys.SENSOR_DATA, _keys.DEPTH),
+    (_keys.SENSOR_DATA, _keys.SEGMENTATION),
+    (_keys.SENSOR_PARAM, _keys.INTRINSIC_CV),
+    (_keys.SENSOR_PARAM, _keys.EXTRINSIC_CV),
+)
+
+
+def _load_prior(prior: PriorLike) -> SparseMap:
+    if isinstance(prior, SparseMap):
+        return prior
+    from sbp_rl.mapping.map_file import load_map
+
+    return load_map(prior)
+
+
+class LatentMapTransform(Transform):
+    """Give an RGB-D environment a persistent latent map, refined online from what its cameras see.
+
+    Each env ``i`` owns a map ``psi_i`` (one slot of a :class:`~sbp_rl.modules.HashGridMap`). At
+    its reset the map starts from the offline prior of that env's scene (``scene_key``) and its
+    optimiser state and step counter ``tau_i`` restart. In ``mode="online"``, on steps
+    ``tau_i = T, 2T, ...`` (``T = update_every``) the transform builds ``D_tau`` from that step's
+    RGB-D frames (patch embeddings from ``encoder``, back-projected patch centres) and runs
+    exactly ``K = steps_per_update`` :class:`~sbp_rl.modules.RowSparseAdam` steps on ``psi`` only,
+    minimising ``1 - cos(D_theta(F_psi(x)), y)`` with the decoder frozen. No update happens for an
+    env while it grasps (``pause_while_grasped``) or when its frame has no valid point, and no
+    pixel with an excluded segmentation id (the robot's links by default) enters ``D_tau``.
+    All updating envs take their optimiser steps together; each map's loss is the mean over its
+    own points, so the result equals per-env steps.
+
+    Camera frames come from the step's observation when it holds every camera key, otherwise from
+    the env's ``render_cameras()`` (ManiSkillEnv in ``obs_mode="state"``), only on update steps.
+
+    Outputs, for the finest level's ``M`` vertices (``d = L * c``): ``("map", "coords")``
+    ``[*B, M, 3]``, ``("map", "latent")`` ``[*B, M, d]`` (detached: the policy objective never
+    optimises ``psi``) and ``("map", "mask")`` ``[*B, M]`` (observed and in bounds).
+    The map lives in the transform's buffers, never in the tensordict.
+
+    Args:
+        grid (HashGridMap or GridConfig): the map geometry; a config builds ``num_maps`` maps
+            (one per env) on the data's device at the first reset.
+        decoder (nn.Module): ``D_theta``, latents ``[..., d]`` to embeddings ``[..., k]``.
+        encoder (PatchEncoder, optional): images to patch embeddings; needed for ``"online"``.
+        cameras (sequence of str): camera names read under ``"sensor_data"``/``"sensor_param"``.
+
+    Keyword Args:
+        update_every (int): ``T``. Defaults to ``5``.
+        steps_per_update (int): ``K``. Defaults to ``20``.
+        lr (float): learning rate of the map optimiser. Defaults to ``1e-2``.
+        mode (str): ``"online"`` or ``"offline"`` (the prior as it is: no updates, no camera
+            work). Defaults to ``"online"``.
+        priors: ``None`` (fresh maps), one :class:`~sbp_rl.modules.hash_grid.SparseMap` or map
+            file for every env, or a mapping / sequence from scene id to map (file).
+        exclude_ids: ``"robot"`` (the env's ``robot_segmentation_ids``), a 1-D tensor of ids, or
+            ``None``. Defaults to ``"robot"``.
+        pause_while_grasped (bool): no updates while ``grasp_key`` is true. Defaults to ``True``.
+        grasp_key (NestedKey, optional): defaults to the first of ``("extra", "is_grasped")``
+            and ``"is_grasped"`` that the env provides.
+        scene_key (NestedKey): selects the prior of each env. Defaults to ``("extra", "scene_id")``.
+        out_keys (sequence of 3 NestedKey): coords, latent and mask keys.
+        train_decoder (bool): also train the decoder online (a plain Adam, ``decoder_lr``).
+            Defaults to ``False``.
+        far (float, optional): depth beyond this (metres) is invalid.
+        min_valid_fraction (float): fraction of a patch's pixels that must be valid. Defaults to
+            ``0.5``.
+        num_maps (int, optional): number of maps when ``grid`` is a config; defaults to the
+            env's batch size.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from sbp_rl.modules import GridConfig, LatentDecoder
+        >>> from sbp_rl.transforms import LatentMapTransform
+        >>> from tests.mocks import MockRGBDEnv, SegmentationPatchEncoder  # doctest: +SKIP
+        >>> env = TransformedEnv(MockRGBDEnv(), LatentMapTransform(  # doctest: +SKIP
+        ...     GridConfig((-1, -1, -0.1), (1, 1, 1), (0.2, 0.1), 4, False, None),
+        ...     LatentDecoder(8, 8, hidden_dim=16), SegmentationPatchEncoder(), cameras=["cam"]))
+        >>> env.rollout(5)["next", "map", "latent"].shape  # doctest: +SKIP
+        torch.Size([5, 3751, 8])
+    """
+
+    def __init__(
+        self,
+        grid: HashGridMap | GridConfig,
+        decoder: nn.Module,
+        encoder: PatchEncoder | None = None,
+        cameras: Sequence[str] = ("base_camera",),
+        *,
+        update_every: int = 5,
+        steps_per_update: int = 20,
+        lr: float = 1e-2,
+        mode: Literal["online", "offline"] = "online",
+        priors: Priors = None,
+        exclude_ids: Literal["robot"] | Tensor | Sequence[int] | None = "robot",
+        pause_while_grasped: bool = True,
+        grasp_key: NestedKey | None = None,
+        scene_key: NestedKey = _keys.SCENE_ID,
+        out_keys: Sequence[NestedKey] = (_keys.MAP_COORDS, _keys.MAP_LATENT, _keys.MAP_MASK),
+        train_decoder: bool = False,
+        decoder_lr: float = 1e-4,
+        far: float | None = None,
+        min_valid_fraction: float = 0.5,
+        num_maps: int | None = None,
+        reset_key: NestedKey | None = None,
+    ) -> None:
+        if mode not in ("online", "offline"):
+            raise ValueError(f"mode must be 'online' or 'offline', got {mode!r}")
+        if mode == "online" and encoder is None:
+            raise ValueError("mode='online' needs a patch encoder (encoder=...)")
+        if update_every < 1 or steps_per_update < 1:
+            raise ValueError(
+                f"update_every and steps_per_update must be >= 1, got {update_every} and {steps_per_update}"
+            )
+        if not isinstance(grid, HashGridMap | GridConfig):
+            raise TypeError(
+                f"grid must be a HashGridMap or a GridConfig, got {type(grid).__name__}"
+            )
+        if len(out_keys) != 3:
+            raise ValueError(f"out_keys must be (coords, latent, mask) keys, got {out_keys}")
+        cameras = [cameras] if isinstance(cameras, str) else list(cameras)
+        in_keys = [(group, cam, name) for cam in cameras for group, name in _CAMERA_ENTRIES]
+        super().__init__(in_keys=in_keys, out_keys=list(out_keys))
+        self.config = grid.config if isinstance(grid, HashGridMap) else grid
+        self.grid: HashGridMap | None = grid if isinstance(grid, HashGridMap) else None
+        self.decoder = decoder
+        self.encoder = encoder
+        self.cameras = cameras
+        self.update_every, self.steps_per_update, self.lr = (
+            int(update_every),
+            int(steps_per_update),
+            lr,
+        )
+        self.mode = mode
+        self.pause_while_grasped = pause_while_grasped
+        self.grasp_key = grasp_key
+        self.scene_key = scene_key
+        self.train_decoder = train_decoder
+        self.decoder_lr = decoder_lr
+        self.far, self.min_valid_fraction = far, min_valid_fraction
+        self.num_maps = grid.num_maps if isinstance(grid, HashGridMap) else num_maps
+        self._exclude = exclude_ids
+        self._priors = priors
+        self._prior_cache: dict[Any, SparseMap] = {}
+        self._optim: RowSparseAdam | None = None
+        self._decoder_optim: torch.optim.Optimizer | None = None
+        self._latent: Tensor | None = None
+        self.register_buffer("tau", torch.zeros(0, dtype=torch.long))
+        if reset_key is not None:
+            self.reset_key = reset_key
+        self.decoder.requires_grad_(train_decoder)
+        self.num_updates = 0  # map-update rounds run (any env), for tests and logs
+
+    # ------------------------------------------------------------------ specs
+    @property
+    def num_vertices(self) -> int:
+        """``M``: vertices of the finest level."""
+        lattice = HashGridMap.from_config(self.config, num_maps=1, init_scale=0.0)
+        return lattice.vertices_per_level[-1]
+
+    @property
+    def latent_dim(self) -> int:
+        """``d = L * c``."""
+        return len(self.config.resolutions) * self.config.features_per_level
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        batch, device = observation_spec.shape, observation_spec.device
+        m, d = self.num_vertices, self.latent_dim
+        coords, latent, mask = self.out_keys
+        observation_spec[coords] = Unbounded(shape=(*batch, m, 3), device=device)
+        observation_spec[latent] = Unbounded(shape=(*batch, m, d), device=device)
+        observation_spec[mask] = Categorical(2, shape=(*batch, m), dtype=torch.bool, device=device)
+        return observation_spec
+
+    # ------------------------------------------------------------------ lazy state
+    @property
+    def reset_key(self) -> NestedKey:
+        key = self.__dict__.get("_reset_key")
+        if key is None:
+            keys = self.parent.reset_keys
+            if len(keys) > 1:
+                raise RuntimeError(
+                    f"{type(self).__name__}: several reset keys {keys}; pass reset_key=..."
+                )
+            key = self._reset_key = keys[0]
+        return key
+
+    @reset_key.setter
+    def reset_key(self, value: NestedKey) -> None:
+        self._reset_key = value
+
+    def _maps_for(self, td: TensorDictBase) -> int:
+        n = max(1, td.batch_size.numel())
+        if self.num_maps is not None and self.num_maps != n:
+            raise ValueError(
+                f"the transform holds {self.num_maps} maps but the env batch has {n} envs"
+            )
+        return n
+
+    def _initialise(self, td: TensorDictBase) -> None:
+        n = self._maps_for(td)
+        device = td.device if td.device is not None else torch.device("cpu")
+        if self.grid is None:
+            self.grid = HashGridMap.from_config(
+                self.config, num_maps=n, init_scale=0.0, device=device
+            )
+        self.num_maps = n
+        self.decoder.to(device)
+        if self.encoder is not None:
+            self.encoder.to(device)
+        self.tau = torch.zeros(n, dtype=torch.long, device=device)
+        self._optim = RowSparseAdam([self.grid.table], lr=self.lr)
+        if self.train_decoder:
+            self._decoder_optim = torch.optim.Adam(self.decoder.parameters(), lr=self.decoder_lr)
+        self._coords = self.grid.vertex_coords(-1)
+        self._in_bounds = self.grid.vertex_in_bounds(-1)
+        self._latent = torch.zeros(n, self._coords.shape[0], self.grid.get_out_dim(), device=device)
+
+    @property
+    def initialised(self) -> bool:
+        return self._optim is not None
+
+    def _exclude_ids(self) -> Tensor | None:
+        if isinstance(self._exclude, str):
+            if self._exclude != "robot":
+                raise ValueError(
+                    f"exclude_ids must be 'robot', a tensor of ids or None, got {self._exclude!r}"
+                )
+            base = self.parent.base_env if self.parent is not None else None
+            ids = getattr(base, "robot_segmentation_ids", None)
+            if ids is None:
+                raise AttributeError(
+                    "exclude_ids='robot' needs the env to expose robot_segmentation_ids "
+                    "(ManiSkillEnv does); pass exclude_ids=None or a tensor of ids"
+                )
+            if not isinstance(ids, Tensor | list):  # ParallelEnv: a dispatcher over the workers
+                ids = list(ids)
+            if isinstance(ids, list):  # a batched env's workers each answer
+                ids = torch.cat([torch.as_tensor(i).flatten() for i in ids]).unique()
+            self._exclude = torch.as_tensor(ids).flatten().long().cpu()
+        if self._exclude is None:
+            return None
+        return torch.as_tensor(self._exclude).flatten().long()
+
+    def _resolve_grasp_key(self, td: TensorDictBase) -> NestedKey | None:
+        if self.grasp_key is None:
+            keys = td.keys(True)
+            self.grasp_key = next((k for k in _GRASP_KEYS if k in keys), None)
+            if self.grasp_key is None and self.pause_while_grasped:
+                raise KeyError(
+                    f"pause_while_grasped=True but the env provides none of {_GRASP_KEYS}; "
+                    "pass grasp_key=... or pause_while_grasped=False"
+                )
+        return self.grasp_key
+
+    # ------------------------------------------------------------------ priors
+    def _prior(self, scene: Any) -> SparseMap | None:
+        priors = self._priors
+        if priors is None:
+            return None
+        if isinstance(priors, SparseMap | str | os.PathLike):
+            key, source = "all", priors
+        else:
+            key = int(scene) if scene is not None else None
+            if key is None:
+                raise KeyError(
+                    f"priors are indexed by scene id but the env provides no {self.scene_key!r} entry"
+                )
+            try:
+                source = priors[key]
+            except (KeyError, IndexError) as err:
+                known = sorted(priors) if isinstance(priors, Mapping) else f"0..{len(priors) - 1}"
+                raise KeyError(
+                    f"no offline map prior for scene id {key}; priors cover {known}"
+                ) from err
+        if key not in self._prior_cache:
+            prior = _load_prior(source)
+            diff = prior.config.differences(self.config)
+            if diff:
+                raise ValueError(
+                    f"prior for scene {key} does not match the grid: {diff} (prior, grid)"
+                )
+            self._prior_cache[key] = prior.to(self.grid.table.device, self.grid.table.dtype)
+        return self._prior_cache[key]
+
+    # ------------------------------------------------------------------ hooks
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if not self.initialised:
+            self._initialise(tensordict_reset)
+        reset = _get_reset(self.reset_key, tensordict).reshape(-1)
+        if reset.numel() == 1 and self.num_maps > 1:
+            reset = reset.expand(self.num_maps)
+        ids = reset.nonzero().flatten().to(self.grid.table.device)
+        if ids.numel():
+            flat = tensordict_reset.reshape(-1)
+            scenes = flat.get(self.scene_key, None)
+            priors = [self._prior(None if scenes is None else scenes[i]) for i in ids.tolist()]
+            self.grid.reset_maps(ids, values=priors if any(p is not None for p in priors) else None)
+            self._optim.reset_state(ids)
+            self.tau[ids] = 0
+            self._refresh_latents(ids)
+        return self._write(tensordict_reset)
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._reset(tensordict, tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if not self.initialised:
+            raise RuntimeError(f"{type(self).__name__}: reset the env before stepping it")
+        self.tau += 1
+        if self.mode == "online":
+            due = self.tau % self.update_every == 0
+            if self.pause_while_grasped and due.any():
+                key = self._resolve_grasp_key(next_tensordict)
+                due &= ~next_tensordict.get(key).reshape(-1).to(due.device).bool()
+            if due.any():
+                self._update(next_tensordict, due.nonzero().flatten())
+        return self._write(next_tensordict)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write(next_tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError(
+            f"{type(self).__name__} maps a live env's frames in order; it cannot run on replay or "
+            "shuffled data. Store the ('map', ...) outputs it writes during collection instead."
+        )
+
+    # ------------------------------------------------------------------ mapping
+    def _frames(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        keys = next_tensordict.keys(True)
+        if all(k in keys for k in self.in_keys):
+            return next_tensordict
+        base = self.parent.base_env if self.parent is not None else None
+        render = getattr(base, "render_cameras", None)
+        if render is None:
+            missing = [k for k in self.in_keys if k not in keys]
+            raise KeyError(
+                f"{type(self).__name__} needs camera entries {missing} (e.g. rgb [H, W, 3] uint8, depth "
+                "[H, W, 1], segmentation [H, W, 1], intrinsic_cv [3, 3], extrinsic_cv [3, 4]) in the "
+                "observation, or an env with render_cameras()"
+            )
+        frames = render()
+        if isinstance(frames, list):  # SerialEnv / ParallelEnv dispatch
+            frames = torch.stack(frames)
+        return frames
+
+    def _camera(
+        self, frames: TensorDictBase, cam: str, name: str, group: str, shape: tuple
+    ) -> Tensor:
+        key = (group, cam, name)
+        value = frames.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"{type(self).__name__}: missing {key}, expected shape [*batch, {', '.join(map(str, shape))}]"
+            )
+        trailing = value.shape[frames.batch_dims :]
+        if len(trailing) != len(shape) or any(
+            s != -1 and s != t for s, t in zip(shape, trailing, strict=True)
+        ):
+            want = ", ".join("*" if s == -1 else str(s) for s in shape)
+            raise ValueError(
+                f"{type(self).__name__}: {key} has shape {list(value.shape)}, expected [*batch, {want}]"
+            )
+        return value.reshape(-1, *trailing)
+
+    def _dataset(
+        self, next_tensordict: TensorDictBase, ids: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``D_tau`` of the envs ``ids``: points ``[u, P, 3]`` (NaN where invalid), targets ``[u, P, k]``, valid."""
+        frames = self._frames(next_tensordict)
+        exclude = self._exclude_ids()
+        device = self.grid.table.device
+        points, targets, valid = [], [], []
+        for cam in self.cameras:
+            rgb = self._camera(frames, cam, _keys.RGB, _keys.SENSOR_DATA, (-1, -1, 3))
+            h, w = rgb.shape[1:3]
+            depth = self._camera(frames, cam, _keys.DEPTH, _keys.SENSOR_DATA, (h, w, 1))
+            seg = self._camera(frames, cam, _keys.SEGMENTATION, _keys.SENSOR_DATA, (h, w, 1))
+            k = self._camera(frames, cam, _keys.INTRINSIC_CV, _keys.SENSOR_PARAM, (3, 3))
+            ext = self._camera(frames, cam, _keys.EXTRINSIC_CV, _keys.SENSOR_PARAM, (3, 4))
+            sel = ids.to(rgb.device)
+            rgb, depth, seg, k, ext = (
+                x.index_select(0, sel).to(device) for x in (rgb, depth, seg, k, ext)
+            )
+            with torch.no_grad():
+                emb = self.encoder(rgb, seg if self.encoder.needs_segmentation else None)
+                patch = backproject_patches(
+                    depth,
+                    k,
+                    emb.shape[-3:-1],
+                    extrinsic_cv=ext,
+                    segmentation=seg,
+                    exclude_ids=exclude,
+                    far=self.far,
+                    bounds_min=self.config.bounds_min,
+                    bounds_max=self.config.bounds_max,
+                    min_valid_fraction=self.min_valid_fraction,
+                )
+            ok = patch.valid.flatten(1) & torch.isfinite(emb).all(-1).flatten(1)
+            pts = patch.points.flatten(1, 2).to(self.grid.table.dtype)
+            points.append(torch.where(ok[..., None], pts, torch.nan))
+            targets.append(torch.nan_to_num(emb.flatten(1, 2)).to(self.grid.table.dtype))
+            valid.append(ok)
+        return torch.cat(points, 1), torch.cat(targets, 1), torch.cat(valid, 1)
+
+    def _update(self, next_tensordict: TensorDictBase, ids: Tensor) -> None:
+        points, targets, valid = self._dataset(next_tensordict, ids)
+        has_points = valid.any(-1)
+        if not has_points.all():  # a frame with no valid point gives no update for that env
+            ids, points, targets, valid = (
+                ids[has_points],
+                points[has_points],
+                targets[has_points],
+                valid[has_points],
+            )
+        if ids.numel() == 0:
+            return
+        weight = valid / valid.sum(-1, keepdim=True).clamp_min(1)  # mean over each map's own points
+        self.decoder.train(self.train_decoder)
+        with torch.enable_grad():  # collectors and batched-env workers step under no_grad
+            self._fit(ids, points, targets, weight)
+        self.grid.mark_observed(points, ids)
+        self._refresh_latents(ids)
+        self.num_updates += 1
+
+    def _fit(self, ids: Tensor, points: Tensor, targets: Tensor, weight: Tensor) -> None:
+        for _ in range(self.steps_per_update):
+            features, _ = self.grid(points, ids)
+            loss = (
+                (1.0 - F.cosine_similarity(self.decoder(features), targets, dim=-1)) * weight
+            ).sum()
+            self._optim.zero_grad(set_to_none=True)
+            if self._decoder_optim is not None:
+                self._decoder_optim.zero_grad(set_to_none=True)
+            loss.backward()
+            self._optim.step()
+            if self._decoder_optim is not None:
+                self._decoder_optim.step()
+
+    @torch.no_grad()
+    def _refresh_latents(self, ids: Tensor) -> None:
+        coords = self._coords.expand(ids.numel(), -1, -1)
+        features, _ = self.grid(coords, ids)
+        self._latent[ids] = features
+
+    def _write(self, td: TensorDictBase) -> TensorDictBase:
+        coords_key, latent_key, mask_key = self.out_keys
+        batch = td.batch_size
+        m = self._coords.shape[0]
+        mask = self.grid.observed_mask(-1) & self._in_bounds
+        td.set(coords_key, self._coords.to(td.device).expand(*batch, m, 3))
+        td.set(latent_key, self._latent.detach().reshape(*batch, m, -1).to(td.device).clone())
+        td.set(mask_key, mask.reshape(*batch, m).to(td.device).clone())
+        return td
+
+    # ------------------------------------------------------------------ state
+    def get_extra_state(self) -> dict:
+        return {
+            "optim": None if self._optim is None else self._optim.state_dict(),
+            "decoder_optim": None
+            if self._decoder_optim is None
+            else self._decoder_optim.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        if state["optim"] is not None:
+            if self._optim is None:
+                raise RuntimeError(
+                    f"{type(self).__name__}: reset the env once before load_state_dict"
+                )
+            # Optimizer.load_state_dict keeps the given tensors: copy them, as Module.load_state_dict does.
+            self._optim.load_state_dict(copy.deepcopy(state["optim"]))
+            self._refresh_latents(torch.arange(self.num_maps, device=self.grid.table.device))
+        if state["decoder_optim"] is not None and self._decoder_optim is not None:
+            self._decoder_optim.load_state_dict(copy.deepcopy(state["decoder_optim"]))
+        self.num_updates = state["num_updates"]
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(mode={self.mode!r}, cameras={self.cameras}, update_every={self.update_every}, "
+            f"steps_per_update={self.steps_per_update}, maps={self.num_maps}, vertices={self.num_vertices}, "
+            f"latent_dim={self.latent_dim}, out_keys={self.out_keys})"
+        )
