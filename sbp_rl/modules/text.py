@@ -172,6 +172,10 @@ class TextEncoder:
             return torch.zeros(0, self.embed_dim, device=self.device)
         return torch.stack([self._cache[t] for t in texts]).to(self.device)
 
+    def __call__(self, texts: Sequence[str]) -> Tensor:
+        """Same as :meth:`encode`, so the encoder can stand wherever a text callable is expected."""
+        return self.encode(texts)
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state.update(_model=None, _cache={}, _lock=None)

@@ -70,6 +70,7 @@ def test_cache_and_order(encoder, monkeypatch):
     assert_close(a[0], a[2])
     assert_close(b, a[[1, 0]])
     assert encoder.encode([]).shape == (0, 384)
+    assert_close(encoder(["apple"]), b[:1])  # callable: same as encode
 
 
 def test_lazy_constructor_and_clear_errors(tmp_path, monkeypatch):
