@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import sapien
 
-from sbp_rl.envs.experts._result import ExpertResult
+from sbp_rl.envs.experts._result import ExpertResult, finish
 from sbp_rl.envs.tasks.out_of_view_pick import OutOfViewPickEnv
 from sbp_rl.envs.tasks.scene_splits import ROOM_HALF_EXTENT, RoomLayout, room_layout
 
@@ -274,10 +274,15 @@ def solve_out_of_view_pick(
         ExpertResult: success, steps taken, the failed phase if any, and the last info.
 
     Examples:
-        >>> import gymnasium as gym, sbp_rl.envs.tasks  # doctest: +SKIP
-        >>> env = gym.make("OutOfViewPick-v1", obs_mode="none", control_mode="pd_joint_pos")  # doctest: +SKIP
-        >>> solve_out_of_view_pick(env, seed=0).success  # doctest: +SKIP
-        True
+        >>> import gymnasium as gym
+        >>> import sbp_rl.envs.tasks
+        >>> env = gym.make(
+        ...     "OutOfViewPick-v1", obs_mode="none", control_mode="pd_joint_pos", sim_backend="cpu"
+        ... )
+        >>> result = solve_out_of_view_pick(env, seed=0, options={"start_index": 2})
+        >>> result.success, bool(result.info["is_grasped"][0])
+        (True, True)
+        >>> env.close()
     """
     base = env.unwrapped
     if not isinstance(base, OutOfViewPickEnv):
@@ -291,7 +296,7 @@ def solve_out_of_view_pick(
     drv.info = info
 
     def fail(phase: str) -> ExpertResult:
-        return ExpertResult(False, drv.steps, phase, drv.info)
+        return finish(env, drv.steps, drv.info, phase)
 
     layout = room_layout(int(info["scene_id"][0]))
     target = base.target.pose.sp
@@ -365,5 +370,4 @@ def solve_out_of_view_pick(
     ]
     if not drv.move_line(up):
         return fail("ik: lift")
-    success = bool(drv.info["success"][0])
-    return ExpertResult(success, drv.steps, None if success else "grasp: cube not lifted", drv.info)
+    return finish(env, drv.steps, drv.info, None)

@@ -9,7 +9,7 @@ import numpy as np
 import sapien
 from mani_skill.examples.motionplanning.panda.motionplanner import PandaArmMotionPlanningSolver
 
-from sbp_rl.envs.experts._result import ExpertResult
+from sbp_rl.envs.experts._result import ExpertResult, finish
 from sbp_rl.envs.tasks.scene_splits import CLUTTER_HALF_SIZES
 from sbp_rl.envs.tasks.sequential_pick_place import SequentialPickPlaceEnv
 
@@ -49,12 +49,28 @@ class _Planner(PandaArmMotionPlanningSolver):
 
     def set_obstacles(self, boxes: list[tuple[np.ndarray, sapien.Pose]]) -> None:
         self.clear_collisions()
-        for extents, pose in boxes:
-            self.add_box_collision(extents, pose)
+        self.add_collision_pts(np.concatenate([_box_surface_points(e, p) for e, p in boxes]))
+        self.use_point_cloud = True
 
 
-def _pose_xyzyaw(x: float, y: float, z: float, yaw: float) -> sapien.Pose:
-    return sapien.Pose(p=[x, y, z], q=[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+def _box_surface_points(
+    extents: np.ndarray, pose: sapien.Pose, spacing: float = 0.01
+) -> np.ndarray:
+    """A regular grid of points on the faces of a box (deterministic, unlike random surface samples)."""
+    half = np.asarray(extents, dtype=float) / 2
+    axes = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / spacing)) + 1)) for h in half]
+    faces = []
+    for a in range(3):
+        b, c = [i for i in range(3) if i != a]
+        gb, gc = np.meshgrid(axes[b], axes[c], indexing="ij")
+        for sign in (-1.0, 1.0):
+            face = np.zeros((gb.size, 3))
+            face[:, a] = sign * half[a]
+            face[:, b], face[:, c] = gb.ravel(), gc.ravel()
+            faces.append(face)
+    local = np.concatenate(faces)
+    T = pose.to_transformation_matrix()
+    return local @ T[:3, :3].T + T[:3, 3]
 
 
 def _obstacles(
@@ -112,10 +128,15 @@ def solve_sequential_pick_place(
         ExpertResult: success, steps taken, the failed phase if any, and the last info.
 
     Examples:
-        >>> import gymnasium as gym, sbp_rl.envs.tasks  # doctest: +SKIP
-        >>> env = gym.make("SequentialPickPlace-v1", obs_mode="none", control_mode="pd_joint_pos")  # doctest: +SKIP
-        >>> solve_sequential_pick_place(env, seed=0).success  # doctest: +SKIP
-        True
+        >>> import gymnasium as gym
+        >>> import sbp_rl.envs.tasks
+        >>> env = gym.make(
+        ...     "SequentialPickPlace-v1", obs_mode="none", control_mode="pd_joint_pos", sim_backend="cpu"
+        ... )
+        >>> result = solve_sequential_pick_place(env, seed=1)
+        >>> result.success, int(result.info["stage"][0])
+        (True, 2)
+        >>> env.close()
     """
     base = env.unwrapped
     if not isinstance(base, SequentialPickPlaceEnv):
@@ -127,16 +148,19 @@ def solve_sequential_pick_place(
             f"control_mode must be 'pd_joint_pos' or 'pd_joint_pos_vel', got {base.control_mode!r}"
         )
     _, info = env.reset(seed=seed, options=options)
-    planner = _Planner(
-        env,
-        debug=False,
-        vis=False,
-        base_pose=base.agent.robot.pose,
-        visualize_target_grasp_pose=False,
-        print_env_info=False,
-        joint_vel_limits=_SPEED,
-        joint_acc_limits=_SPEED,
-    )
+
+    def make_planner() -> _Planner:
+        return _Planner(
+            env,
+            debug=False,
+            vis=False,
+            base_pose=base.agent.robot.pose,
+            visualize_target_grasp_pose=False,
+            print_env_info=False,
+            joint_vel_limits=_SPEED,
+            joint_acc_limits=_SPEED,
+        )
+
     last = {"info": info}
 
     def run(result: dict) -> None:
@@ -147,11 +171,13 @@ def solve_sequential_pick_place(
         last["info"] = out[-1]
 
     def fail(phase: str) -> ExpertResult:
-        return ExpertResult(False, planner.elapsed_steps, phase, last["info"])
+        return finish(env, int(base.elapsed_steps[0]), last["info"], phase)
 
     for stage in range(base.num_stages):
         k = int(base.task_id[0])
         name = base.targets[k].name
+        # a fresh planner per object: mplib 0.1.1's IK can fail for good after a few plans
+        planner = make_planner()
         planner.set_obstacles(_obstacles(base, skip_target=k))
         # a grasp whose approach and descent are both collision-free
         chosen = None
@@ -205,7 +231,4 @@ def solve_sequential_pick_place(
         last["info"] = base.get_info()
         if int(last["info"]["stage"][0]) != stage + 1:
             return fail(f"place: {name} not in the basket")
-    success = bool(last["info"]["success"][0])
-    return ExpertResult(
-        success, planner.elapsed_steps, None if success else "final check", last["info"]
-    )
+    return finish(env, int(base.elapsed_steps[0]), last["info"], None)

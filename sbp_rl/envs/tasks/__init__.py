@@ -2,9 +2,11 @@
 
 - ``SequentialPickPlace-v1`` (:class:`SequentialPickPlaceEnv`): tabletop, Panda with a wrist camera.
 - ``OutOfViewPick-v1`` (:class:`OutOfViewPickEnv`): room scale, Fetch, target out of the first view.
+- :func:`make_ms_hab_env`: the MS-HAB subtasks (separate ``mshab`` package and ReplicaCAD assets).
 """
 
+from sbp_rl.envs.tasks.ms_hab import make_ms_hab_env, ms_hab_env_kwargs
 from sbp_rl.envs.tasks.out_of_view_pick import OutOfViewPickEnv
 from sbp_rl.envs.tasks.sequential_pick_place import SequentialPickPlaceEnv
 
-__all__ = ["OutOfViewPickEnv", "SequentialPickPlaceEnv"]
+__all__ = ["OutOfViewPickEnv", "SequentialPickPlaceEnv", "make_ms_hab_env", "ms_hab_env_kwargs"]

@@ -58,7 +58,7 @@ _BASKET_REGION = {"train": ((-0.15, 0.05), (0.15, 0.25)), "ood": ((-0.05, 0.05),
 _TARGET_REGION = ((-0.2, 0.1), (-0.28, 0.28))
 _CLUTTER_REGION = ((-0.3, 0.18), (-0.34, 0.34))
 _BASKET_RADIUS = BASKET_INNER_HALF * math.sqrt(2) + 0.02
-_FINGER_CLEARANCE = 0.05
+_FINGER_CLEARANCE = 0.07  # room for the open fingers and the wrist camera housing
 
 
 @dataclass(frozen=True)
@@ -113,7 +113,7 @@ def _sample_tabletop_scene(rng: np.random.Generator, split: str):
             anchor = targets[i % 2][:2]
             for _ in range(300):
                 angle = rng.uniform(-math.pi, math.pi)
-                dist = rng.uniform(rc + TARGET_RADIUS + _FINGER_CLEARANCE, rc + 0.14)
+                dist = rng.uniform(rc + TARGET_RADIUS + _FINGER_CLEARANCE, rc + 0.16)
                 xy = anchor + dist * np.array([math.cos(angle), math.sin(angle)])
                 (cx_lo, cx_hi), (cy_lo, cy_hi) = _CLUTTER_REGION
                 if not (cx_lo <= xy[0] <= cx_hi and cy_lo <= xy[1] <= cy_hi):

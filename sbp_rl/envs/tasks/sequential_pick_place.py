@@ -61,7 +61,7 @@ def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=-1)
 
 
-@register_env("SequentialPickPlace-v1", max_episode_steps=200)
+@register_env("SequentialPickPlace-v1", max_episode_steps=400)
 class SequentialPickPlaceEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["panda_wristcam"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
