@@ -65,7 +65,9 @@ class LatentMapTransform(Transform):
     Outputs, for the finest level's ``M`` vertices (``d = L * c``): ``("map", "coords")``
     ``[*B, M, 3]``, ``("map", "latent")`` ``[*B, M, d]`` (detached: the policy objective never
     optimises ``psi``) and ``("map", "mask")`` ``[*B, M]`` (observed and in bounds).
-    The map lives in the transform's buffers, never in the tensordict.
+    The map lives in the transform's buffers, never in the tensordict; the readouts are shared,
+    read-only tensors (replaced, never modified in place, when a map changes), so steps between
+    updates copy nothing.
 
     Args:
         grid (HashGridMap or GridConfig): the map geometry; a config builds ``num_maps`` maps
@@ -185,8 +187,7 @@ class LatentMapTransform(Transform):
     @property
     def num_vertices(self) -> int:
         """``M``: vertices of the finest level."""
-        lattice = HashGridMap.from_config(self.config, num_maps=1, init_scale=0.0)
-        return lattice.vertices_per_level[-1]
+        return self.config.vertices_per_level[-1]
 
     @property
     def latent_dim(self) -> int:
@@ -245,6 +246,7 @@ class LatentMapTransform(Transform):
         self._coords = self.grid.vertex_coords(-1)
         self._in_bounds = self.grid.vertex_in_bounds(-1)
         self._latent = torch.zeros(n, self._coords.shape[0], self.grid.get_out_dim(), device=device)
+        self._mask = torch.zeros(n, self._coords.shape[0], dtype=torch.bool, device=device)
 
     @property
     def initialised(self) -> bool:
@@ -312,6 +314,26 @@ class LatentMapTransform(Transform):
                 )
             self._prior_cache[key] = prior.to(self.grid.table.device, self.grid.table.dtype)
         return self._prior_cache[key]
+
+    def _check_prior(self, key: Any, prior: SparseMap) -> None:
+        problems = dict(prior.config.differences(self.config))
+        fingerprint = getattr(self.decoder, "fingerprint", None)
+        if prior.decoder_fingerprint is not None and fingerprint is not None:
+            if prior.decoder_fingerprint != fingerprint():
+                problems["decoder_fingerprint"] = (prior.decoder_fingerprint, fingerprint())
+        if (
+            prior.encoder_name is not None
+            and self.encoder is not None
+            and prior.encoder_name != self.encoder.name
+        ):
+            problems["encoder_name"] = (prior.encoder_name, self.encoder.name)
+        if problems:
+            detail = ", ".join(
+                f"{k}: prior {a!r} vs transform {b!r}" for k, (a, b) in problems.items()
+            )
+            raise ValueError(
+                f"offline map prior for scene {key} does not fit this transform: {detail}"
+            )
 
     # ------------------------------------------------------------------ hooks
     def _reset(
@@ -474,18 +496,19 @@ class LatentMapTransform(Transform):
 
     @torch.no_grad()
     def _refresh_latents(self, ids: Tensor) -> None:
+        # Functional updates: tensors already written to tensordicts are never modified in place,
+        # so each step can hand out the cached readouts without copying them.
         coords = self._coords.expand(ids.numel(), -1, -1)
         features, _ = self.grid(coords, ids)
-        self._latent[ids] = features
+        self._latent = self._latent.index_put((ids,), features)
+        self._mask = self.grid.observed_mask(-1) & self._in_bounds
 
     def _write(self, td: TensorDictBase) -> TensorDictBase:
         coords_key, latent_key, mask_key = self.out_keys
-        batch = td.batch_size
-        m = self._coords.shape[0]
-        mask = self.grid.observed_mask(-1) & self._in_bounds
+        batch, m = td.batch_size, self._coords.shape[0]
         td.set(coords_key, self._coords.to(td.device).expand(*batch, m, 3))
-        td.set(latent_key, self._latent.detach().reshape(*batch, m, -1).to(td.device).clone())
-        td.set(mask_key, mask.reshape(*batch, m).to(td.device).clone())
+        td.set(latent_key, self._latent.reshape(*batch, m, -1).to(td.device))
+        td.set(mask_key, self._mask.reshape(*batch, m).to(td.device))
         return td
 
     # ------------------------------------------------------------------ state

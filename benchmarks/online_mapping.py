@@ -1,0 +1,100 @@
+"""Env frames/s with no map, an offline map and an online map (T = 5, K = 20), for ManiSkillEnv.
+
+    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 200] [--size 128]
+
+In ``obs_mode="state"`` the online map renders the cameras on demand (one capture per T steps);
+in ``"rgb+depth+segmentation"`` the env renders every step. Ratios are against the state-mode env
+with no map, measured in the same run. Goal on 2 CPU cores: online mapping with on-demand
+rendering at 80 frames/s or more on PickCube-sized scenes (rendering every step gives about 22).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torchrl.envs import TransformedEnv
+
+from sbp_rl.envs import ManiSkillEnv
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import GridConfig
+from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.transforms import LatentMapTransform
+
+TABLE = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)
+
+
+def rate(env, frames: int) -> float:
+    env.set_seed(0)
+    td = env.reset()
+    spec = env.full_action_spec
+    for _ in range(6):  # warm-up: first render, first update
+        td.update(spec.rand())
+        _, td = env.step_and_maybe_reset(td)
+    start = time.perf_counter()
+    for _ in range(frames):
+        td.update(spec.rand())
+        _, td = env.step_and_maybe_reset(td)
+    return frames / (time.perf_counter() - start)
+
+
+def build(
+    env_id: str, obs_mode: str, size: int, mapping: str | None, patch: int
+) -> TransformedEnv | ManiSkillEnv:
+    base = ManiSkillEnv(
+        env_id, obs_mode=obs_mode, sim_backend="cpu", sensor_configs={"width": size, "height": size}
+    )
+    if mapping is None:
+        return base
+    encoder = OracleSemanticEncoder.from_segmentation_id_map(
+        base.unwrapped.segmentation_id_map, patch_size=patch
+    )
+    decoder = LatentDecoder(TABLE.features_per_level * len(TABLE.resolutions), encoder.embed_dim)
+    transform = LatentMapTransform(
+        TABLE,
+        decoder,
+        encoder if mapping == "online" else None,
+        cameras=base.camera_names,
+        mode=mapping,
+    )
+    return TransformedEnv(base, transform)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--env-id", default="PickCube-v1")
+    parser.add_argument("--frames", type=int, default=200, help="frames per state-mode measurement")
+    parser.add_argument("--size", type=int, default=128, help="camera width and height")
+    parser.add_argument("--patch", type=int, default=8, help="oracle encoder patch size (pixels)")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rows = []
+    configs = [
+        ("state", None),
+        ("state", "offline"),
+        ("state", "online"),
+        ("rgb+depth+segmentation", None),
+        ("rgb+depth+segmentation", "online"),
+    ]
+    for obs_mode, mapping in configs:
+        env = build(args.env_id, obs_mode, args.size, mapping, args.patch)
+        frames = args.frames if obs_mode == "state" else max(30, args.frames // 5)
+        rows.append((obs_mode, mapping or "no map", rate(env, frames)))
+        env.close()
+    reference = rows[0][2]
+    print(
+        f"\n{args.env_id}, {args.size}x{args.size} camera, patch {args.patch}, T=5, K=20, torch threads={args.threads}"
+    )
+    print("| obs_mode | map | frames/s | ratio to state, no map |\n|---|---|---|---|")
+    for obs_mode, mapping, fps in rows:
+        print(f"| {obs_mode} | {mapping} | {fps:.1f} | {fps / reference:.3f} |")
+    online = next(fps for m, mp, fps in rows if m == "state" and mp == "online")
+    print(f"\nonline mapping with on-demand rendering: {online:.1f} frames/s (goal: >= 80)")
+
+
+if __name__ == "__main__":
+    main()
