@@ -85,11 +85,15 @@ def farthest_point_sample(
     # Padded points sit at -1 forever, below any real distance, so argmax never picks them.
     # (Out-of-place updates only, so that the loop also runs under torch.vmap.)
     min_dist = torch.full_like(start_dist, float("inf")).masked_fill(~mask, -1.0)
+    # Per-axis [B, M] rows: three contiguous subtractions beat a reduction over a last dim of 3.
+    xyz = coords.transpose(1, 2).contiguous()
+    x, y, z = xyz.unbind(1)
     chosen = []
     for _ in range(num_samples):
         chosen.append(current)
-        centre = coords.gather(1, current.view(batch, 1, 1).expand(batch, 1, 3))
-        min_dist = torch.minimum(min_dist, ((coords - centre) ** 2).sum(-1))
+        centre = xyz.gather(2, current.view(batch, 1, 1).expand(batch, 3, 1)).squeeze(-1)
+        dist = (x - centre[:, :1]).square() + (y - centre[:, 1:2]).square()
+        min_dist = torch.minimum(min_dist, dist + (z - centre[:, 2:]).square())
         current = min_dist.argmax(-1)
     index = torch.stack(chosen, dim=1)
     valid = torch.arange(num_samples, device=coords.device) < num_valid.unsqueeze(-1)

@@ -103,3 +103,19 @@ def test_tensordict_module_keys():
     assert td2["policy", "tok"].shape == (3, 12)
     with pytest.raises(ValueError, match="latent, coords, mask"):
         make_map_token_module(enc, in_keys=["l", "c"])
+
+
+def test_with_the_project_latent_decoder():
+    from sbp_rl.modules.decoder import LatentDecoder
+
+    decoder = LatentDecoder(LATENT, EMB, hidden_dim=16)
+    before = {k: v.clone() for k, v in decoder.state_dict().items()}
+    enc = MapTokenEncoder(
+        decoder, PointNetAggregator(EMB, out_dim=16), AttentionPool(16, num_heads=2)
+    )
+    latent, coords, mask = _map()
+    opt = torch.optim.SGD(enc.parameters(), lr=0.1)
+    enc(latent, coords, mask).square().sum().backward()
+    opt.step()
+    for k, v in decoder.state_dict().items():
+        torch.testing.assert_close(v, before[k])

@@ -56,3 +56,12 @@ def test_task_embedding_module_keys():
     assert module.in_keys == [("extra", "task_id")] and module.out_keys == ["task_embedding"]
     td = TensorDict({"extra": {"task_id": torch.tensor([1, 2])}}, [2])
     assert module(td)["task_embedding"].shape == (2, 4)
+
+
+def test_command_embedding_with_the_project_text_encoder():
+    from sbp_rl.modules.text import TextEncoder
+
+    text = TextEncoder()
+    emb = CommandEmbedding.from_text_encoder(text, ["pick the red cube", "open the drawer"], 8)
+    assert emb.table.shape == (2, text.embed_dim)
+    assert emb(torch.tensor([0, 1, 1])).shape == (3, 8)
