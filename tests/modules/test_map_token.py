@@ -119,3 +119,15 @@ def test_with_the_project_latent_decoder():
     opt.step()
     for k, v in decoder.state_dict().items():
         torch.testing.assert_close(v, before[k])
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_matches_cpu():
+    enc = _encoder("point_transformer")
+    latent, coords, mask = _map()
+    ref = enc(latent, coords, mask)
+    dev = torch.device("cuda")
+    out = enc.to(dev)(latent.to(dev), coords.to(dev), mask.to(dev))
+    assert out.device.type == "cuda"
+    torch.testing.assert_close(out.cpu(), ref, rtol=1e-4, atol=1e-5)
