@@ -217,10 +217,28 @@ def _row_sparse_grad(
         perm >> 3,  # entry index -> bag index (8 entries per bag)
         grad_bags,
         offsets,
-        per_sample_weights=weights.reshape(-1)[perm],
+        per_sample_weights=weights.reshape(-1).index_select(0, perm),
         mode="sum",
     )
     return rows.long(), row_grads
+
+
+def _corner_table(op: Any, t0: Tensor, t1: Tensor) -> Tensor:
+    """``[P * L, 8]`` corner values ``op(op(x_i, y_j), z_k)`` from per-axis terms ``[3, L, P]``.
+
+    ``t0``/``t1`` hold each axis's term for the lower/upper corner; column ``4 i + 2 j + k`` is
+    corner ``(i, j, k)``; rows are point-major bags ``p * L + l``.
+    """
+    num_levels, num_points = t0.shape[1:]
+    out = torch.empty(num_points, num_levels, 8, dtype=t0.dtype, device=t0.device)
+    view = out.permute(1, 0, 2)  # [L, P, 8], written through with contiguous [L, P] inputs
+    axes = [(t0[a], t1[a]) for a in range(3)]
+    for i in range(2):
+        for j in range(2):
+            xy = op(axes[0][i], axes[1][j])
+            for k in range(2):
+                op(xy, axes[2][k], out=view[:, :, 4 * i + 2 * j + k])
+    return out.view(num_points * num_levels, 8)
 
 
 class _TrilinearGather(torch.autograd.Function):
@@ -231,7 +249,10 @@ class _TrilinearGather(torch.autograd.Function):
         ctx: Any, table: Tensor, ids: Tensor, weights: Tensor, valid: Tensor, sparse: bool
     ) -> Tensor:
         c = table.shape[-1]
-        out = F.embedding_bag(ids, table.view(-1, c), per_sample_weights=weights, mode="sum")
+        # detach(): with a weight that requires grad, ATen runs the slower training kernel.
+        out = F.embedding_bag(
+            ids, table.detach().view(-1, c), per_sample_weights=weights, mode="sum"
+        )
         ctx.save_for_backward(ids, weights, valid)
         ctx.table_shape = table.shape
         ctx.sparse = sparse
@@ -396,7 +417,7 @@ class HashGridMap(nn.Module):
         # Largest voxel index per (axis, level), for the clamp at the upper faces.
         self.register_buffer(
             "_max_cell",
-            torch.tensor([[c[a] - 1 for c in self.cells] for a in range(3)], **factory)[:, None],
+            torch.tensor([[c[a] - 1 for c in self.cells] for a in range(3)], **factory)[..., None],
             persistent=False,
         )
         # Per-(axis, level) multipliers: lattice strides (x-major) and hash primes.
@@ -404,7 +425,7 @@ class HashGridMap(nn.Module):
         long = {"device": device, "dtype": torch.long}
         self.register_buffer(
             "_strides",
-            torch.tensor([[st[a] for st in strides] for a in range(3)], **long)[:, None],
+            torch.tensor([[st[a] for st in strides] for a in range(3)], **long)[..., None],
             persistent=False,
         )
         self.register_buffer(
@@ -511,11 +532,8 @@ class HashGridMap(nn.Module):
             if observe:
                 self._mark(valid, base, maps, ids if not self.hashed else None)
         out = _TrilinearGather.apply(self.table, ids, weights, valid, self.sparse_grad)
-        k, n = pts.shape[:2]
-        features, valid = out.view(k, n, self.get_out_dim()), valid.view(k, n)
-        if squeeze:
-            return features[0], valid[0]
-        return features, valid
+        shape = pts.shape[1:2] if squeeze else pts.shape[:2]  # views: no select in the graph
+        return out.view(*shape, self.get_out_dim()), valid.view(shape)
 
     @torch.no_grad()
     def mark_observed(self, points: Tensor, map_ids: MapIds = None) -> None:
@@ -685,22 +703,24 @@ class HashGridMap(nn.Module):
         return points.to(device=device, dtype=self.table.dtype), maps, squeeze
 
     def _locate(self, pts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Validity ``[P]``, voxel index ``[3, P, L]`` (float) and fractions ``[3, P, L]``."""
-        q = pts.reshape(-1, 3).t()  # [3, P], axis-major so that per-axis ops stay contiguous
-        q = q.contiguous()
+        """Validity ``[P]``, voxel index ``[3, L, P]`` (float) and fractions ``[3, L, P]``.
+
+        Axis- and level-major layouts keep every elementwise op contiguous (broadcasting over a
+        trailing size-2 or size-3 dim is ~10x slower on CPU); the bags are reordered point-major
+        only when the ``[P, L, 8]`` ids and weights are written.
+        """
+        q = pts.reshape(-1, 3).t().contiguous()  # [3, P]
         lo, hi = self._lo[:, None], self._hi[:, None]
         inside = (q >= lo) & (q <= hi)  # NaN compares False
         valid = inside[0] & inside[1] & inside[2]
         q = torch.where(valid, q - lo, 0.0)
-        u = q[:, :, None] * self._inv_res  # [3, P, L], point-major bags (p, l)
+        u = q[:, None, :] * self._inv_res[:, None]  # [3, L, P]
         base = torch.minimum(u.floor(), self._max_cell)
         frac = u.sub_(base).clamp_(0.0, 1.0)
         return valid, base, frac
 
     def _corner_ids(self, base: Tensor, maps: Tensor, *, lattice: bool) -> Tensor:
         """``[P * L, 8]`` row ids (or lattice vertex ids when ``lattice``) of the 8 corners."""
-        k = maps.numel()
-        b = base.long()
         if lattice or not self.hashed:
             if lattice:
                 per_map, level_off = self.vertex_offsets[-1], self._vertex_level_offsets
@@ -708,49 +728,35 @@ class HashGridMap(nn.Module):
             else:
                 per_map, level_off = self.level_offsets[-1], self._row_level_offsets
                 dtype = self._index_dtype
-            t0 = b * self._strides
-            t1 = t0 + self._strides
+            strides = self._strides.to(dtype)  # every partial sum fits in dtype
+            t0 = base.to(dtype) * strides
+            t1 = t0 + strides
             op = torch.add
             off_axis = 0
         else:
-            per_map, level_off, dtype = (
-                self.level_offsets[-1],
-                self._row_level_offsets,
-                self._index_dtype,
-            )
+            per_map, level_off = self.level_offsets[-1], self._row_level_offsets
+            dtype = self._index_dtype
+            b = base.long()  # products with the primes need 64 bits before the mask
             mask = self.table_size - 1
-            t0 = (b * self._primes) & mask
-            t1 = ((b + 1) * self._primes) & mask
+            t0 = ((b * self._primes) & mask).to(dtype)
+            t1 = (b.add_(1).mul_(self._primes) & mask).to(dtype)
             op = torch.bitwise_xor  # offsets are multiples of table_size: add them on one axis
             off_axis = 2
-        offset = (maps * per_map)[:, None, None] + level_off  # [K, 1, L]
+        num_levels, k = base.shape[1], maps.numel()
+        offset = level_off[:, None, None] + (maps * per_map)[None, :, None]  # [L, K, 1]
+        offset = offset.to(dtype)
         for t in (t0, t1):
-            t[off_axis].view(k, -1, t.shape[-1]).add_(offset)
-        t0, t1 = t0.to(dtype), t1.to(dtype)
-        tx, ty, tz = ((t0[a].reshape(-1), t1[a].reshape(-1)) for a in range(3))
-        ids = torch.empty(tx[0].numel(), 8, dtype=dtype, device=base.device)
-        for i in range(2):
-            for j in range(2):
-                txy = op(tx[i], ty[j])
-                for kz in range(2):
-                    op(txy, tz[kz], out=ids[:, 4 * i + 2 * j + kz])
-        return ids
+            t[off_axis].view(num_levels, k, -1).add_(offset)
+        return _corner_table(op, t0, t1)
 
     def _corner_weights(self, frac: Tensor, valid: Tensor) -> Tensor:
         """``[P * L, 8]`` trilinear weights, zero for invalid points."""
         w1 = frac
         w0 = 1.0 - frac
-        v = valid.to(frac.dtype)[:, None]
+        v = valid.to(frac.dtype)
         w0[0].mul_(v)
         w1[0].mul_(v)
-        wx, wy, wz = ((w0[a].reshape(-1), w1[a].reshape(-1)) for a in range(3))
-        weights = torch.empty(wx[0].numel(), 8, dtype=frac.dtype, device=frac.device)
-        for i in range(2):
-            for j in range(2):
-                wxy = wx[i] * wy[j]
-                for kz in range(2):
-                    torch.mul(wxy, wz[kz], out=weights[:, 4 * i + 2 * j + kz])
-        return weights
+        return _corner_table(torch.mul, w0, w1)
 
     def _mark(self, valid: Tensor, base: Tensor, maps: Tensor, vertex_ids: Tensor | None) -> None:
         if vertex_ids is None:
@@ -758,7 +764,7 @@ class HashGridMap(nn.Module):
         per_point = vertex_ids.view(valid.numel(), -1)
         if not bool(valid.all()):
             per_point = per_point[valid]
-        self.observed.view(-1)[per_point.reshape(-1).long()] = True
+        self.observed.view(-1).index_fill_(0, per_point.reshape(-1).long(), True)
 
     def _hash_vertices(self, verts: Tensor, level: int) -> Tensor:
         """Hash rows (inside the level's table) of lattice vertex ids ``verts``."""

@@ -121,9 +121,7 @@ class RowSparseAdam(torch.optim.Optimizer):
                             f"sparse gradients must have sparse_dim == {p.dim() - 1} (rows) for a "
                             f"parameter of shape {tuple(p.shape)}, got {grad.sparse_dim()}."
                         )
-                    grad = grad if grad.is_coalesced() else grad.coalesce()
-                    rows = _linear_rows(grad._indices(), p.shape[:-1])
-                    g = grad._values()
+                    rows, g = _unique_rows(grad, p.shape[:-1])
                     t = steps.index_select(0, rows) + 1
                     steps.index_copy_(0, rows, t)
                     m_rows = m.index_select(0, rows).lerp_(g, 1.0 - beta1)
@@ -173,6 +171,20 @@ def _linear_rows(indices: Tensor, row_shape: torch.Size) -> Tensor:
     for d in range(1, indices.shape[0]):
         rows = rows * row_shape[d] + indices[d]
     return rows
+
+
+def _unique_rows(grad: Tensor, row_shape: torch.Size) -> tuple[Tensor, Tensor]:
+    """Linear row ids and values of a sparse gradient, each row once.
+
+    Autograd drops the ``is_coalesced`` flag when it stores a gradient, so strictly increasing
+    ids (what :class:`HashGridMap` produces) are recognised in O(U) instead of re-sorted.
+    """
+    if not grad.is_coalesced():
+        rows = _linear_rows(grad._indices(), row_shape)
+        if rows.numel() < 2 or bool((rows[1:] > rows[:-1]).all()):
+            return rows, grad._values()
+        grad = grad.coalesce()
+    return _linear_rows(grad._indices(), row_shape), grad._values()
 
 
 def _adam_update(
