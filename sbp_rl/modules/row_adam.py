@@ -157,12 +157,13 @@ class RowSparseAdam(torch.optim.Optimizer):
                 if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= p.shape[0]):
                     raise IndexError(f"map_ids must be in [0, {p.shape[0]}), got {ids.tolist()}.")
                 steps = state["step"].view(p.shape[0], -1)
-                touched = (steps.index_select(0, ids) > 0).nonzero()
-                rows = ids[touched[:, 0]] * steps.shape[1] + touched[:, 1]
-                c = p.shape[-1]
-                state["step"].view(-1).index_fill_(0, rows, 0)
-                state["exp_avg"].view(-1, c).index_fill_(0, rows, 0.0)
-                state["exp_avg_sq"].view(-1, c).index_fill_(0, rows, 0.0)
+                m = state["exp_avg"].view(p.shape[0], -1, p.shape[-1])
+                v = state["exp_avg_sq"].view(p.shape[0], -1, p.shape[-1])
+                for i in ids.tolist():
+                    rows = steps[i].nonzero().flatten()
+                    steps[i].index_fill_(0, rows, 0)
+                    m[i].index_fill_(0, rows, 0.0)
+                    v[i].index_fill_(0, rows, 0.0)
 
 
 def _linear_rows(indices: Tensor, row_shape: torch.Size) -> Tensor:
