@@ -4,11 +4,13 @@ The map ``F_psi`` of SBP: ``L`` levels from coarse to fine, each a lattice of fe
 size ``c`` over an axis-aligned box; a query point reads the trilinear interpolation of the 8
 corner vertices of its voxel at every level, and the levels are concatenated (``d = L * c``).
 
-Speed notes (CPU, pure PyTorch): corner ids are built from per-axis terms and written as
-``(B, 8)`` int32 columns, never as ``(N, 8, 3)`` int64 coordinates; the weighted gather is one
-``F.embedding_bag(mode="sum")`` call over all levels; the backward sorts the touched row ids once
-and reduces each row's contributions with a second ``embedding_bag``, so the gradient is
-row-sparse (unique rows + summed row gradients) and never a dense tensor the size of the table.
+Speed notes (CPU, pure PyTorch; see ``benchmarks/hash_grid.py``): every per-point quantity is
+kept axis- and level-major (``[3, L, P]``) so elementwise ops stay contiguous; the corner row ids
+are combined from per-axis terms into ``[P * L, 8]`` int32 (never ``(N, 8, 3)`` int64
+coordinates); the weighted gather is one ``F.embedding_bag(mode="sum")`` over all levels and
+maps; the backward sorts the touched row ids once and reduces each row's contributions with a
+second ``embedding_bag``, so the gradient is row-sparse (unique rows + summed row gradients) and
+never a dense tensor the size of the table.
 """
 
 from __future__ import annotations
@@ -336,11 +338,16 @@ class HashGridMap(nn.Module):
         (8, (2, 480, 4))
         >>> points = torch.tensor([[[0.1, 0.2, 0.3], [5.0, 0.0, 0.0]],
         ...                        [[0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]]])
+        >>> with torch.no_grad():
+        ...     _ = grid.table.fill_(1.0)  # every vertex holds ones
         >>> features, valid = grid(points)
         >>> features.shape, valid.tolist()
         (torch.Size([2, 2, 8]), [[True, False], [True, False]])
-        >>> bool(features[0, 1].abs().sum() == 0)
-        True
+        >>> torch.allclose(features[valid], torch.ones(2, 8)), features[~valid].abs().max().item()
+        (True, 0.0)
+        >>> features.sum().backward()  # row-sparse: only the 2 x 8 corners of 2 points, 2 levels
+        >>> grid.table.grad.is_sparse, grid.table.grad._nnz()
+        (True, 32)
         >>> grid.mark_observed(points)
         >>> grid.vertex_coords().shape, grid.observed_mask().sum(-1).tolist()
         (torch.Size([405, 3]), [8, 8])
