@@ -227,6 +227,17 @@ def test_vertex_coords_read_their_rows(hashed):
     assert_close(feats[:, inside, -4:], finest[:, inside])
 
 
+def test_vertex_features_are_the_masked_readout():
+    grid = make_grid(hashed=True)
+    grid.mark_observed(sample_points(3, 20, seed=6))
+    feats, mask = grid.vertex_features(map_ids=[2, 0])
+    ref, inside = grid(grid.vertex_coords()[None].expand(3, -1, -1))
+    assert feats.shape == (2, grid.vertices_per_level[-1], 12)
+    assert_close(feats, ref[[2, 0]])
+    assert torch.equal(mask, inside[[2, 0]] & grid.observed_mask()[[2, 0]])
+    assert 0 < mask.sum() < grid.observed_mask()[[2, 0]].sum()  # observed, but some past bounds
+
+
 def test_reset_maps_leaves_other_maps_bit_identical():
     grid = make_grid(init_scale=0.01)
     pts = sample_points(3, 30)
