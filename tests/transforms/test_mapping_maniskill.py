@@ -1,0 +1,76 @@
+"""LatentMapTransform on a real ManiSkillEnv: on-demand cameras in state mode, robot pixels left out."""
+
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from sbp_rl.envs import ManiSkillEnv
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import GridConfig
+from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.transforms import LatentMapTransform
+
+pytestmark = pytest.mark.maniskill
+
+GRID = GridConfig((-0.6, -0.6, -0.05), (0.6, 0.6, 0.6), (0.2, 0.1), 8, False, None)
+
+
+def make(obs_mode: str) -> TransformedEnv:
+    base = ManiSkillEnv(
+        "PickCube-v1",
+        obs_mode=obs_mode,
+        sim_backend="cpu",
+        sensor_configs={"width": 64, "height": 64},
+    )
+    encoder = OracleSemanticEncoder.from_segmentation_id_map(
+        base.unwrapped.segmentation_id_map, patch_size=8
+    )
+    torch.manual_seed(0)
+    decoder = LatentDecoder(16, encoder.embed_dim, hidden_dim=32)
+    transform = LatentMapTransform(
+        GRID, decoder, encoder, cameras=["base_camera"], update_every=2, steps_per_update=3
+    )
+    return TransformedEnv(base, transform)
+
+
+def test_state_mode_renders_on_demand_and_maps_the_scene():
+    env = make("state")
+    try:
+        calls = []
+        render = env.base_env.render_cameras
+        env.base_env.render_cameras = lambda: calls.append(1) or render()
+        check_env_specs(env, seed=0)
+        calls.clear()
+        env.set_seed(0)
+        td = env.reset()
+        assert not td["map", "mask"].any()
+        for step in range(1, 7):
+            td["action"] = torch.zeros(8)
+            td = env.step(td)["next"]
+            assert len(calls) == step // 2  # one capture per update step, none in between
+        mask, coords = td["map", "mask"], td["map", "coords"]
+        assert mask.sum() > 20
+        # The camera looks at the table from the front: what it mapped lies on or above the table top.
+        assert coords[mask][:, 2].min() > -0.05 - 1e-6
+        assert td["map", "latent"][mask].abs().sum() > 0 and not td["map", "latent"].requires_grad
+    finally:
+        env.close()
+
+
+def test_rgbd_mode_uses_observed_frames_and_leaves_the_robot_out():
+    env = make("rgb+depth+segmentation")
+    try:
+        env.base_env.render_cameras = None  # the frames must come from the observation
+        env.set_seed(0)
+        td = env.reset()
+        robot = env.base_env.robot_segmentation_ids
+        seg = td["sensor_data", "base_camera", "segmentation"].long()
+        assert torch.isin(seg, robot).any()  # the robot is in view...
+        assert torch.equal(env.transform._exclude_ids(), robot.cpu())  # ...and excluded by default
+        for _ in range(2):
+            td["action"] = torch.zeros(8)
+            td = env.step(td)["next"]
+        assert td["map", "mask"].any() and env.transform.num_updates == 1
+    finally:
+        env.close()
