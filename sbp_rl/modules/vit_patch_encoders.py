@@ -9,10 +9,7 @@ architecture with random weights (for shapes and tests); :meth:`from_pretrained`
 from __future__ import annotations
 
 import abc
-import importlib
 import os
-import sys
-import warnings
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -21,54 +18,24 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sbp_rl.modules._vision_import import import_module
 from sbp_rl.modules.patch_encoders import PatchEncoder
 
 __all__ = ["DINOv2PatchEncoder", "EVACLIPPatchEncoder"]
 
 _WEIGHT_SUFFIXES = (".safetensors", ".pth", ".pt", ".bin")
-_TORCHVISION_FAKE_OPS = ("nms", "qnms")
-
-
-def _allow_torchvision_without_ops() -> None:
-    # torchvision 0.28's PyPI wheel is built against CUDA torch; beside a CPU torch its C++ ops
-    # do not load, and its import then dies registering fake kernels for torchvision::nms and
-    # torchvision::qnms ("operator torchvision::nms does not exist"). Declaring those two schemas
-    # lets it import without ops: its Python transforms (all timm and open_clip use) work, and
-    # calling an op still raises torchvision's own "Couldn't load custom C++ ops" error.
-    for op in _TORCHVISION_FAKE_OPS:
-        try:
-            torch.library.define(
-                f"torchvision::{op}", "(Tensor dets, Tensor scores, float iou_threshold) -> Tensor"
-            )
-        except RuntimeError:  # already declared
-            pass
-    for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
-        del sys.modules[name]
-    warnings.warn(
-        "torchvision's C++ operators do not load beside this torch build (for example a CUDA "
-        "torchvision wheel next to a CPU torch); importing torchvision without them: its "
-        "transforms work, its ops (nms, roi_align, ...) raise. Install the torchvision build "
-        "that matches torch to silence this.",
-        RuntimeWarning,
-        stacklevel=3,
-    )
 
 
 def _import_vision(module: str, needed_by: str) -> ModuleType:
     """Import ``timm`` or ``open_clip`` with a clear error when the ``vision`` extra is missing."""
     try:
-        return importlib.import_module(module)
+        return import_module(module)
     except ImportError as e:
         raise ImportError(
             f"{needed_by} needs {module}, which is not installed (or one of its dependencies, "
             f"such as torchvision, is missing): {e}. Install the 'vision' extra: "
             "pip install 'sbp-rl[vision]'"
         ) from e
-    except RuntimeError as e:
-        if "torchvision::" not in str(e):
-            raise
-    _allow_torchvision_without_ops()
-    return importlib.import_module(module)
 
 
 def _resolve_weights(weights: str | os.PathLike, what: str, how_to_get: str) -> str:

@@ -1,6 +1,7 @@
 """DINOv2 / EVA-CLIP patch encoders: weight-loading errors always; shapes, patch geometry and
 weight round trips on tiny random models of the same families when timm and open_clip import."""
 
+import importlib.util
 import sys
 
 import pytest
@@ -9,6 +10,7 @@ from torch.testing import assert_close
 
 from sbp_rl import geometry as G
 from sbp_rl.modules import vit_patch_encoders as vit
+from sbp_rl.modules._vision_import import import_module
 from sbp_rl.modules.patch_encoders import PatchEncoder
 from sbp_rl.modules.vit_patch_encoders import DINOv2PatchEncoder, EVACLIPPatchEncoder
 
@@ -91,6 +93,40 @@ def test_missing_vision_extra_says_what_to_install(monkeypatch, tmp_path):
     ):
         with pytest.raises(ImportError, match=r"pip install 'sbp-rl\[vision\]'"):
             make()
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("torchvision") is not None,
+    reason="declares torchvision::nms, which would clash with an installed torchvision's ops",
+)
+def test_import_retried_without_torchvision_ops(tmp_path, monkeypatch):
+    # Packages whose first import fails the way a torchvision without C++ ops makes it fail:
+    # directly, or re-raised as an ImportError by a lazy importer (as transformers does).
+    fail_once = (
+        "import pathlib\n"
+        "marker = pathlib.Path(__file__).with_suffix('.imported')\n"
+        "if not marker.exists():\n"
+        "    marker.touch()\n"
+        "    try:\n"
+        "        raise RuntimeError('operator torchvision::nms does not exist')\n"
+        "    except RuntimeError as e:\n"
+        "        {}\n"
+        "OK = True\n"
+    )
+    (tmp_path / "fake_direct.py").write_text(fail_once.format("raise"))
+    (tmp_path / "fake_lazy.py").write_text(
+        fail_once.format("raise ModuleNotFoundError('Could not import module X') from e")
+    )
+    (tmp_path / "fake_broken.py").write_text("raise RuntimeError('unrelated')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in ("fake_direct", "fake_lazy"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+        with pytest.warns(RuntimeWarning, match=r"C\+\+ operators do not load"):
+            assert import_module(name).OK
+    with pytest.raises(RuntimeError, match="unrelated"):
+        import_module("fake_broken")
+    with pytest.raises(ImportError):
+        import_module("no_such_package_here")
 
 
 def test_weights_found_in_a_cache_folder(tmp_path):
