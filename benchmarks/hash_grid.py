@@ -169,6 +169,8 @@ def run_config(cfg: Config, sizes, reps, warmup, decoder_cache) -> list[dict]:
         hashed=cfg.hashed,
         table_size=TABLE_SIZE,
     )
+    with torch.no_grad():
+        grid.table.uniform_(-1e-2, 1e-2)  # non-zero rows, so that the check below means something
     ref = ReferenceGrid(grid)
     d = grid.get_out_dim()
     if d not in decoder_cache:

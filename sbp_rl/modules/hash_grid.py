@@ -615,8 +615,10 @@ class HashGridMap(nn.Module):
     ) -> None:
         """Re-initialise maps; every other map stays bit-identical.
 
-        The rows get a fresh initialisation (uniform in ``[-init_scale, init_scale]``), then the
-        rows of ``values`` are copied in; the observed masks are cleared, then set from ``values``.
+        The rows get a fresh initialisation (zeros, or uniform in ``[-init_scale, init_scale]``),
+        then the rows of ``values`` are copied in; the observed masks are cleared, then set from
+        ``values``. Gradients and optimiser state are left alone: pair it with
+        :meth:`RowSparseAdam.reset_state(map_ids) <sbp_rl.modules.row_adam.RowSparseAdam.reset_state>`.
 
         Args:
             map_ids (Tensor | Sequence[int] | int, optional): maps to reset. Defaults to ``None``
@@ -673,7 +675,7 @@ class HashGridMap(nn.Module):
             else:
                 r = verts
             rows.append(r)
-            values.append(self.table.data[m, r + self.level_offsets[lvl]].clone())
+            values.append(self.table.data[m, r + self.level_offsets[lvl]])  # a copy
             observed.append(verts)
         return SparseMap(self.config, tuple(rows), tuple(values), tuple(observed))
 
