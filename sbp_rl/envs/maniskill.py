@@ -163,7 +163,7 @@ class ManiSkillEnv(EnvBase):
 
     Keyword Args:
         info_keys (list of str, optional): which ``evaluate()`` entries to expose; defaults to every
-            boolean or numeric per-env entry found at construction.
+            per-env tensor entry found at construction (``success``, ``is_grasped``, ``scene_id``, ...).
         **env_kwargs: passed to ``gym.make`` (``reward_mode``, ``sensor_configs``, ``robot_uids``,
             ``max_episode_steps``, ...). ``enhanced_determinism`` defaults to ``True`` so that every reset
             after a seeded one is reproducible.
@@ -276,7 +276,7 @@ class ManiSkillEnv(EnvBase):
             and isinstance(v, torch.Tensor)
             and v.ndim >= 1
             and v.shape[0] == self.num_envs
-            and (v.dtype == torch.bool or v.is_floating_point())
+            and not v.is_complex()
         ]
 
     def _make_specs(self, info: Mapping[str, Any]) -> None:

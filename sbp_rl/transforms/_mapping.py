@@ -27,6 +27,7 @@ PriorLike = SparseMap | str | os.PathLike
 Priors = PriorLike | Mapping[int, PriorLike] | Sequence[PriorLike] | None
 
 _GRASP_KEYS: tuple[NestedKey, ...] = (_keys.IS_GRASPED, "is_grasped")
+_SCENE_KEYS: tuple[NestedKey, ...] = (_keys.SCENE_ID, "scene_id")
 _CAMERA_ENTRIES = (
     (_keys.SENSOR_DATA, _keys.RGB),
     (_keys.SENSOR_DATA, _keys.DEPTH),
@@ -89,7 +90,9 @@ class LatentMapTransform(Transform):
         pause_while_grasped (bool): no updates while ``grasp_key`` is true. Defaults to ``True``.
         grasp_key (NestedKey, optional): defaults to the first of ``("extra", "is_grasped")``
             and ``"is_grasped"`` that the env provides.
-        scene_key (NestedKey): selects the prior of each env. Defaults to ``("extra", "scene_id")``.
+        scene_key (NestedKey, optional): selects the prior of each env; defaults to the first of
+            ``("extra", "scene_id")`` and ``"scene_id"`` (ManiSkillEnv's info entry in ``"state"``
+            mode) that the env provides.
         out_keys (sequence of 3 NestedKey): coords, latent and mask keys.
         train_decoder (bool): also train the decoder online (a plain Adam, ``decoder_lr``).
             Defaults to ``False``.
@@ -127,7 +130,7 @@ class LatentMapTransform(Transform):
         exclude_ids: Literal["robot"] | Tensor | Sequence[int] | None = "robot",
         pause_while_grasped: bool = True,
         grasp_key: NestedKey | None = None,
-        scene_key: NestedKey = _keys.SCENE_ID,
+        scene_key: NestedKey | None = None,
         out_keys: Sequence[NestedKey] = (_keys.MAP_COORDS, _keys.MAP_LATENT, _keys.MAP_MASK),
         train_decoder: bool = False,
         decoder_lr: float = 1e-4,
@@ -347,6 +350,9 @@ class LatentMapTransform(Transform):
         ids = reset.nonzero().flatten().to(self.grid.table.device)
         if ids.numel():
             flat = tensordict_reset.reshape(-1)
+            if self.scene_key is None:
+                keys = flat.keys(True)
+                self.scene_key = next((k for k in _SCENE_KEYS if k in keys), _keys.SCENE_ID)
             scenes = flat.get(self.scene_key, None)
             priors = [self._prior(None if scenes is None else scenes[i]) for i in ids.tolist()]
             self.grid.reset_maps(ids, values=priors if any(p is not None for p in priors) else None)
