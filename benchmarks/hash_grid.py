@@ -66,8 +66,26 @@ def _own_seconds() -> float:
     return t.user + t.system
 
 
-def timeit(fn: Callable[[], object], reps: int, warmup: int, budget_s: float = 20.0):
-    """(median ms, min ms, other cores busy) of ``fn`` over ``reps`` runs after ``warmup``."""
+def timeit(
+    fn: Callable[[], object], reps: int, warmup: int, budget_s: float = 20.0, retries: int = 2
+):
+    """(median ms, min ms, other cores busy) of ``fn`` over ``reps`` runs after ``warmup``.
+
+    A measurement during which other processes kept more than 0.2 of a core busy is repeated
+    (up to ``retries`` times) and the least contended one is kept.
+    """
+    best = None
+    for _ in range(retries + 1):
+        result = _measure(fn, reps, warmup, budget_s)
+        if best is None or result[2] < best[2]:
+            best = result
+        if best[2] <= 0.2:
+            break
+        warmup = 1
+    return best
+
+
+def _measure(fn: Callable[[], object], reps: int, warmup: int, budget_s: float):
     for _ in range(warmup):
         fn()
     hz = os.sysconf("SC_CLK_TCK")
@@ -229,7 +247,9 @@ def run_config(cfg: Config, sizes, reps, warmup, decoder_cache) -> list[dict]:
     gc.collect()
     opt = torch.optim.Adam(ref.parameters(), lr=1e-3)
     for n in sizes:
-        rows[n]["step_ref"] = timeit(update_fn(ref, opt, n), max(3, reps // 2), 1, budget_s=10)
+        rows[n]["step_ref"] = timeit(
+            update_fn(ref, opt, n), max(3, reps // 2), 1, budget_s=10, retries=1
+        )
     del opt, ref
     gc.collect()
     return [rows[n] for n in sizes]
