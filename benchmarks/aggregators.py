@@ -5,7 +5,8 @@ decoder) on random vertex sets at table (M = 500) and room (M = 10,000) scale, a
 with the Point Transformer / PointNet ratio measured in the same run.
 
 "forward" runs under ``torch.no_grad`` (as in data collection); "fwd+bwd" is a training step's
-forward and backward of the token's sum. Examples:
+forward and backward of the token's sum. On a small shared CPU, ``--threads 1`` can be faster
+than more threads (the FPS loop issues many small ops). Examples:
 
     python benchmarks/aggregators.py --quick
     python benchmarks/aggregators.py --device cuda --batch 64 --vertices 500 10000
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import statistics
 import time
 
@@ -110,6 +112,7 @@ def main() -> None:
         f"valid~{args.valid_fraction:.2f} PT dims={args.pt_dims} samples={args.pt_samples} "
         f"neighbours={args.neighbors} warmup={warmup} repeats={repeats} (median ms)"
     )
+    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     header = f"{'M':>7} | {'model':<16} | {'forward ms':>11} | {'fwd+bwd ms':>11} | {'params':>8}"
     if device.type == "cuda":
         header += f" | {'peak MiB':>9}"
@@ -137,6 +140,7 @@ def main() -> None:
             print(row, flush=True)
         (pn_f, pn_b), (pt_f, pt_b) = results["PointNet"], results["PointTransformer"]
         print(f"{m:>7} | {'PT / PointNet':<16} | {pt_f / pn_f:>10.1f}x | {pt_b / pn_b:>10.1f}x |")
+    print(f"load average at end: {os.getloadavg()[0]:.1f} (other jobs inflate CPU timings)")
 
 
 if __name__ == "__main__":

@@ -271,8 +271,11 @@ class TransitionDown(nn.Module):
         self.num_neighbors = num_neighbors
         self.radius = radius
         self.chunk_elements = chunk_elements
+        # The first layer on concat(offset, features) is split into two linears, so the feature
+        # part can run once per point before grouping rather than once per (centre, neighbour).
+        self.feature_proj = nn.Linear(in_dim, out_dim, **factory)
+        self.offset_proj = nn.Linear(3, out_dim, bias=False, **factory)
         self.mlp = nn.Sequential(
-            nn.Linear(in_dim + 3, out_dim, **factory),
             nn.LayerNorm(out_dim, **factory),
             nn.ReLU(),
             nn.Linear(out_dim, out_dim, **factory),
@@ -290,8 +293,11 @@ class TransitionDown(nn.Module):
             centres, coords, mask, self.num_neighbors, self.radius, self.chunk_elements
         )
         rel = gather_points(coords, neighbours) - centres.unsqueeze(2)
-        grouped = torch.cat([rel.to(features.dtype), gather_points(features, neighbours)], -1)
-        hidden = self.mlp(grouped).masked_fill(
+        if features.shape[1] <= neighbours.shape[1] * neighbours.shape[2]:
+            grouped = gather_points(self.feature_proj(features), neighbours)
+        else:  # fewer (centre, neighbour) pairs than points: project after grouping
+            grouped = self.feature_proj(gather_points(features, neighbours))
+        hidden = self.mlp(grouped + self.offset_proj(rel.to(features.dtype))).masked_fill(
             ~neighbours_mask.unsqueeze(-1), torch.finfo(features.dtype).min
         )
         pooled = hidden.amax(dim=2)

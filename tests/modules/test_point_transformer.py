@@ -4,6 +4,7 @@ import torch
 from sbp_rl.modules.attention_pool import AttentionPool
 from sbp_rl.modules.point_transformer import (
     PointTransformerAggregator,
+    TransitionDown,
     farthest_point_sample,
     gather_points,
     knn_query,
@@ -139,3 +140,14 @@ def test_bad_config_raises():
         PointTransformerAggregator(6, dims=(8, 16), num_samples=(4,))
     with pytest.raises(ValueError, match="one value per stage"):
         PointTransformerAggregator(6, dims=(8, 16), num_samples=(8, 4), radius=[0.1])
+
+
+def test_transition_down_projection_order_is_exact():
+    torch.manual_seed(0)
+    coords, feats, mask = _points(m=40)
+    few = TransitionDown(6, 8, num_samples=3, num_neighbors=4)  # 12 pairs < 40 points
+    many = TransitionDown(6, 8, num_samples=30, num_neighbors=4)  # 120 pairs > 40 points
+    many.load_state_dict(few.state_dict())
+    out_few, out_many = few(coords, feats, mask), many(coords, feats, mask)
+    # The 3 FPS centres are the first 3 of the 30: same neighbourhoods, same features.
+    torch.testing.assert_close(out_few.features, out_many.features[:, :3])
