@@ -1,0 +1,194 @@
+"""Atomic, resumable training checkpoints: one ``torch.save`` dict per file, plus RNG states.
+
+A checkpoint is a plain dict (model and optimiser state dicts, counters, RNG states, anything
+picklable by ``torch.save``) wrapped with a format tag and version. :func:`save_checkpoint`
+writes it to a temporary file in the target folder and renames it into place with
+:func:`os.replace`, so a reader (or a resumed run after a crash) sees either the previous file or
+the complete new one, never a torn write. Files are named ``<prefix>_<step>.pt`` so that
+:func:`latest_checkpoint` finds the newest by its step number, not by modification time.
+
+:func:`rng_state` / :func:`set_rng_state` capture and restore Python's, NumPy's and torch's
+global generators (CUDA too when available), which is what a loop needs to continue exactly.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "checkpoint_path",
+    "latest_checkpoint",
+    "list_checkpoints",
+    "load_checkpoint",
+    "rng_state",
+    "save_checkpoint",
+    "set_rng_state",
+]
+
+CHECKPOINT_FORMAT = "sbp-rl/checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is unreadable, not an sbp-rl checkpoint, or of a newer version."""
+
+
+def rng_state() -> dict[str, Any]:
+    """The states of Python's, NumPy's and torch's global generators (and CUDA's, if available).
+
+    Examples:
+        >>> import torch
+        >>> state = rng_state()
+        >>> a = torch.rand(2)
+        >>> set_rng_state(state)
+        >>> torch.equal(a, torch.rand(2))
+        True
+    """
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore generator states captured by :func:`rng_state`.
+
+    Raises:
+        KeyError: if ``state`` lacks the ``"python"``, ``"numpy"`` or ``"torch"`` entry.
+    """
+    missing = [k for k in ("python", "numpy", "torch") if k not in state]
+    if missing:
+        raise KeyError(f"rng state lacks {missing}; expected a dict from rng_state()")
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def checkpoint_path(folder: str | os.PathLike, step: int, prefix: str = "checkpoint") -> Path:
+    """The file name of the checkpoint of ``step`` in ``folder``: ``<prefix>_<step:09d>.pt``.
+
+    Examples:
+        >>> checkpoint_path("runs/ckpt", 12).name
+        'checkpoint_000000012.pt'
+    """
+    if step < 0:
+        raise ValueError(f"step must be >= 0, got {step}")
+    return Path(folder) / f"{prefix}_{int(step):09d}.pt"
+
+
+def list_checkpoints(folder: str | os.PathLike, prefix: str = "checkpoint") -> list[Path]:
+    """The checkpoint files of ``folder`` named by :func:`checkpoint_path`, oldest step first."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    pattern = re.compile(rf"^{re.escape(prefix)}_(\d+)\.pt$")
+    found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := pattern.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def latest_checkpoint(folder: str | os.PathLike, prefix: str = "checkpoint") -> Path | None:
+    """The checkpoint of the highest step in ``folder``, or ``None`` when there is none."""
+    files = list_checkpoints(folder, prefix)
+    return files[-1] if files else None
+
+
+def save_checkpoint(
+    path: str | os.PathLike, state: dict[str, Any], *, keep: int | None = None
+) -> Path:
+    """Write ``state`` to ``path`` atomically (temporary file in the same folder, then rename).
+
+    Args:
+        path (str or os.PathLike): the file; its folder is created if needed.
+        state (dict): what to store (state dicts, counters, RNG states, plain Python values).
+
+    Keyword Args:
+        keep (int, optional): after writing, delete all but the ``keep`` newest checkpoints named
+            like ``path`` (same folder and prefix, see :func:`checkpoint_path`). Defaults to
+            ``None`` (keep all).
+
+    Returns:
+        Path: ``path``.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     for step in (1, 2, 3):
+        ...         _ = save_checkpoint(checkpoint_path(d, step), {"step": step}, keep=2)
+        ...     print([p.name for p in list_checkpoints(d)], load_checkpoint(latest_checkpoint(d))["step"])
+        ['checkpoint_000000002.pt', 'checkpoint_000000003.pt'] 3
+    """
+    if not isinstance(state, dict):
+        raise TypeError(f"state must be a dict, got {type(state).__name__}")
+    if keep is not None and keep < 1:
+        raise ValueError(f"keep must be >= 1 or None, got {keep}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "state": state}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    if keep is not None:
+        match = re.match(r"^(.*)_\d+\.pt$", path.name)
+        if match:
+            for old in list_checkpoints(path.parent, match.group(1))[:-keep]:
+                old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(
+    path: str | os.PathLike, *, map_location: torch.device | str | None = "cpu"
+) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint` and return its ``state`` dict.
+
+    The file is trusted (it holds pickled optimiser and RNG states), so it is read with
+    ``weights_only=False``: load only checkpoints you wrote.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        CheckpointError: the file is unreadable, not an sbp-rl checkpoint, or of a newer version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint file at {os.fspath(path)!r}")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:
+        raise CheckpointError(
+            f"cannot read checkpoint {os.fspath(path)!r} ({type(err).__name__}: {err})"
+        ) from err
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{os.fspath(path)!r} is not an sbp-rl checkpoint (no format {CHECKPOINT_FORMAT!r})"
+        )
+    version = payload.get("version")
+    if not isinstance(version, int) or version > CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {os.fspath(path)!r} has version {version!r}; this sbp-rl reads up to "
+            f"{CHECKPOINT_VERSION}"
+        )
+    return payload["state"]
