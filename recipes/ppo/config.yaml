@@ -1,0 +1,145 @@
+# PPO with a persistent 3D latent map (SBP), two-stage curriculum, on ManiSkill3 through TorchRL.
+#   python recipes/ppo/ppo.py                                   # stage 1: zero map token
+#   python recipes/ppo/ppo.py curriculum.stage=2 mapping.mode=online \
+#       curriculum.init_from=/path/to/stage1/run/checkpoints    # stage 2: map token through the gate
+# Every run writes its resolved config to <run dir>/.hydra/config.yaml.
+
+seed: 0                        # base seed: torch/numpy/python, envs, per-batch reseeding
+num_threads: 1                 # torch intra-op threads of the main process (1 is fastest for small nets on a
+                               # few shared cores: 2 threads made a map-token step 14x slower here); null: default
+
+env:
+  env_id: PickCube-v1          # registered ManiSkill task (sbp-rl's SequentialPickPlace-v1, OutOfViewPick-v1 too)
+  num_envs: 1                  # envs in one batched env: 1 per process on CPU sim, hundreds on GPU sim
+  obs_mode: state              # state (one flat "observation" vector), state_dict (agent/qpos, extra/...),
+                               # rgb or rgb+depth+segmentation (camera frames every step, ~40 ms each on CPU)
+  control_mode: pd_joint_delta_pos  # ManiSkill controller; null: the task's default
+  reward_mode: normalized_dense  # ManiSkill reward: normalized_dense, dense or sparse
+  sim_backend: cpu             # auto (GPU when CUDA and num_envs > 1), cpu or gpu
+  partial_reset: true          # GPU sim: reset only the finished sub-envs (CPU envs always reset alone)
+  max_episode_steps: null      # override the task's episode length; null: the task's own
+  camera_size: 64              # width and height of every sensor camera (pixels)
+  split: null                  # task scene split used for training (train); null: the task has no splits
+  kwargs: {}                   # more gym.make kwargs for the task (e.g. {robot_init_qpos_noise: 0.02})
+
+mapping:
+  mode: none                   # none (no map), offline (the scene's prior map as it is) or online (refined
+                               # every update_every steps from rendered RGB-D, the paper's Algorithm 1)
+  map_dir: null                # folder of prior map files (sbp_rl.mapping.map_file); null: fresh empty maps
+  map_file: "{split}/scene_{scene_id:03d}.pt"  # file of one scene, relative to map_dir (split: train for tasks
+                               # without splits; scene 0 serves every episode of a task without scene ids)
+  scene_ids: null              # scene ids needing a map per split; null: all ids of the split (from the task)
+  update_every: 5              # T: steps between online updates (renders on demand in obs_mode state)
+  steps_per_update: 20         # K: map optimiser steps per update
+  lr: 0.01                     # learning rate of the map optimiser
+  pause_while_grasped: true    # no online updates while the robot holds an object
+  grid:                        # the map geometry (sbp_rl.modules.hash_grid.GridConfig); keep M small on CPU
+    bounds_min: [-0.5, -0.5, 0.0]   # lower corner of the mapped box (m)
+    bounds_max: [0.5, 0.5, 0.5]     # upper corner (m)
+    resolutions: [0.2, 0.1]         # voxel size per level, coarse to fine (m); M = finest-level vertices
+    features_per_level: 8           # c; the latent size is d = levels * c
+    hashed: false                   # spatially hashed rows (large scenes) instead of a dense lattice
+    table_size: null                # rows per level when hashed
+  encoder:                     # patch encoder for online updates (targets y of D_tau)
+    type: oracle               # oracle: segmentation ids -> object-name text embeddings (no image model)
+    patch_size: 8              # pixels per patch side
+    pooling: mean              # mean or majority over a patch's pixels
+  decoder:                     # the frozen decoder D_theta, shared by the map and the policy's map token
+    path: null                 # state_dict file of a pre-trained LatentDecoder; null: random weights from seed
+    seed: 0                    # init seed when path is null (the same weights in every process)
+    hidden_dim: 240            # width of its hidden layers
+    num_layers: 3              # number of linear layers
+
+model:
+  use_image: false             # image features E_I(o) from the policy camera (needs an rgb obs_mode)
+  camera: null                 # policy camera; null: the task's first camera
+  image:
+    out_dim: 128               # image feature size F
+    channels: [16, 32, 32, 64] # stride-2 conv widths of the SmallCNN
+  state_keys: null             # observation entries concatenated into "proprio" ("/" for nesting, e.g.
+                               # agent/qpos); null: "observation" in obs_mode state, else agent/qpos, agent/qvel
+  task_embedding:
+    dim: 0                     # learnable per-task embedding size; 0: none
+    num_tasks: 2               # number of task ids
+    key: extra/task_id         # the task id entry
+  map_token:
+    dim: 64                    # token size D (also in stage 1, so that the stage-1 weights load in stage 2)
+    aggregator: pointnet       # pointnet or point_transformer
+    pointnet:
+      hidden_dims: [64]        # per-point MLP widths
+      out_dim: 64              # per-point output size
+    point_transformer:
+      dims: [32, 64]           # feature width per stage
+      num_samples: [128, 32]   # points kept (farthest-point sampling) per stage
+      num_neighbors: 8         # kNN neighbourhood
+    num_heads: 4               # attention-pool heads
+    gate_bias: -4.0            # initial gate logit (sigmoid(-4) = 0.018: nearly closed)
+  hidden_dim: 256              # actor and critic MLP width
+  num_layers: 3                # actor and critic hidden layers
+  distribution: tanh_normal    # tanh_normal (bounded actions) or normal
+
+curriculum:
+  stage: 1                     # 1: image-only policy with a zero map token; 2: Map-RL, the map token gated
+  init_from: null              # stage 2: a stage-1 checkpoint file, or a folder of them (the latest is used)
+
+collector:
+  backend: single              # single (one process; one batched env on GPU) or multi (MultiSyncCollector,
+                               # one CPU env per worker: fastest on 2 cores)
+  num_workers: 2               # workers of the multi backend
+  frames_per_batch: 2000       # frames per PPO iteration (over all workers)
+  total_frames: 200000         # frames of the whole run
+  reseed_each_batch: true      # reseed and reset every env at each batch: a batch then depends only on the
+                               # weights and its index, which makes a resumed run continue identically
+                               # (the unfinished episodes at a batch end are bootstrapped by the critic)
+  device: null                 # where the policy runs during collection; null: env device
+
+loss:
+  gamma: 0.8                   # discount
+  gae_lambda: 0.9              # GAE lambda
+  clip_epsilon: 0.2            # PPO clip range
+  anneal_clip_epsilon: false   # decay the clip range linearly to 0 over the run
+  ppo_epochs: 4                # passes over each batch
+  mini_batch_size: 400         # frames per gradient step (divides frames_per_batch)
+  critic_coeff: 0.5            # weight of the value loss
+  entropy_coeff: 0.0           # weight of the entropy bonus
+  loss_critic_type: l2         # l2, l1 or smooth_l1
+  normalize_advantage: true    # standardise advantages per minibatch
+
+optim:
+  lr: 3.0e-4                   # Adam learning rate
+  eps: 1.0e-5                  # Adam epsilon
+  weight_decay: 0.0            # Adam weight decay
+  anneal_lr: false             # decay the learning rate linearly to 0 over the run
+  max_grad_norm: 0.5           # gradient-norm clip
+  device: null                 # where training runs; null: CUDA when available, else CPU
+
+eval:
+  interval_frames: 0           # evaluate every this many collected frames; 0: only at the end
+  at_end: true                 # evaluate after the last batch
+  seeds: [1000, 1001]          # env seeds; SR and ER are averaged over seeds x episodes
+  episodes_per_seed: 2         # episodes per seed (deterministic policy)
+  max_steps: 1000              # step cap of one eval episode (episodes end at the task's limit first)
+  ood_split: ood               # the novel-scene split evaluated next to the training split; null: none
+  random_baseline: false       # also evaluate a uniform random policy with the same seeds
+
+logger:
+  backend: csv                 # csv, wandb, tensorboard, or empty for none
+  exp_name: sbp_ppo            # experiment name (a unique suffix is added)
+  project: sbp-rl              # wandb project
+  group: ppo                   # wandb group
+  offline: true                # wandb offline (dry-run under the run dir)
+  progress_bar: true           # tqdm bar with frames/s and the latest success rate
+
+compile:
+  compile: false               # torch.compile the loss module's forward
+  mode: null                   # torch.compile mode (null: default)
+
+checkpoint:
+  dir: checkpoints             # folder under the run dir
+  interval: 1                  # save every this many iterations (and after the last)
+  keep: 2                      # newest checkpoints kept
+  resume: false                # continue from the newest checkpoint in dir (same run dir: hydra.run.dir=...)
+
+hydra:
+  job:
+    chdir: true                # run inside the run dir (logs, checkpoints, eval.json land there)

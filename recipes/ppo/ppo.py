@@ -1,0 +1,289 @@
+"""PPO with a persistent 3D latent map (SBP's Map-RL), on ManiSkill3 through TorchRL.
+
+Two-stage curriculum: stage 1 trains an image-only policy whose map token is zero (the fusion's
+zero-token mode); stage 2 loads the stage-1 weights, adds the map-token module (frozen decoder,
+point aggregator, attention pool) and fine-tunes through the learnable gate. Evaluation reports
+the success rate (SR) and episode reward (ER) of the deterministic policy on in-distribution
+(training split) and novel (OOD) scenes.
+
+    python recipes/ppo/ppo.py                                    # stage 1 (see config.yaml)
+    python recipes/ppo/ppo.py curriculum.stage=2 mapping.mode=online curriculum.init_from=<ckpt>
+    python recipes/ppo/ppo.py hydra.run.dir=<run dir> checkpoint.resume=true  # continue a run
+"""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(config_path="", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    import json
+    import os
+    import time
+    from pathlib import Path
+
+    import torch
+    import tqdm
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+    from torchrl._utils import logger as torchrl_logger
+    from torchrl._utils import timeit
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from utils import (
+        batch_seed,
+        check_config,
+        check_resume,
+        env_factory,
+        episode_stats,
+        eval_splits,
+        evaluate,
+        load_stage1,
+        make_collector,
+        make_logger,
+        make_ppo_models,
+        random_policy,
+        reseed,
+        resolve_checkpoint,
+        shared_text_encoder,
+        trainable,
+    )
+
+    from sbp_rl.checkpoint import (
+        checkpoint_path,
+        latest_checkpoint,
+        load_checkpoint,
+        rng_state,
+        save_checkpoint,
+        set_rng_state,
+    )
+
+    # Checks first: a bad config fails here, before any env, model or worker exists.
+    check_config(cfg)
+    resume_from = latest_checkpoint(cfg.checkpoint.dir) if cfg.checkpoint.resume else None
+    saved = load_checkpoint(resume_from) if resume_from is not None else None
+    if saved is not None:
+        check_resume(cfg, saved, resume_from)
+    elif cfg.checkpoint.resume:
+        torchrl_logger.info(
+            f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, starting afresh"
+        )
+
+    torch.manual_seed(cfg.seed)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    if cfg.optim.device:
+        device = torch.device(cfg.optim.device)
+    else:
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    policy_device = torch.device(cfg.collector.device) if cfg.collector.device else None
+    single = cfg.collector.backend == "single"
+
+    # Envs of the main process: evaluation on each split ("id" also gives the specs).
+    splits = eval_splits(cfg)
+    text_encoder = shared_text_encoder(cfg)
+    eval_envs = {name: env_factory(cfg, split, text_encoder)() for name, split in splits.items()}
+    spec_env = eval_envs["id"]
+
+    # Models
+    parts, actor, critic = make_ppo_models(cfg, spec_env, device)
+    if cfg.curriculum.stage == 2 and saved is None:
+        load_stage1(parts, resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from"))
+    params = trainable(parts)
+    optim = torch.optim.Adam(
+        params, lr=cfg.optim.lr, eps=cfg.optim.eps, weight_decay=cfg.optim.weight_decay
+    )
+
+    # Loss and advantage
+    adv_module = GAE(
+        gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic, average_gae=False
+    )
+    loss_module = ClipPPOLoss(
+        actor_network=actor,
+        critic_network=critic,
+        clip_epsilon=cfg.loss.clip_epsilon,
+        loss_critic_type=cfg.loss.loss_critic_type,
+        entropy_bonus=cfg.loss.entropy_coeff > 0,
+        entropy_coeff=cfg.loss.entropy_coeff,
+        critic_coeff=cfg.loss.critic_coeff,
+        normalize_advantage=cfg.loss.normalize_advantage,
+    )
+    loss_forward = loss_module
+    if cfg.compile.compile:
+        loss_forward = torch.compile(loss_module, mode=cfg.compile.mode)
+
+    # State of the run: afresh or from the newest checkpoint.
+    iteration, collected_frames, num_updates = 0, 0, 0
+    logger_state = None
+    if saved is not None:
+        parts.load_state_dict(saved["model"])
+        optim.load_state_dict(saved["optimizer"])
+        iteration, collected_frames = saved["iteration"], saved["collected_frames"]
+        num_updates = saved["num_updates"]
+        logger_state = saved["logger"]
+        set_rng_state(saved["rng"])
+        torchrl_logger.info(f"resumed from {resume_from} at {collected_frames} frames")
+    logger = make_logger(cfg, logger_state)
+
+    total_frames = cfg.collector.total_frames
+    frames_per_batch = cfg.collector.frames_per_batch
+    num_mini_batches = frames_per_batch // cfg.loss.mini_batch_size
+    total_updates = (total_frames // frames_per_batch) * cfg.loss.ppo_epochs * num_mini_batches
+
+    def run_eval() -> dict[str, float]:
+        actor.eval()
+        out: dict[str, float] = {}
+        for name, env in eval_envs.items():
+            policies = {"": actor}
+            if cfg.eval.random_baseline:
+                policies["random/"] = random_policy(env)
+            for prefix, policy in policies.items():
+                with timeit(f"eval/{name}"):
+                    stats = evaluate(
+                        policy,
+                        env,
+                        list(cfg.eval.seeds),
+                        cfg.eval.episodes_per_seed,
+                        cfg.eval.max_steps,
+                    )
+                out.update({f"eval/{name}/{prefix}{k}": v for k, v in stats.items()})
+        actor.train()
+        return out
+
+    def save(final: bool) -> None:
+        state = {
+            "stage": cfg.curriculum.stage,
+            "iteration": iteration,
+            "collected_frames": collected_frames,
+            "num_updates": num_updates,
+            "model": parts.state_dict(),
+            "optimizer": optim.state_dict(),
+            "rng": rng_state(),
+            "logger": logger.state_dict() if logger is not None else None,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "final": final,
+        }
+        save_checkpoint(
+            checkpoint_path(cfg.checkpoint.dir, iteration), state, keep=cfg.checkpoint.keep
+        )
+
+    remaining = total_frames - collected_frames
+    last_eval: dict[str, float] = {}
+    if remaining > 0:
+        collector = make_collector(cfg, actor, remaining, policy_device, device, text_encoder)
+        if cfg.collector.reseed_each_batch:
+            reseed(collector, batch_seed(cfg.seed, iteration), single)
+        pbar = tqdm.tqdm(
+            total=total_frames, initial=collected_frames, disable=not cfg.logger.progress_bar
+        )
+        start = time.perf_counter()
+        run_frames = 0
+        collector_iter = iter(collector)
+        while True:
+            with timeit("collecting"):
+                data = next(collector_iter, None)
+            if data is None:
+                break
+            frames = data.numel()
+            collected_frames += frames
+            run_frames += frames
+            log = episode_stats(data)
+            data = data.to(device)
+
+            with timeit("training"):
+                losses = TensorDict(batch_size=[cfg.loss.ppo_epochs, num_mini_batches])
+                for epoch in range(cfg.loss.ppo_epochs):
+                    with torch.no_grad():
+                        data = adv_module(data)
+                    flat = data.reshape(-1)
+                    order = torch.randperm(flat.numel(), device=flat.device)
+                    for k, idx in enumerate(order.split(cfg.loss.mini_batch_size)):
+                        batch = flat[idx]
+                        alpha = 1.0 - num_updates / total_updates if cfg.optim.anneal_lr else 1.0
+                        for group in optim.param_groups:
+                            group["lr"] = cfg.optim.lr * alpha
+                        if cfg.loss.anneal_clip_epsilon:
+                            loss_module.clip_epsilon.copy_(
+                                cfg.loss.clip_epsilon * (1.0 - num_updates / total_updates)
+                            )
+                        num_updates += 1
+                        loss = loss_forward(batch)
+                        total = loss["loss_objective"] + loss["loss_critic"]
+                        if "loss_entropy" in loss.keys():
+                            total = total + loss["loss_entropy"]
+                        optim.zero_grad(set_to_none=True)
+                        total.backward()
+                        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
+                        optim.step()
+                        losses[epoch, k] = (
+                            loss.select(
+                                "loss_objective",
+                                "loss_critic",
+                                *(["loss_entropy"] if "loss_entropy" in loss.keys() else []),
+                            )
+                            .detach()
+                            .set("grad_norm", grad_norm.detach())
+                        )
+            collector.update_policy_weights_()
+            iteration += 1
+
+            for key, value in losses.apply(lambda x: x.float().mean(), batch_size=[]).items():
+                log[f"train/{key}"] = value.item()
+            log["train/lr"] = optim.param_groups[0]["lr"]
+            log["train/clip_epsilon"] = float(loss_module.clip_epsilon)
+            if "map_token" in parts:
+                log["train/map_gate"] = parts["fusion"].gate.mean().item()
+                log["train/map_observed"] = data["next", "map", "mask"].float().mean().item()
+            log["time/fps"] = run_frames / (time.perf_counter() - start)
+
+            last = collected_frames >= total_frames
+            interval = cfg.eval.interval_frames
+            if (
+                interval and collected_frames // interval > (collected_frames - frames) // interval
+            ) or (last and cfg.eval.at_end):
+                last_eval = run_eval()
+                log.update(last_eval)
+            log.update(timeit.todict(prefix="time"))
+            timeit.erase()
+            if logger is not None:
+                logger.log_metrics(log, step=collected_frames)
+            sr = last_eval.get("eval/id/success_once", log.get("train/success_at_end"))
+            pbar.update(frames)
+            pbar.set_postfix(fps=f"{log['time/fps']:.0f}", sr="-" if sr is None else f"{sr:.2f}")
+            if last or iteration % cfg.checkpoint.interval == 0:
+                save(final=last)
+            if not last and cfg.collector.reseed_each_batch:
+                reseed(collector, batch_seed(cfg.seed, iteration), single)
+        pbar.close()
+        collector.shutdown()
+        torchrl_logger.info(
+            f"{run_frames} frames in {time.perf_counter() - start:.1f} s "
+            f"({run_frames / (time.perf_counter() - start):.1f} frames/s)"
+        )
+    elif cfg.eval.at_end:
+        last_eval = run_eval()
+
+    if last_eval:
+        summary = dict(last_eval)
+        summary["collected_frames"] = collected_frames
+        tmp = Path("eval.json.tmp")
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, "eval.json")
+        rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in last_eval})
+        lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
+        for row in rows:
+            name, _, rnd = row.partition("/")
+            p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
+            lines.append(
+                f"| {row} | {last_eval[p + 'success_once']:.3f} | {last_eval[p + 'success_at_end']:.3f} "
+                f"| {last_eval[p + 'reward']:.3f} | {last_eval[p + 'episodes']} |"
+            )
+        torchrl_logger.info("evaluation (deterministic policy):\n" + "\n".join(lines))
+    for env in eval_envs.values():
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,776 @@
+"""Factories of the PPO recipe: config checks, envs, models, collectors, evaluation, checkpoints.
+
+Everything the loop in ``ppo.py`` needs, in sections. Nothing here reads a hyperparameter that
+is not in ``config.yaml``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from hydra.utils import to_absolute_path
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    EnvBase,
+    ExcludeTransform,
+    ExplorationType,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+    set_exploration_type,
+)
+
+from sbp_rl import _keys
+from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+
+# ------------------------------------------------------------------------------------------------
+# Config checks: everything that can be wrong is found before an env, a model or a worker exists
+# ------------------------------------------------------------------------------------------------
+
+MAP_MODES = ("none", "offline", "online")
+IMAGE_OBS_MODES = ("rgb", "rgbd", "sensor_data", "rgb+depth", "rgb+depth+segmentation")
+RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim")
+"""Config groups that must not change when a run resumes (the total frame count may)."""
+
+
+class ConfigError(ValueError):
+    """The recipe's config cannot work; the message names the key and what to change."""
+
+
+def nested_key(name: str) -> NestedKey:
+    """``"agent/qpos"`` -> ``("agent", "qpos")``; ``"observation"`` stays a string."""
+    parts = tuple(p for p in str(name).split("/") if p)
+    if not parts:
+        raise ConfigError(f"empty observation key {name!r}")
+    return parts[0] if len(parts) == 1 else parts
+
+
+def _scene_ids_of_task(env_id: str, split: str) -> list[int] | None:
+    """The scene ids of ``split`` for sbp-rl's tasks; ``None`` for a task without scene ids."""
+    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
+
+    table: dict[str, Callable[[str], Sequence[int]]] = {
+        "SequentialPickPlace-v1": lambda s: range(TABLETOP_NUM_SCENES[s]),
+        "OutOfViewPick-v1": lambda s: ROOM_SPLITS[s],
+    }
+    if env_id not in table:
+        return None
+    try:
+        return [int(i) for i in table[env_id](split)]
+    except KeyError as err:
+        raise ConfigError(f"{env_id} has no scene split {split!r}") from err
+
+
+def shared_text_encoder(cfg: DictConfig) -> Any:
+    """One text model for every env of this process (online oracle mapping), else ``None``."""
+    if cfg.mapping.mode != "online":
+        return None
+    from sbp_rl.modules.text import TextEncoder
+
+    return TextEncoder()
+
+
+def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
+    """Evaluation name -> task split: ``id`` is the training split, ``ood`` the novel one.
+
+    ``ood`` is there only when the run evaluates and the task has splits (``env.split``).
+    """
+    splits: dict[str, str | None] = {"id": cfg.env.split}
+    evaluates = cfg.eval.at_end or cfg.eval.interval_frames
+    if evaluates and cfg.env.split is not None and cfg.eval.ood_split:
+        splits["ood"] = cfg.eval.ood_split
+    return splits
+
+
+def map_priors(cfg: DictConfig, split: str | None) -> str | dict[int, str] | None:
+    """The prior map files of ``split``: one path (task without scene ids) or ``{scene_id: path}``."""
+    m = cfg.mapping
+    if m.mode == "none" or m.map_dir is None:
+        return None
+    folder = Path(to_absolute_path(m.map_dir))
+    split_name = split if split is not None else "train"
+    ids = list(m.scene_ids) if m.scene_ids is not None else None
+    fixed = OmegaConf.select(cfg, "env.kwargs.scene_id", default=None)
+    if ids is None and fixed is not None:
+        ids = [int(fixed)]
+    per_scene = ids is not None or _scene_ids_of_task(cfg.env.env_id, split_name) is not None
+    if ids is None:
+        ids = _scene_ids_of_task(cfg.env.env_id, split_name)
+    if not per_scene:
+        return str(folder / m.map_file.format(split=split_name, scene_id=0))
+    return {int(i): str(folder / m.map_file.format(split=split_name, scene_id=int(i))) for i in ids}
+
+
+def grid_config(cfg: DictConfig):
+    """The :class:`~sbp_rl.modules.hash_grid.GridConfig` of ``mapping.grid``."""
+    from sbp_rl.modules.hash_grid import GridConfig
+
+    g = cfg.mapping.grid
+    try:
+        return GridConfig.from_dict(
+            {
+                "bounds_min": list(g.bounds_min),
+                "bounds_max": list(g.bounds_max),
+                "resolutions": list(g.resolutions),
+                "features_per_level": g.features_per_level,
+                "hashed": g.hashed,
+                "table_size": g.table_size,
+            }
+        )
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"mapping.grid: {err}") from err
+
+
+def encoder_identity(cfg: DictConfig) -> tuple[str, int]:
+    """Name and embedding size of the patch encoder of ``mapping.encoder`` (nothing is loaded)."""
+    from sbp_rl.modules.text import TextEncoder
+
+    if cfg.mapping.encoder.type != "oracle":
+        raise ConfigError(
+            f"mapping.encoder.type must be 'oracle' (the only encoder that needs no image model "
+            f"weights), got {cfg.mapping.encoder.type!r}"
+        )
+    text = TextEncoder()
+    return f"oracle-semantic/{text.name}", text.embed_dim
+
+
+def make_decoder(cfg: DictConfig) -> nn.Module:
+    """The frozen decoder ``D_theta``: from ``mapping.decoder.path``, else seeded random weights.
+
+    The same config gives the same weights in every process (workers build their own copy).
+    """
+    from sbp_rl.modules.decoder import LatentDecoder
+
+    grid = grid_config(cfg)
+    _, embed_dim = encoder_identity(cfg)
+    d = cfg.mapping.decoder
+    latent_dim = grid.features_per_level * len(grid.resolutions)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(d.seed)
+        decoder = LatentDecoder(latent_dim, embed_dim, d.hidden_dim, d.num_layers)
+    if d.path is not None:
+        path = Path(to_absolute_path(d.path))
+        if not path.is_file():
+            raise ConfigError(f"mapping.decoder.path: no decoder file at {str(path)!r}")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            decoder.load_state_dict(state)
+        except RuntimeError as err:
+            raise ConfigError(
+                f"mapping.decoder.path {str(path)!r} does not fit LatentDecoder(in={latent_dim}, "
+                f"out={embed_dim}, hidden={d.hidden_dim}, layers={d.num_layers}) from mapping.grid, "
+                f"mapping.encoder and mapping.decoder: {err}"
+            ) from err
+    decoder.requires_grad_(False)
+    return decoder.eval()
+
+
+def _check_maps(cfg: DictConfig, decoder: nn.Module) -> None:
+    from sbp_rl.mapping.map_file import MapFileError, load_map
+
+    grid = grid_config(cfg)
+    name, embed_dim = encoder_identity(cfg)
+    expect = {
+        **grid.to_dict(),
+        "encoder_name": name,
+        "embed_dim": embed_dim,
+        "decoder_fingerprint": decoder.fingerprint(),
+    }
+    for split in dict.fromkeys(eval_splits(cfg).values()):
+        priors = map_priors(cfg, split)
+        paths = [priors] if isinstance(priors, str) else list((priors or {}).values())
+        missing = [p for p in paths if not Path(p).is_file()]
+        if missing:
+            shown = ", ".join(repr(p) for p in missing[:3])
+            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+            raise ConfigError(
+                f"mapping.map_dir: missing map file {shown}{more} ({len(missing)} of {len(paths)} "
+                f"scenes of split {split or 'train'!r}; files follow mapping.map_file="
+                f"{cfg.mapping.map_file!r})"
+            )
+        for path in paths:
+            try:
+                load_map(path, expect=expect)
+            except MapFileError as err:
+                raise ConfigError(
+                    f"mapping.map_dir: {err} (the grid comes from mapping.grid, the decoder from "
+                    "mapping.decoder, the encoder from mapping.encoder)"
+                ) from err
+
+
+def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
+    """A checkpoint file, or the latest checkpoint of a folder; ``what`` names the config key."""
+    path = Path(to_absolute_path(str(path)))
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is None:
+            raise ConfigError(f"{what}: no checkpoint file in folder {str(path)!r}")
+        return latest
+    if not path.is_file():
+        raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
+    return path
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Raise :class:`ConfigError` naming the first problem of ``cfg`` (no env is built).
+
+    Also checks every prior map file (present, and matching the grid, the encoder and the
+    decoder) and the stage-1 checkpoint of stage 2.
+    """
+    m, c = cfg.mapping, cfg.collector
+    if m.mode not in MAP_MODES:
+        raise ConfigError(f"mapping.mode must be one of {MAP_MODES}, got {m.mode!r}")
+    stage = cfg.curriculum.stage
+    if stage not in (1, 2):
+        raise ConfigError(f"curriculum.stage must be 1 or 2, got {stage!r}")
+    if stage == 1 and m.mode != "none":
+        raise ConfigError(
+            f"curriculum.stage=1 trains with a zero map token (no map is read), but mapping.mode="
+            f"{m.mode!r} would build one for nothing: set mapping.mode=none, or curriculum.stage=2"
+        )
+    if stage == 2:
+        if m.mode == "none":
+            raise ConfigError(
+                "curriculum.stage=2 feeds the map token to the policy: set mapping.mode=offline or online"
+            )
+        if cfg.curriculum.init_from is None and not cfg.checkpoint.resume:
+            raise ConfigError(
+                "curriculum.stage=2 fine-tunes a stage-1 policy: set curriculum.init_from to a "
+                "stage-1 checkpoint file or checkpoint folder"
+            )
+        if cfg.curriculum.init_from is not None:
+            resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from")
+    if m.mode == "offline" and m.map_dir is None:
+        raise ConfigError("mapping.mode=offline reads prior maps: set mapping.map_dir")
+    if m.update_every < 1 or m.steps_per_update < 1:
+        raise ConfigError("mapping.update_every and mapping.steps_per_update must be >= 1")
+    if c.backend not in ("single", "multi"):
+        raise ConfigError(f"collector.backend must be 'single' or 'multi', got {c.backend!r}")
+    if c.backend == "multi":
+        if cfg.env.sim_backend == "gpu" or cfg.env.num_envs != 1:
+            raise ConfigError(
+                "collector.backend=multi runs one CPU env per worker: set env.num_envs=1 and "
+                "env.sim_backend=cpu (on GPU use collector.backend=single with a batched env)"
+            )
+        if c.num_workers < 1 or c.frames_per_batch % c.num_workers:
+            raise ConfigError(
+                f"collector.frames_per_batch={c.frames_per_batch} must split evenly over "
+                f"collector.num_workers={c.num_workers}"
+            )
+    if c.frames_per_batch < 1 or c.total_frames < c.frames_per_batch:
+        raise ConfigError(
+            f"collector.total_frames ({c.total_frames}) must be >= collector.frames_per_batch "
+            f"({c.frames_per_batch}) >= 1"
+        )
+    mbs = cfg.loss.mini_batch_size
+    if mbs < 1 or c.frames_per_batch % mbs:
+        raise ConfigError(
+            f"loss.mini_batch_size={mbs} must divide collector.frames_per_batch={c.frames_per_batch}"
+        )
+    if cfg.model.use_image and cfg.env.obs_mode not in IMAGE_OBS_MODES:
+        raise ConfigError(
+            f"model.use_image=true needs a camera frame every step, which env.obs_mode="
+            f"{cfg.env.obs_mode!r} does not give: set env.obs_mode=rgb (or rgb+depth+segmentation "
+            "with mapping.mode=online, which then reuses the frames)"
+        )
+    if cfg.model.map_token.aggregator not in ("pointnet", "point_transformer"):
+        raise ConfigError(
+            "model.map_token.aggregator must be 'pointnet' or 'point_transformer', got "
+            f"{cfg.model.map_token.aggregator!r}"
+        )
+    if cfg.model.distribution not in ("tanh_normal", "normal"):
+        raise ConfigError(
+            f"model.distribution must be tanh_normal or normal, got {cfg.model.distribution!r}"
+        )
+    if cfg.logger.backend not in (None, "", "csv", "wandb", "tensorboard"):
+        raise ConfigError(
+            f"logger.backend must be csv, wandb, tensorboard or empty, got {cfg.logger.backend!r}"
+        )
+    if (cfg.eval.at_end or cfg.eval.interval_frames) and (
+        not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1
+    ):
+        raise ConfigError("eval.seeds must be non-empty and eval.episodes_per_seed >= 1")
+    if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
+        raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
+    if m.mode != "none":
+        grid_config(cfg)
+        decoder = make_decoder(cfg)
+        if m.map_dir is not None:
+            _check_maps(cfg, decoder)
+
+
+def check_resume(cfg: DictConfig, saved: Mapping[str, Any], path: Path) -> None:
+    """Raise :class:`ConfigError` if ``cfg`` differs from the checkpoint's config where it matters."""
+    now = OmegaConf.to_container(cfg, resolve=True)
+    diffs = []
+
+    def walk(a: Any, b: Any, prefix: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        elif a != b:
+            diffs.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
+
+    for group in RESUME_GROUPS:
+        walk(saved["config"].get(group), now.get(group), group)
+    if diffs:
+        raise ConfigError(
+            f"checkpoint.resume=true: {str(path)!r} was written with another config: "
+            + "; ".join(diffs)
+        )
+
+
+# ------------------------------------------------------------------------------------------------
+# Environment
+# ------------------------------------------------------------------------------------------------
+
+
+def state_keys(cfg_model: Mapping[str, Any], observation_keys: Sequence[NestedKey]) -> list:
+    """The entries concatenated into ``"proprio"`` (see ``model.state_keys``)."""
+    if cfg_model["state_keys"] is not None:
+        return [nested_key(k) for k in cfg_model["state_keys"]]
+    if "observation" in observation_keys:
+        return ["observation"]
+    return [_keys.QPOS, _keys.QVEL]
+
+
+def make_env(
+    cfg_env: Mapping[str, Any],
+    cfg_mapping: Mapping[str, Any],
+    cfg_model: Mapping[str, Any],
+    split: str | None,
+    priors: str | dict[int, str] | None,
+    device: str | None = None,
+    text_encoder: Any = None,
+) -> TransformedEnv:
+    """ManiSkillEnv with the recipe's transforms: step counter, episode reward, proprio, map.
+
+    Plain dicts in, so that the factory pickles into collector workers
+    (``functools.partial(make_env, ...)``). ``text_encoder`` (a
+    :class:`~sbp_rl.modules.text.TextEncoder`) lets the envs of one process share the text model
+    of the oracle patch encoder; it pickles without its weights, so each worker loads its own.
+
+    Transforms, in order: :class:`~torchrl.envs.StepCounter`, :class:`~torchrl.envs.RewardSum`,
+    :class:`~torchrl.envs.CatTensors` of the state keys into ``"proprio"``, then (map modes
+    offline / online) :class:`~sbp_rl.transforms.LatentMapTransform` and an
+    :class:`~torchrl.envs.ExcludeTransform` of the depth and segmentation images it consumed.
+    """
+    from sbp_rl.envs import ManiSkillEnv
+
+    kwargs = dict(cfg_env["kwargs"] or {})
+    kwargs["reward_mode"] = cfg_env["reward_mode"]
+    size = cfg_env["camera_size"]
+    kwargs["sensor_configs"] = {"width": size, "height": size}
+    if cfg_env["max_episode_steps"] is not None:
+        kwargs["max_episode_steps"] = cfg_env["max_episode_steps"]
+    if split is not None:
+        kwargs["split"] = split
+    base = ManiSkillEnv(
+        cfg_env["env_id"],
+        num_envs=cfg_env["num_envs"],
+        obs_mode=cfg_env["obs_mode"],
+        control_mode=cfg_env["control_mode"],
+        sim_backend=cfg_env["sim_backend"],
+        device=device,
+        **kwargs,
+    )
+    observation_keys = list(base.observation_spec.keys(True, True))
+    keys = state_keys(cfg_model, observation_keys)
+    missing = [k for k in keys if k not in observation_keys]
+    if missing:
+        base.close()
+        raise ConfigError(
+            f"model.state_keys: {missing} not in the observation of {cfg_env['env_id']} with "
+            f"obs_mode={cfg_env['obs_mode']!r}; it has {observation_keys}"
+        )
+    transforms = [
+        StepCounter(),
+        RewardSum(),
+        CatTensors(in_keys=keys, out_key=_keys.PROPRIO, del_keys=False, sort=False),
+    ]
+    if cfg_mapping["mode"] != "none":
+        transforms.append(_map_transform(base, cfg_mapping, priors, observation_keys, text_encoder))
+        drop = [
+            k
+            for k in observation_keys
+            if isinstance(k, tuple)
+            and k[0] == _keys.SENSOR_DATA
+            and k[-1] in (_keys.DEPTH, _keys.SEGMENTATION)
+        ]
+        if drop:
+            transforms.append(ExcludeTransform(*drop))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
+    from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+    from sbp_rl.transforms import LatentMapTransform
+
+    cfg = OmegaConf.create({"mapping": dict(cfg_mapping)})
+    if isinstance(priors, dict):
+        scene_key = next((k for k in (_keys.SCENE_ID, "scene_id") if k in observation_keys), None)
+        if scene_key is None:
+            base.close()
+            raise ConfigError(
+                f"per-scene prior maps need the scene id, which {base.env_id} with obs_mode="
+                f"{base.obs_mode!r} does not expose: use env.obs_mode=state_dict (or an image mode)"
+            )
+    else:
+        scene_key = _keys.SCENE_ID
+    encoder = None
+    if cfg_mapping["mode"] == "online":
+        enc = cfg_mapping["encoder"]
+        encoder = OracleSemanticEncoder.from_segmentation_id_map(
+            base.unwrapped.segmentation_id_map,
+            patch_size=enc["patch_size"],
+            pooling=enc["pooling"],
+            text_encoder=text_encoder,
+        )
+    return LatentMapTransform(
+        grid_config(cfg),
+        make_decoder(cfg),
+        encoder,
+        cameras=base.camera_names,
+        update_every=cfg_mapping["update_every"],
+        steps_per_update=cfg_mapping["steps_per_update"],
+        lr=cfg_mapping["lr"],
+        mode=cfg_mapping["mode"],
+        priors=priors,
+        pause_while_grasped=cfg_mapping["pause_while_grasped"],
+        scene_key=scene_key,
+    )
+
+
+def env_factory(
+    cfg: DictConfig, split: str | None, text_encoder: Any = None
+) -> Callable[[], EnvBase]:
+    """A picklable zero-argument factory of the recipe's env for ``split`` (see :func:`make_env`)."""
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    return functools.partial(
+        make_env,
+        plain["env"],
+        plain["mapping"],
+        plain["model"],
+        split,
+        map_priors(cfg, split),
+        None,
+        text_encoder,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Models
+# ------------------------------------------------------------------------------------------------
+
+
+def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
+    """The policy's named parts plus the actor (policy operator) and critic (value operator).
+
+    ``parts`` is an :class:`~torch.nn.ModuleDict` (``image``, ``task``, ``map_token`` in stage 2,
+    ``fusion``, ``actor``, ``critic``) whose state-dict names do not depend on the stage, so a
+    stage-1 checkpoint loads into a stage-2 model (only ``map_token.*`` is new there).
+    """
+    from sbp_rl.modules.fusion import GatedMapFusion
+    from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
+    from sbp_rl.modules.map_token import make_map_token_module
+    from sbp_rl.modules.ppo_heads import make_ppo_actor_critic
+    from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
+
+    mc = cfg.model
+    spec = env.observation_spec
+    keys = list(spec.keys(True, True))
+    parts = nn.ModuleDict()
+    feature_keys: list[NestedKey] = []
+    feature_dims: list[int] = []
+    if mc.use_image:
+        camera = mc.camera if mc.camera is not None else env.base_env.camera_names[0]
+        image_key = _keys.camera_key(camera, _keys.RGB)
+        if image_key not in keys:
+            raise ConfigError(
+                f"model.camera: no image {image_key} in the observation; cameras: "
+                f"{env.base_env.camera_names}"
+            )
+        cnn = SmallCNN(mc.image.out_dim, list(mc.image.channels), device=device)
+        parts["image"] = make_image_encoder_module(cnn, camera)
+        feature_keys.append(_keys.IMAGE_FEATURES)
+        feature_dims.append(cnn.get_out_dim())
+    feature_keys.append(_keys.PROPRIO)
+    feature_dims.append(spec[_keys.PROPRIO].shape[-1])
+    if mc.task_embedding.dim > 0:
+        task_key = nested_key(mc.task_embedding.key)
+        if task_key not in keys:
+            raise ConfigError(
+                f"model.task_embedding.key: no {task_key} in the observation (obs_mode "
+                f"{cfg.env.obs_mode!r}); set model.task_embedding.dim=0 or another key"
+            )
+        emb = TaskEmbedding(mc.task_embedding.num_tasks, mc.task_embedding.dim, device=device)
+        parts["task"] = make_task_embedding_module(emb, in_key=task_key)
+        feature_keys.append(_keys.TASK_EMBEDDING)
+        feature_dims.append(emb.get_out_dim())
+    token = mc.map_token
+    if cfg.curriculum.stage == 2:
+        parts["map_token"] = make_map_token_module(_map_token_encoder(cfg, device))
+    parts["fusion"] = GatedMapFusion(
+        token.dim,
+        feature_dims,
+        feature_keys=feature_keys,
+        zero_token=cfg.curriculum.stage == 1,
+        gate_bias=token.gate_bias,
+        device=device,
+    )
+    encoder = TensorDictSequential(*parts.values())
+    avo = make_ppo_actor_critic(
+        encoder,
+        parts["fusion"].get_out_dim(),
+        env.action_spec_unbatched,
+        hidden_dim=mc.hidden_dim,
+        num_layers=mc.num_layers,
+        distribution=mc.distribution,
+        device=device,
+    )
+    parts["actor"] = avo.get_policy_head()
+    parts["critic"] = avo.get_value_head()
+    return parts, avo.get_policy_operator(), avo.get_value_operator()
+
+
+def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
+    from sbp_rl.modules.aggregators import PointNetAggregator
+    from sbp_rl.modules.attention_pool import AttentionPool
+    from sbp_rl.modules.map_token import MapTokenEncoder
+    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+
+    token = cfg.model.map_token
+    decoder = make_decoder(cfg).to(device)
+    k = decoder.out_dim
+    if token.aggregator == "pointnet":
+        agg = PointNetAggregator(
+            k, token.pointnet.out_dim, list(token.pointnet.hidden_dims), device=device
+        )
+        width = token.pointnet.out_dim
+    else:
+        pt = token.point_transformer
+        agg = PointTransformerAggregator(
+            k, list(pt.dims), list(pt.num_samples), pt.num_neighbors, device=device
+        )
+        width = pt.dims[-1]
+    pool = AttentionPool(width, token.num_heads, out_dim=token.dim, device=device)
+    return MapTokenEncoder(decoder, agg, pool)
+
+
+def load_stage1(parts: nn.ModuleDict, path: Path) -> None:
+    """Load a stage-1 checkpoint's policy into a stage-2 model: all but the new map-token module."""
+    state = load_checkpoint(path)
+    if state.get("stage") != 1:
+        warnings.warn(
+            f"curriculum.init_from {str(path)!r} is a stage-{state.get('stage')} checkpoint, not stage 1",
+            stacklevel=2,
+        )
+    try:
+        result = parts.load_state_dict(state["model"], strict=False)
+    except RuntimeError as err:
+        raise ConfigError(
+            f"curriculum.init_from {str(path)!r} does not fit this model (compare the model group "
+            f"with the stage-1 run's): {err}"
+        ) from err
+    missing = [k for k in result.missing_keys if not k.startswith("map_token.")]
+    if missing or result.unexpected_keys:
+        raise ConfigError(
+            f"curriculum.init_from {str(path)!r} does not fit this model: missing {missing}, "
+            f"unexpected {result.unexpected_keys}"
+        )
+
+
+def trainable(parts: nn.Module) -> list[nn.Parameter]:
+    """Parameters that PPO trains (the frozen decoder is left out)."""
+    return [p for p in parts.parameters() if p.requires_grad]
+
+
+# ------------------------------------------------------------------------------------------------
+# Collector
+# ------------------------------------------------------------------------------------------------
+
+
+def make_collector(
+    cfg: DictConfig,
+    policy: nn.Module,
+    total_frames: int,
+    policy_device: torch.device | None,
+    storing_device: torch.device,
+    text_encoder: Any = None,
+):
+    """A ``Collector`` (one process or one batched GPU env) or a ``MultiSyncCollector``."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    c = cfg.collector
+    split = cfg.env.split
+    common = {
+        "frames_per_batch": c.frames_per_batch,
+        "total_frames": total_frames,
+        "device": policy_device,
+        "storing_device": storing_device,
+        "auto_register_policy_transforms": False,
+    }
+    if c.backend == "single":
+        return Collector(env_factory(cfg, split, text_encoder), policy, **common)
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    return MultiSyncCollector(
+        [env_factory(cfg, split, text_encoder)] * c.num_workers,
+        policy,
+        cat_results="stack",
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        **common,
+    )
+
+
+def batch_seed(seed: int, iteration: int) -> int:
+    """The env / exploration seed of batch ``iteration`` (independent streams per batch)."""
+    return int(np.random.SeedSequence([int(seed), int(iteration)]).generate_state(1)[0])
+
+
+def reseed(collector, seed: int, single: bool) -> None:
+    """Reseed every env of the collector and the exploration noise, then reset the envs."""
+    torch.manual_seed(seed)
+    collector.set_seed(seed)
+    if single:  # MultiSyncCollector.set_seed resets its workers itself (and seeds their torch RNG)
+        collector.reset()
+
+
+# ------------------------------------------------------------------------------------------------
+# Evaluation
+# ------------------------------------------------------------------------------------------------
+
+
+def evaluate(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    env: EnvBase,
+    seeds: Sequence[int],
+    episodes_per_seed: int,
+    max_steps: int,
+) -> dict[str, float]:
+    """Success rate and episode reward of ``policy``, averaged over seeds x episodes (x sub-envs).
+
+    The policy acts deterministically (:class:`ExplorationType.DETERMINISTIC`); each sub-env
+    counts its first episode after each reset. The global RNG is restored afterwards, so that
+    evaluating never changes the training run.
+
+    Returns:
+        dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
+        step), ``reward`` (episode return), ``episode_length``, ``episodes``.
+    """
+    rewards, once, at_end, lengths = [], [], [], []
+    with (
+        torch.random.fork_rng(devices=[]),
+        torch.no_grad(),
+        set_exploration_type(ExplorationType.DETERMINISTIC),
+    ):
+        for seed in seeds:
+            torch.manual_seed(seed)
+            env.set_seed(int(seed))
+            for _ in range(episodes_per_seed):
+                stats = _episode(policy, env, max_steps)
+                rewards.append(stats[0])
+                once.append(stats[1])
+                at_end.append(stats[2])
+                lengths.append(stats[3])
+    cat = lambda xs: torch.cat(xs).float()  # noqa: E731
+    return {
+        "success_once": cat(once).mean().item(),
+        "success_at_end": cat(at_end).mean().item(),
+        "reward": cat(rewards).mean().item(),
+        "episode_length": cat(lengths).mean().item(),
+        "episodes": int(cat(rewards).numel()),
+    }
+
+
+def _episode(policy, env: EnvBase, max_steps: int):
+    td = env.reset()
+    n = max(1, env.batch_size.numel())
+    device = td.device if td.device is not None else torch.device("cpu")
+    ret = torch.zeros(n, device=device)
+    length = torch.zeros(n, device=device)
+    once = torch.zeros(n, dtype=torch.bool, device=device)
+    at_end = torch.zeros(n, dtype=torch.bool, device=device)
+    finished = torch.zeros(n, dtype=torch.bool, device=device)
+    for _ in range(max_steps):
+        td = policy(td)
+        td, td_next = env.step_and_maybe_reset(td)
+        nxt = td["next"]
+        active = ~finished
+        ret += nxt["reward"].reshape(n) * active
+        length += active
+        success = nxt.get("success", torch.zeros_like(once)).reshape(n).bool()
+        once |= success & active
+        done = nxt["done"].reshape(n)
+        at_end = torch.where(done & active, success, at_end)
+        finished |= done
+        if finished.all():
+            break
+        td = td_next
+    return ret.cpu(), once.cpu(), at_end.cpu(), length.cpu()
+
+
+def random_policy(env: EnvBase) -> Callable[[TensorDictBase], TensorDictBase]:
+    """A uniform random policy over the env's action spec (the ER / SR baseline)."""
+    from torchrl.envs.utils import RandomPolicy
+
+    return RandomPolicy(env.full_action_spec)
+
+
+# ------------------------------------------------------------------------------------------------
+# Run outputs
+# ------------------------------------------------------------------------------------------------
+
+
+def make_logger(cfg: DictConfig, state: Mapping[str, Any] | None = None):
+    """The TorchRL logger of ``logger.backend`` (``None`` when empty); ``state`` resumes one."""
+    from torchrl.record.loggers import generate_exp_name, get_logger
+
+    if not cfg.logger.backend:
+        return None
+    name = generate_exp_name(
+        "PPO", f"{cfg.logger.exp_name}_{cfg.env.env_id}_stage{cfg.curriculum.stage}"
+    )
+    wandb_kwargs = {
+        "offline": cfg.logger.offline,
+        "project": cfg.logger.project,
+        "group": cfg.logger.group,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    return get_logger(
+        cfg.logger.backend,
+        logger_name="ppo_logging",
+        experiment_name=name,
+        state_dict=state,
+        wandb_kwargs=wandb_kwargs,
+    )
+
+
+def episode_stats(data: TensorDictBase) -> dict[str, float]:
+    """``train/`` statistics of the episodes that ended in a collected batch."""
+    done = data["next", "done"]
+    if not done.any():
+        return {}
+    out = {
+        "train/reward": data["next", "episode_reward"][done].mean().item(),
+        "train/episode_length": data["next", "step_count"][done].float().mean().item(),
+        "train/episodes": int(done.sum().item()),
+    }
+    if "success" in data["next"].keys():
+        out["train/success_at_end"] = (
+            data["next", "success"].unsqueeze(-1)[done].float().mean().item()
+        )
+    return out

@@ -1,0 +1,248 @@
+"""The PPO recipe end to end through Hydra: both curriculum stages, maps, exact resume, config errors.
+
+Runs ``python recipes/ppo/ppo.py key=value ...`` in subprocesses with tiny overrides (TorchRL's
+recipe smoke-test pattern), on SequentialPickPlace-v1 with 20-step episodes.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.mapping.map_file import save_map
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import HashGridMap
+
+pytestmark = pytest.mark.maniskill
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPE_DIR = ROOT / "recipes" / "ppo"
+RECIPE = RECIPE_DIR / "ppo.py"
+
+TINY = [
+    "env.env_id=SequentialPickPlace-v1",
+    "env.obs_mode=state_dict",
+    "env.split=train",
+    "env.max_episode_steps=20",
+    "collector.total_frames=80",
+    "collector.frames_per_batch=40",
+    "loss.mini_batch_size=20",
+    "loss.ppo_epochs=2",
+    "model.hidden_dim=32",
+    "model.num_layers=1",
+    "model.map_token.dim=8",
+    "model.map_token.pointnet.hidden_dims=[16]",
+    "model.map_token.pointnet.out_dim=16",
+    "model.map_token.num_heads=2",
+    "model.task_embedding.dim=4",
+    "mapping.grid.bounds_min=[-0.4,-0.5,0.0]",
+    "mapping.grid.bounds_max=[0.4,0.5,0.4]",
+    "mapping.grid.resolutions=[0.2]",
+    "mapping.grid.features_per_level=4",
+    "mapping.decoder.hidden_dim=16",
+    "mapping.decoder.num_layers=2",
+    "mapping.steps_per_update=2",
+    "mapping.update_every=5",
+    "mapping.encoder.patch_size=16",
+    "eval.at_end=false",
+    "logger.progress_bar=false",
+]
+"""Overrides that make a run take seconds: 2 iterations of 40 frames."""
+
+
+def run_recipe(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(
+        [sys.executable, str(RECIPE), f"hydra.run.dir={run_dir}", *TINY, *overrides],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "HYDRA_FULL_ERROR": "1"},
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def load_utils():
+    spec = importlib.util.spec_from_file_location("ppo_recipe_utils", RECIPE_DIR / "utils.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def tiny_cfg(*overrides: str):
+    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
+        return compose("config", overrides=[*TINY, *overrides])
+
+
+def write_maps(utils, cfg, root: Path, decoder=None) -> None:
+    """One small prior map file per train and OOD scene, fitted to ``decoder`` (default: the config's)."""
+    grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
+    grid.mark_observed(torch.tensor([[0.0, 0.0, 0.05], [0.1, 0.2, 0.1]]))
+    name, dim = utils.encoder_identity(cfg)
+    sparse = grid.export_sparse(0)
+    decoder = utils.make_decoder(cfg) if decoder is None else decoder
+    for split, n in (("train", 100), ("ood", 20)):
+        for i in range(n):
+            path = root / split / f"scene_{i:03d}.pt"
+            save_map(path, sparse, encoder_name=name, embed_dim=dim, decoder=decoder)
+
+
+def final_state(run_dir: Path) -> dict:
+    return load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))
+
+
+def csv_rows(run_dir: Path, metric: str) -> list[str]:
+    (exp,) = (run_dir / "ppo_logging").iterdir()
+    return (exp / "scalars" / f"{metric}.csv").read_text().split()
+
+
+@pytest.fixture(scope="module")
+def stage1(tmp_path_factory) -> Path:
+    """A stage-1 run (no map, zero token) of 2 iterations: the reference of the resume test."""
+    run_dir = tmp_path_factory.mktemp("stage1")
+    run_recipe(run_dir)
+    return run_dir
+
+
+def test_stage1_run_writes_config_logs_and_checkpoints(stage1):
+    state = final_state(stage1)
+    assert state["stage"] == 1 and state["iteration"] == 2 and state["collected_frames"] == 80
+    assert state["final"] is True
+    assert not any(k.startswith("map_token.") for k in state["model"])
+    assert (stage1 / ".hydra" / "config.yaml").is_file()
+    assert [p.name for p in (stage1 / "checkpoints").iterdir()] != []
+    rows = csv_rows(stage1, "train/loss_objective")
+    assert [r.split(",")[0] for r in rows] == ["40", "80"]
+    assert len(csv_rows(stage1, "time/fps")) == 2
+
+
+def test_resume_continues_identically(stage1, tmp_path):
+    run_recipe(tmp_path, "collector.total_frames=40")
+    assert final_state(tmp_path)["iteration"] == 1
+    run_recipe(tmp_path, "checkpoint.resume=true")
+    resumed, reference = final_state(tmp_path), final_state(stage1)
+    assert resumed["iteration"] == 2 and resumed["collected_frames"] == 80
+    for key, value in reference["model"].items():
+        torch.testing.assert_close(resumed["model"][key], value, rtol=0, atol=0, msg=key)
+    assert csv_rows(tmp_path, "train/loss_objective") == csv_rows(stage1, "train/loss_objective")
+    assert csv_rows(tmp_path, "train/reward") == csv_rows(stage1, "train/reward")
+
+
+def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
+    utils = load_utils()
+    maps = tmp_path / "maps"
+    write_maps(utils, tiny_cfg(), maps)
+    run_dir = tmp_path / "run"
+    overrides = [
+        "curriculum.stage=2",
+        f"curriculum.init_from={stage1 / 'checkpoints'}",
+        "mapping.mode=online",
+        f"mapping.map_dir={maps}",
+        "collector.backend=multi",
+        "collector.total_frames=40",
+        "eval.at_end=true",
+        "eval.seeds=[7]",
+        "eval.episodes_per_seed=1",
+        "eval.random_baseline=true",
+    ]
+    run_recipe(run_dir, *overrides)
+    state = final_state(run_dir)
+    assert state["stage"] == 2
+    stage1_model = final_state(stage1)["model"]
+    assert any(k.startswith("map_token.") for k in state["model"])
+    assert set(stage1_model) < set(state["model"])
+    gate = float(csv_rows(run_dir, "train/map_gate")[0].split(",")[1])
+    assert 0.0 < gate < 0.1  # the gate starts nearly closed
+    observed = float(csv_rows(run_dir, "train/map_observed")[0].split(",")[1])
+    assert observed > 0.0  # the priors mark vertices as observed
+    result = json.loads((run_dir / "eval.json").read_text())
+    for split in ("id", "ood"):
+        for name in ("success_once", "success_at_end", "reward"):
+            assert f"eval/{split}/{name}" in result
+            assert f"eval/{split}/random/{name}" in result
+        assert result[f"eval/{split}/episodes"] == 1
+
+
+def test_stage1_weights_load_into_stage2(stage1, tmp_path):
+    utils = load_utils()
+    cfg = tiny_cfg("curriculum.stage=2", "mapping.mode=online")
+    env = utils.env_factory(cfg, "train")()
+    try:
+        parts, actor, critic = utils.make_ppo_models(cfg, env, torch.device("cpu"))
+        path = latest_checkpoint(stage1 / "checkpoints")
+        utils.load_stage1(parts, path)
+        saved = load_checkpoint(path)["model"]
+        for key, value in parts.state_dict().items():
+            if key.startswith("map_token."):
+                assert key not in saved
+            else:
+                torch.testing.assert_close(value, saved[key], rtol=0, atol=0, msg=key)
+        td = actor(env.reset())
+        assert td["action"].shape == env.action_spec.shape
+        assert td["map_token"].shape == (8,)
+    finally:
+        env.close()
+
+
+def test_unknown_key_fails_before_any_work(tmp_path):
+    proc = run_recipe(tmp_path, "collector.frames_per_batc=10", check=False)
+    assert proc.returncode != 0
+    assert "frames_per_batc" in proc.stderr
+    assert not (tmp_path / "checkpoints").exists()
+
+
+def test_missing_map_file_fails_before_any_work(tmp_path):
+    utils = load_utils()
+    maps = tmp_path / "maps"
+    write_maps(utils, tiny_cfg(), maps)
+    (maps / "ood" / "scene_013.pt").unlink()
+    (tmp_path / "stage1.pt").write_bytes(b"")  # never read: the map check fails first
+    run_dir = tmp_path / "run"
+    proc = run_recipe(
+        run_dir,
+        "curriculum.stage=2",
+        f"curriculum.init_from={tmp_path / 'stage1.pt'}",
+        "mapping.mode=offline",
+        f"mapping.map_dir={maps}",
+        "eval.at_end=true",
+        check=False,
+    )
+    assert proc.returncode != 0
+    assert "scene_013.pt" in proc.stderr and "missing map file" in proc.stderr
+    assert not (run_dir / "checkpoints").exists()
+
+
+def test_config_errors_name_the_problem(tmp_path):
+    utils = load_utils()
+    maps = tmp_path / "maps"
+    other = LatentDecoder(4, 384, hidden_dim=16, num_layers=2)
+    write_maps(utils, tiny_cfg(), maps, decoder=other)
+    (tmp_path / "stage1.pt").write_bytes(b"")
+    cases = {
+        "decoder_fingerprint": [
+            "curriculum.stage=2",
+            f"curriculum.init_from={tmp_path / 'stage1.pt'}",
+            "mapping.mode=offline",
+            f"mapping.map_dir={maps}",
+        ],
+        "curriculum.init_from": ["curriculum.stage=2", "mapping.mode=online"],
+        "mapping.mode=none": ["mapping.mode=online"],
+        "model.use_image": ["model.use_image=true"],
+        "loss.mini_batch_size": ["loss.mini_batch_size=30"],
+        "collector.num_workers": ["collector.backend=multi", "collector.num_workers=3"],
+        "mapping.mode must be": ["mapping.mode=sometimes"],
+    }
+    for needle, overrides in cases.items():
+        with pytest.raises(utils.ConfigError, match=needle.replace(".", r"\.")):
+            utils.check_config(tiny_cfg(*overrides))
