@@ -45,10 +45,10 @@ mapping:
     patch_size: 8              # pixels per patch side
     pooling: mean              # mean or majority over a patch's pixels
   decoder:                     # the frozen decoder D_theta, shared by the map and the policy's map token
-    path: null                 # state_dict file of a pre-trained LatentDecoder; null: random weights from seed
+    path: null                 # pre-trained decoder file (sbp_rl.mapping.decoder_file); null: random weights
     seed: 0                    # init seed when path is null (the same weights in every process)
-    hidden_dim: 240            # width of its hidden layers
-    num_layers: 3              # number of linear layers
+    hidden_dim: 240            # width of its hidden layers (path null; a file brings its own)
+    num_layers: 3              # number of linear layers (path null; a file brings its own)
 
 model:
   use_image: false             # image features E_I(o) from the policy camera (needs an rgb obs_mode)

@@ -148,31 +148,35 @@ def encoder_identity(cfg: DictConfig) -> tuple[str, int]:
 
 
 def make_decoder(cfg: DictConfig) -> nn.Module:
-    """The frozen decoder ``D_theta``: from ``mapping.decoder.path``, else seeded random weights.
+    """The frozen decoder ``D_theta``: from the decoder file ``mapping.decoder.path``, else seeded
+    random weights (``mapping.decoder.seed``), so that every process builds the same weights.
 
-    The same config gives the same weights in every process (workers build their own copy).
+    A decoder file (:func:`sbp_rl.mapping.decoder_file.save_decoder`) must decode latents of this
+    grid's size (``levels * features_per_level`` of ``mapping.grid``) into this encoder's space
+    (``mapping.encoder``); its own architecture replaces ``mapping.decoder.hidden_dim`` /
+    ``num_layers``. Whether the maps were fitted with it is checked by fingerprint.
     """
+    from sbp_rl.mapping.decoder_file import DecoderFileError, load_decoder
     from sbp_rl.modules.decoder import LatentDecoder
 
     grid = grid_config(cfg)
-    _, embed_dim = encoder_identity(cfg)
+    name, embed_dim = encoder_identity(cfg)
     d = cfg.mapping.decoder
     latent_dim = grid.features_per_level * len(grid.resolutions)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(d.seed)
-        decoder = LatentDecoder(latent_dim, embed_dim, d.hidden_dim, d.num_layers)
-    if d.path is not None:
+    if d.path is None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(d.seed)
+            decoder = LatentDecoder(latent_dim, embed_dim, d.hidden_dim, d.num_layers)
+    else:
         path = Path(to_absolute_path(d.path))
-        if not path.is_file():
-            raise ConfigError(f"mapping.decoder.path: no decoder file at {str(path)!r}")
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        expect = {"in_dim": latent_dim, "out_dim": embed_dim, "encoder_name": name}
         try:
-            decoder.load_state_dict(state)
-        except RuntimeError as err:
+            decoder = load_decoder(path, expect=expect)
+        except FileNotFoundError as err:
+            raise ConfigError(f"mapping.decoder.path: no decoder file at {str(path)!r}") from err
+        except DecoderFileError as err:
             raise ConfigError(
-                f"mapping.decoder.path {str(path)!r} does not fit LatentDecoder(in={latent_dim}, "
-                f"out={embed_dim}, hidden={d.hidden_dim}, layers={d.num_layers}) from mapping.grid, "
-                f"mapping.encoder and mapping.decoder: {err}"
+                f"mapping.decoder.path: {err} (expected from mapping.grid and mapping.encoder)"
             ) from err
     decoder.requires_grad_(False)
     return decoder.eval()

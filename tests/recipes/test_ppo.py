@@ -18,6 +18,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.mapping.map_file import save_map
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
@@ -229,13 +230,20 @@ def test_config_errors_name_the_problem(tmp_path):
     other = LatentDecoder(4, 384, hidden_dim=16, num_layers=2)
     write_maps(utils, tiny_cfg(), maps, decoder=other)
     (tmp_path / "stage1.pt").write_bytes(b"")
+    name, _ = utils.encoder_identity(tiny_cfg())
+    save_decoder(tmp_path / "decoder.pt", other, encoder_name=name)
+    save_decoder(tmp_path / "foreign.pt", other, encoder_name="dinov2_vits14")
+    offline = [
+        "curriculum.stage=2",
+        f"curriculum.init_from={tmp_path / 'stage1.pt'}",
+        "mapping.mode=offline",
+        f"mapping.map_dir={maps}",
+    ]
+    utils.check_config(tiny_cfg(*offline, f"mapping.decoder.path={tmp_path / 'decoder.pt'}"))
     cases = {
-        "decoder_fingerprint": [
-            "curriculum.stage=2",
-            f"curriculum.init_from={tmp_path / 'stage1.pt'}",
-            "mapping.mode=offline",
-            f"mapping.map_dir={maps}",
-        ],
+        "encoder_name": [*offline, f"mapping.decoder.path={tmp_path / 'foreign.pt'}"],
+        "no decoder file": [*offline, f"mapping.decoder.path={tmp_path / 'nothing.pt'}"],
+        "decoder_fingerprint": offline,
         "curriculum.init_from": ["curriculum.stage=2", "mapping.mode=online"],
         "mapping.mode=none": ["mapping.mode=online"],
         "model.use_image": ["model.use_image=true"],
