@@ -13,6 +13,7 @@ other processes kept busy meanwhile (timings with other > 0.2 are upper bounds).
 
     python benchmarks/hash_grid.py            # full run (a few minutes on 2 cores)
     python benchmarks/hash_grid.py --quick    # N = 256 and 4096, fewer repeats
+    python benchmarks/hash_grid.py --threads 1 --cpu-time   # on a busy shared machine
 """
 
 from __future__ import annotations
@@ -85,6 +86,9 @@ def timeit(
     return best
 
 
+CLOCK = time.perf_counter  # --cpu-time switches to time.process_time
+
+
 def _measure(fn: Callable[[], object], reps: int, warmup: int, budget_s: float):
     for _ in range(warmup):
         fn()
@@ -92,9 +96,9 @@ def _measure(fn: Callable[[], object], reps: int, warmup: int, budget_s: float):
     times = []
     busy0, own0, wall0 = _busy_jiffies(), _own_seconds(), time.perf_counter()
     for i in range(reps):
-        t = time.perf_counter()
+        t = CLOCK()
         fn()
-        times.append(time.perf_counter() - t)
+        times.append(CLOCK() - t)
         if i >= 2 and time.perf_counter() - wall0 > budget_s:
             break
     wall = time.perf_counter() - wall0
@@ -260,13 +264,26 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="N = 256, 4096; fewer repeats")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--only", default="", help="run configs whose name contains this")
+    parser.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="time with this process's CPU time instead of wall time: on a shared machine, "
+        "with --threads 1, it approximates the uncontended wall time",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    global CLOCK
+    if args.cpu_time:
+        CLOCK = time.process_time
     sizes = (256, 4096) if args.quick else (256, 4096, 65536)
     reps, warmup = (3, 1) if args.quick else (7, 2)
 
     bw = bandwidth()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cpus")
+    clock = "process CPU time" if args.cpu_time else "wall time"
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cpus, "
+        f"timed with {clock}"
+    )
     print(
         "memory bandwidth: copy {copy:.1f} GB/s (read+write), sum {sum:.1f} GB/s (read), "
         "fill {fill:.1f} GB/s (write)".format(**bw)

@@ -129,9 +129,9 @@ class RowSparseAdam(torch.optim.Optimizer):
                     m.index_copy_(0, rows, m_rows)
                     v.index_copy_(0, rows, v_rows)
                     update = _adam_update(m_rows, v_rows, t, lr, beta1, beta2, eps)
-                    param.index_add_(0, rows, update)
+                    param.index_copy_(0, rows, param.index_select(0, rows).add_(update))
                 else:
-                    g = grad.view(-1, c)
+                    g = grad.reshape(-1, c)
                     steps.add_(1)
                     m.lerp_(g, 1.0 - beta1)
                     v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
