@@ -6,7 +6,6 @@ in ``[0, 1]``) and give ``[..., F]`` features.
 
 from __future__ import annotations
 
-import importlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,6 +17,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from sbp_rl._keys import IMAGE_FEATURES, RGB, camera_key
+from sbp_rl.modules._vision_import import import_module
 
 __all__ = ["DINOv2ImageEncoder", "SmallCNN", "make_image_encoder_module"]
 
@@ -100,7 +100,7 @@ class SmallCNN(nn.Module):
 
 def _import_timm():
     try:
-        return importlib.import_module("timm")
+        return import_module("timm")
     except ImportError as err:
         raise ImportError(
             "DINOv2ImageEncoder needs timm, which is not installed: install the 'vision' extra "
