@@ -50,9 +50,11 @@ def _check_points(coords: Tensor, colors: Tensor | None = None) -> None:
 def pca_colors(features: Tensor, *, quantile: float = 0.01) -> Tensor:
     """RGB colours from the first three principal components of ``features``.
 
-    Each component is scaled to ``[0, 1]`` between its ``quantile`` and ``1 - quantile``
-    quantiles (clipped outside). Component signs are fixed so that each component's largest
-    loading is positive, so the same features always get the same colours.
+    Each component is centred between its ``quantile`` and ``1 - quantile`` quantiles and all are
+    divided by the widest such range, so the first component spans ``[0, 1]`` and weaker ones
+    (noise, when the features hold fewer than three directions) stay near grey instead of being
+    stretched; values outside are clipped. Component signs are fixed so that each component's
+    largest loading is positive, so the same features always get the same colours.
 
     Args:
         features (Tensor): ``[M, k]`` (``M >= 1``).
@@ -82,7 +84,8 @@ def pca_colors(features: Tensor, *, quantile: float = 0.01) -> Tensor:
     comps = x @ vectors
     lo = torch.quantile(comps, quantile, dim=0)
     hi = torch.quantile(comps, 1 - quantile, dim=0)
-    rgb = ((comps - lo) / (hi - lo).clamp_min(1e-12)).clamp(0, 1)
+    scale = (hi - lo).max().clamp_min(1e-12)  # one scale: weak components stay near grey
+    rgb = (0.5 + (comps - (lo + hi) / 2) / scale).clamp(0, 1)
     out = torch.full((x.shape[0], 3), 0.5, dtype=torch.float64)
     out[:, : rgb.shape[1]] = rgb
     return out.float()
