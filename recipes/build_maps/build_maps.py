@@ -1,0 +1,297 @@
+"""Build offline latent maps for a set of ManiSkill scenes (SBP's decoder pre-training and map priors).
+
+For every scene: scan it from many camera poses (RGB-D + segmentation), encode the frames into patch
+embeddings and back-project the patches (the dataset D). Pre-train one grid per scene jointly with a
+shared decoder, then fit the new scenes with that decoder frozen. Save one map file per scene
+(``save_map``: the priors of ``LatentMapTransform``), the decoder, a summary (held-out cosine
+similarity, localisation error of named objects, timings; JSON + printed table) and pictures (PCA
+colours of the decoded vertex features, language-query heat maps, PLY clouds).
+
+    python recipes/build_maps/build_maps.py
+    python recipes/build_maps/build_maps.py scenes.pretrain_ids=[0,1] scan.num_views=8
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+from utils import (
+    check_config,
+    format_table,
+    make_encoder,
+    make_env,
+    object_names,
+    reset_scene,
+    resolve_device,
+    resolve_path,
+    slug,
+    write_json,
+)
+
+from sbp_rl.mapping import (
+    build_dataset,
+    decode_vertices,
+    fit_maps,
+    load_decoder,
+    localize,
+    object_positions,
+    pca_colors,
+    reconstruction_cosine,
+    render_points_png,
+    sample_views,
+    save_decoder,
+    save_map,
+    scan_scene,
+    similarity_colors,
+    vertex_similarity,
+    write_ply,
+)
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import HashGridMap
+
+
+@hydra.main(config_path="", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    start = time.perf_counter()
+    plan = check_config(cfg)  # every config problem surfaces here, before any scene is built
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    device = resolve_device(cfg.fit.device)
+    timings: dict[str, float] = {}
+
+    # ----------------------------------------------------------------------------------------- #
+    # Environment and encoder
+    # ----------------------------------------------------------------------------------------- #
+    t = time.perf_counter()
+    env = make_env(cfg, plan)
+    reset_scene(env, plan, plan.scenes[0].scene_id, cfg.seed)
+    encoder = make_encoder(cfg, env)
+    targets = object_names(cfg, encoder, list(object_positions(env)))
+    queries = encoder.text_encoder.encode(list(targets)) if targets else None
+    timings["env_build_s"] = time.perf_counter() - t
+
+    # ----------------------------------------------------------------------------------------- #
+    # Scan every scene and build its dataset (train views / held-out views)
+    # ----------------------------------------------------------------------------------------- #
+    train_sets, held_sets, positions, render_seconds = {}, {}, {}, []
+    timings["scan_s"] = timings["dataset_s"] = 0.0
+    exclude = None if cfg.dataset.exclude_robot else torch.zeros(0, dtype=torch.long)
+    with tqdm(total=len(plan.scenes) * cfg.scan.num_views, desc="scan", unit="view") as bar:
+        for scene in plan.scenes:
+            t = time.perf_counter()
+            reset_scene(env, plan, scene.scene_id, cfg.seed)
+            views = sample_views(
+                cfg.scan.num_views,
+                cfg.scan.centre,
+                radius=tuple(cfg.scan.radius),
+                elevation_deg=tuple(cfg.scan.elevation_deg),
+                azimuth_deg=tuple(cfg.scan.azimuth_deg),
+                target_jitter=cfg.scan.target_jitter,
+                generator=generator,
+            )
+            scan = scan_scene(env, views, camera=cfg.env.camera, progress=bar.update)
+            timings["scan_s"] += time.perf_counter() - t
+            t = time.perf_counter()
+            data = build_dataset(
+                scan,
+                encoder,
+                scene.slot,
+                bounds_min=plan.grid_config.bounds_min,
+                bounds_max=plan.grid_config.bounds_max,
+                exclude_ids=exclude,
+                far=cfg.dataset.far,
+                min_valid_fraction=cfg.dataset.min_valid_fraction,
+            )
+            held_out = torch.randperm(cfg.scan.num_views, generator=generator)[
+                : cfg.scan.held_out_views
+            ]
+            train_sets[scene.scene_id], held_sets[scene.scene_id] = data.split_views(held_out)
+            positions[scene.scene_id] = scan.object_positions
+            render_seconds.append(scan.render_seconds)
+            timings["dataset_s"] += time.perf_counter() - t
+    env.close()
+    render_seconds = torch.cat(render_seconds)
+
+    # ----------------------------------------------------------------------------------------- #
+    # Decoder pre-training: the pre-training scenes' grids and the shared decoder, jointly
+    # ----------------------------------------------------------------------------------------- #
+    latent_dim = len(plan.grid_config.resolutions) * plan.grid_config.features_per_level
+    if cfg.decoder.load:
+        decoder = load_decoder(resolve_path(cfg.decoder.load), device=device)
+    else:
+        decoder = LatentDecoder(
+            latent_dim,
+            encoder.embed_dim,
+            cfg.decoder.hidden_dim,
+            cfg.decoder.num_layers,
+            device=device,
+        )
+    grids: dict[str, HashGridMap] = {}
+    steps = {"pretrain": cfg.fit.pretrain_steps, "new": cfg.fit.new_steps}
+    for group in ("pretrain", "new"):
+        scenes = plan.group(group)
+        if not scenes:
+            continue
+        if group == "new":  # the decoder is final from here on: save it before fitting with it
+            fingerprint = save_decoder(
+                cfg.output.decoder_file,
+                decoder,
+                encoder_name=encoder.name,
+                grid_config=plan.grid_config,
+            )
+        grids[group] = HashGridMap.from_config(
+            plan.grid_config, num_maps=len(scenes), init_scale=cfg.grid.init_scale, device=device
+        )
+        with tqdm(total=steps[group], desc=f"fit {group}", unit="step") as bar:
+
+            def progress(step: int, loss: float, bar=bar) -> None:
+                bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+                bar.update(1)
+
+            result = fit_maps(
+                grids[group],
+                decoder,
+                torch.cat([train_sets[s.scene_id] for s in scenes]),
+                steps=steps[group],
+                batch_size=cfg.fit.batch_size,
+                lr=cfg.fit.grid_lr,
+                decoder_lr=cfg.fit.decoder_lr,
+                train_decoder=group == "pretrain",
+                generator=generator,
+                callback=progress,
+            )
+        timings[f"fit_{group}_s"] = result.seconds
+        timings[f"fit_{group}_ms_per_step"] = 1000 * result.seconds / max(1, steps[group])
+    if "new" not in grids:
+        fingerprint = save_decoder(
+            cfg.output.decoder_file,
+            decoder,
+            encoder_name=encoder.name,
+            grid_config=plan.grid_config,
+        )
+    if decoder.fingerprint() != fingerprint:
+        raise RuntimeError("the decoder changed while fitting the new scenes with it frozen")
+
+    # ----------------------------------------------------------------------------------------- #
+    # Evaluate, save the maps, locate the named objects
+    # ----------------------------------------------------------------------------------------- #
+    t = time.perf_counter()
+    rows, scene_reports = [], []
+    for scene in plan.scenes:
+        grid, sid = grids[scene.group], scene.scene_id
+        cosine = float(reconstruction_cosine(grid, decoder, held_sets[sid])[scene.slot])
+        path = Path(cfg.output.maps_dir) / f"{cfg.env.split}_{sid:03d}.pt"
+        save_map(
+            path,
+            grid,
+            scene.slot,
+            encoder_name=encoder.name,
+            embed_dim=encoder.embed_dim,
+            decoder=decoder,
+        )
+        errors, found = {}, {}
+        for i, (name, actor) in enumerate(targets.items()):
+            xyz, score = localize(
+                grid, decoder, queries[i].to(device), scene.slot, top_k=cfg.query.top_k
+            )
+            found[name] = xyz.cpu()
+            errors[name] = float((xyz.cpu() - positions[sid][actor]).norm())
+        scene_reports.append(
+            {
+                "scene_id": sid,
+                "group": scene.group,
+                "map_file": str(path),
+                "train_points": len(train_sets[sid]),
+                "held_out_points": len(held_sets[sid]),
+                "held_out_cosine": cosine,
+                "localisation_error_m": errors,
+                "located_at": {k: v.tolist() for k, v in found.items()},
+                "true_position": {k: positions[sid][a].tolist() for k, a in targets.items()},
+            }
+        )
+        rows.append(
+            {
+                "scene": sid,
+                "group": scene.group,
+                "train pts": len(train_sets[sid]),
+                "held-out pts": len(held_sets[sid]),
+                "held-out cos": cosine,
+                **{f"err {k} (m)": v for k, v in errors.items()},
+            }
+        )
+    timings["evaluate_s"] = time.perf_counter() - t
+
+    # ----------------------------------------------------------------------------------------- #
+    # Pictures: PCA colours of the decoded vertices (PNG + PLY) and query heat maps
+    # ----------------------------------------------------------------------------------------- #
+    t = time.perf_counter()
+    figures = Path(cfg.output.figures_dir)
+    drawn = cfg.pictures.scene_ids
+    if drawn is None:
+        drawn = [g[0].scene_id for g in (plan.group("pretrain"), plan.group("new")) if g]
+    viewpoints = [tuple(v) for v in cfg.pictures.viewpoints]
+    for scene in (s for s in plan.scenes if s.scene_id in drawn):
+        grid, stem = grids[scene.group], f"{cfg.env.split}_{scene.scene_id:03d}"
+        coords, features, _ = decode_vertices(grid, decoder, scene.slot)
+        colors = pca_colors(features)
+        render_points_png(
+            figures / f"pca_{stem}.png",
+            coords,
+            colors,
+            viewpoints=viewpoints,
+            point_size=cfg.pictures.point_size,
+            dpi=cfg.pictures.dpi,
+            title=f"{cfg.env.task} {stem} ({scene.group}): PCA of decoded features",
+        )
+        write_ply(figures / f"pca_{stem}.ply", coords, colors)
+        for i, (name, actor) in enumerate(targets.items()):
+            coords, sim = vertex_similarity(grid, decoder, queries[i].to(device), scene.slot)
+            report = next(r for r in scene_reports if r["scene_id"] == scene.scene_id)
+            render_points_png(
+                figures / f"query_{slug(name)}_{stem}.png",
+                coords,
+                similarity_colors(sim),
+                viewpoints=viewpoints,
+                point_size=cfg.pictures.point_size,
+                dpi=cfg.pictures.dpi,
+                title=f'"{name}" similarity, {stem}: error {report["localisation_error_m"][name]:.3f} m',
+                markers={
+                    "found": torch.tensor(report["located_at"][name]),
+                    "true": positions[scene.scene_id][actor],
+                },
+            )
+    timings["pictures_s"] = time.perf_counter() - t
+
+    # ----------------------------------------------------------------------------------------- #
+    # Summary
+    # ----------------------------------------------------------------------------------------- #
+    timings["render_ms_per_view_median"] = 1000 * float(render_seconds.median())
+    timings["render_ms_per_view_mean"] = 1000 * float(render_seconds.mean())
+    timings["total_s"] = time.perf_counter() - start
+    summary = {
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "encoder": encoder.name,
+        "embed_dim": encoder.embed_dim,
+        "grid": plan.grid_config.to_dict(),
+        "decoder_file": cfg.output.decoder_file,
+        "decoder_fingerprint": fingerprint,
+        "decoder_loaded": bool(cfg.decoder.load),
+        "maps": {r["scene_id"]: r["map_file"] for r in scene_reports},
+        "scenes": scene_reports,
+        "timings": timings,
+    }
+    write_json(cfg.output.summary_file, summary)
+    print(format_table(rows))
+    print(format_table([{"timing": k, "value": v} for k, v in timings.items()]))
+    print(f"maps, decoder, summary and pictures in {Path.cwd()}")
+
+
+if __name__ == "__main__":
+    main()

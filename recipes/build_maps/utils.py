@@ -1,0 +1,312 @@
+"""Factories and checks of the build_maps recipe: config validation, env, encoder, grid, reports."""
+
+from __future__ import annotations
+
+import difflib
+import inspect
+import json
+import math
+import os
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from sbp_rl.mapping import DecoderFileError, load_decoder
+from sbp_rl.modules.hash_grid import GridConfig, HashGridMap
+from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+
+ENCODERS = ("oracle",)
+
+
+class ConfigError(ValueError):
+    """The recipe's config cannot work; raised before any scene is built or scanned."""
+
+
+@dataclass(frozen=True)
+class PlannedScene:
+    """One scene of the run: its id, its group (``"pretrain"`` or ``"new"``) and its map slot."""
+
+    scene_id: int
+    group: str
+    slot: int
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the run will do, derived from the config by :func:`check_config`."""
+
+    scenes: tuple[PlannedScene, ...]
+    scene_kwargs: bool  # the task takes split / scene_id (else a scene id is a reset seed)
+    grid_config: GridConfig
+    encoder_name: str
+    embed_dim: int
+
+    def group(self, name: str) -> tuple[PlannedScene, ...]:
+        return tuple(s for s in self.scenes if s.group == name)
+
+
+# --------------------------------------------------------------------------------------------- #
+# Config checks
+# --------------------------------------------------------------------------------------------- #
+def _registered_tasks() -> dict[str, Any]:
+    import mani_skill.envs  # noqa: F401  (registers ManiSkill's tasks)
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    import sbp_rl.envs.tasks  # noqa: F401  (registers sbp-rl's tasks)
+
+    return REGISTERED_ENVS
+
+
+def _valid_scene_ids(task: str, split: str) -> Sequence[int] | None:
+    """Scene ids a split holds, for the tasks whose scene sets are known here (else ``None``)."""
+    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
+
+    if task == "SequentialPickPlace-v1":
+        if split not in TABLETOP_NUM_SCENES:
+            raise ConfigError(
+                f"env.split must be one of {sorted(TABLETOP_NUM_SCENES)} for {task}, got {split!r}"
+            )
+        return range(TABLETOP_NUM_SCENES[split])
+    if task == "OutOfViewPick-v1":
+        if split not in ROOM_SPLITS:
+            raise ConfigError(
+                f"env.split must be one of {sorted(ROOM_SPLITS)} for {task}, got {split!r}"
+            )
+        return ROOM_SPLITS[split]
+    return None
+
+
+def _int_list(name: str, value: Any) -> list[int]:
+    values = list(value) if value is not None else []
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
+        raise ConfigError(f"{name} must be a list of non-negative ints, got {values!r}")
+    if len(set(values)) != len(values):
+        raise ConfigError(f"{name} lists a scene twice: {values!r}")
+    return values
+
+
+def make_grid_config(cfg: DictConfig) -> GridConfig:
+    """The grid geometry of ``cfg.grid`` (checked by building a one-map grid on the meta device)."""
+    g = cfg.grid
+    config = GridConfig.from_dict(
+        {
+            "bounds_min": list(g.bounds_min),
+            "bounds_max": list(g.bounds_max),
+            "resolutions": list(g.resolutions),
+            "features_per_level": g.features_per_level,
+            "hashed": g.hashed,
+            "table_size": g.table_size if g.hashed else None,
+        }
+    )
+    try:
+        HashGridMap.from_config(config, init_scale=0.0, device="meta")
+    except ValueError as err:
+        raise ConfigError(f"grid: {err}") from err
+    return config
+
+
+def check_config(cfg: DictConfig) -> Plan:
+    """Check everything that can be checked without building a scene; return the run's plan.
+
+    Raises:
+        ConfigError: naming the key and the problem (unknown task, missing scene, incompatible
+            or unreadable decoder file, bad scan or grid settings).
+    """
+    tasks = _registered_tasks()
+    task = cfg.env.task
+    if task not in tasks:
+        close = difflib.get_close_matches(str(task), list(tasks), n=3)
+        raise ConfigError(
+            f"env.task {task!r} is not a registered ManiSkill task"
+            + (f"; did you mean {close}?" if close else "")
+        )
+    params = inspect.signature(tasks[task].cls.__init__).parameters
+    scene_kwargs = "scene_id" in params and "split" in params
+
+    pretrain = _int_list("scenes.pretrain_ids", cfg.scenes.pretrain_ids)
+    new = _int_list("scenes.new_ids", cfg.scenes.new_ids)
+    both = sorted(set(pretrain) & set(new))
+    if both:
+        raise ConfigError(f"scenes {both} are in both scenes.pretrain_ids and scenes.new_ids")
+    if not pretrain and not new:
+        raise ConfigError("no scenes: scenes.pretrain_ids and scenes.new_ids are both empty")
+    valid = _valid_scene_ids(task, cfg.env.split) if scene_kwargs else None
+    if valid is not None:
+        missing = [s for s in pretrain + new if s not in valid]
+        if missing:
+            raise ConfigError(
+                f"scenes {missing} do not exist in split {cfg.env.split!r} of {task} (it holds scene ids "
+                f"{min(valid)}..{max(valid)})"
+            )
+
+    if cfg.encoder.name not in ENCODERS:
+        raise ConfigError(f"encoder.name must be one of {list(ENCODERS)}, got {cfg.encoder.name!r}")
+    encoder = OracleSemanticEncoder(
+        {}, patch_size=cfg.encoder.patch_size, pooling=cfg.encoder.pooling
+    )
+    if cfg.env.image_size < cfg.encoder.patch_size:
+        raise ConfigError(
+            f"env.image_size ({cfg.env.image_size}) is smaller than encoder.patch_size ({cfg.encoder.patch_size})"
+        )
+    grid_config = make_grid_config(cfg)
+    latent_dim = len(grid_config.resolutions) * grid_config.features_per_level
+
+    if cfg.decoder.load:
+        if pretrain:
+            raise ConfigError(
+                f"decoder.load reuses a pre-trained decoder, so there is no pre-training: set "
+                f"scenes.pretrain_ids=[] (got {pretrain}) and list the scenes in scenes.new_ids"
+            )
+        try:
+            load_decoder(
+                resolve_path(cfg.decoder.load),
+                expect={
+                    "in_dim": latent_dim,
+                    "out_dim": encoder.embed_dim,
+                    "encoder_name": encoder.name,
+                    "resolutions": grid_config.resolutions,
+                    "features_per_level": grid_config.features_per_level,
+                },
+            )
+        except (FileNotFoundError, DecoderFileError) as err:
+            raise ConfigError(f"decoder.load: {err}") from err
+    elif not pretrain:
+        raise ConfigError(
+            "scenes.pretrain_ids is empty and decoder.load is null: nothing trains the decoder"
+        )
+
+    s = cfg.scan
+    if not 0 <= s.held_out_views < s.num_views:
+        raise ConfigError(
+            f"scan.held_out_views must be in [0, scan.num_views={s.num_views}), got {s.held_out_views}"
+        )
+    if cfg.query.top_k < 1:
+        raise ConfigError(f"query.top_k must be >= 1, got {cfg.query.top_k}")
+    scenes = tuple(PlannedScene(sid, "pretrain", i) for i, sid in enumerate(pretrain)) + tuple(
+        PlannedScene(sid, "new", i) for i, sid in enumerate(new)
+    )
+    drawn = cfg.pictures.scene_ids
+    if drawn is not None:
+        unknown = sorted(set(_int_list("pictures.scene_ids", drawn)) - {p.scene_id for p in scenes})
+        if unknown:
+            raise ConfigError(f"pictures.scene_ids {unknown} are not scenes of this run")
+    return Plan(scenes, scene_kwargs, grid_config, encoder.name, encoder.embed_dim)
+
+
+def resolve_path(path: str) -> Path:
+    """A config path: absolute as it is, relative to the folder the recipe was launched from."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.utils import get_original_cwd
+
+    p = Path(path)
+    if p.is_absolute():
+        return p
+    return Path(get_original_cwd() if HydraConfig.initialized() else os.getcwd()) / p
+
+
+# --------------------------------------------------------------------------------------------- #
+# Env, scenes and encoder
+# --------------------------------------------------------------------------------------------- #
+def make_env(cfg: DictConfig, plan: Plan):
+    """A CPU ManiSkillEnv in ``obs_mode="state"`` whose sensor cameras render at the scan size."""
+    from sbp_rl.envs import ManiSkillEnv
+
+    sensors: dict[str, Any] = {"width": cfg.env.image_size, "height": cfg.env.image_size}
+    if cfg.env.fov is not None:
+        sensors["fov"] = float(cfg.env.fov)
+    kwargs = {"split": cfg.env.split} if plan.scene_kwargs else {}
+    return ManiSkillEnv(
+        cfg.env.task, obs_mode="state", sim_backend="cpu", sensor_configs=sensors, **kwargs
+    )
+
+
+def reset_scene(env, plan: Plan, scene_id: int, seed: int) -> None:
+    """Put ``env`` into scene ``scene_id`` (``options["scene_id"]``, or the reset seed itself)."""
+    if plan.scene_kwargs:
+        env.unwrapped.reset(seed=seed, options={"scene_id": scene_id})
+    else:
+        env.unwrapped.reset(seed=scene_id)
+
+
+def make_encoder(cfg: DictConfig, env) -> OracleSemanticEncoder:
+    """The oracle patch encoder over the env's segmentation ids (names renamed by ``encoder.rename``)."""
+    rename = OmegaConf.to_container(cfg.encoder.rename) if cfg.encoder.rename else {}
+    return OracleSemanticEncoder.from_segmentation_id_map(
+        env.unwrapped.segmentation_id_map,
+        rename,
+        patch_size=cfg.encoder.patch_size,
+        pooling=cfg.encoder.pooling,
+    )
+
+
+def object_names(
+    cfg: DictConfig, encoder: OracleSemanticEncoder, actors: Sequence[str]
+) -> dict[str, str]:
+    """Query name -> actor name, for every ``query.objects`` entry; fails naming unknown objects."""
+    rename = OmegaConf.to_container(cfg.encoder.rename) if cfg.encoder.rename else {}
+    out, unknown = {}, []
+    for name in cfg.query.objects:
+        matches = [a for a in actors if rename.get(a, a) == name]
+        if not matches:
+            unknown.append(name)
+        else:
+            out[name] = matches[0]
+    if unknown:
+        known = sorted({rename.get(a, a) for a in actors})
+        raise ConfigError(
+            f"query.objects {unknown} are not objects of {cfg.env.task}; it has {known}"
+        )
+    return out
+
+
+def resolve_device(device: str | None) -> torch.device:
+    """``fit.device``: empty means cuda when available, else cpu."""
+    if not device:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+# --------------------------------------------------------------------------------------------- #
+# Reports
+# --------------------------------------------------------------------------------------------- #
+def write_json(path: str | os.PathLike, data: Any) -> Path:
+    """Write ``data`` as indented JSON, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
+    try:
+        with open(tmp, "x") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else f"{value:.4f}"
+    return str(value)
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """A plain-text table of ``rows`` (same keys in every row)."""
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    cells = [[_cell(r[k]) for k in keys] for r in rows]
+    widths = [max(len(k), *(len(c[i]) for c in cells)) for i, k in enumerate(keys)]
+    line = lambda values: "  ".join(v.rjust(w) for v, w in zip(values, widths, strict=True))  # noqa: E731
+    return "\n".join([line(keys), line(["-" * w for w in widths]), *(line(c) for c in cells)])
+
+
+def slug(text: str) -> str:
+    """A file-name-safe form of a name (``"red cube"`` -> ``"red_cube"``)."""
+    return "".join(ch if ch.isalnum() else "_" for ch in text).strip("_")

@@ -1,0 +1,198 @@
+"""The build_maps recipe through Hydra: a tiny real run, and config errors caught before any work."""
+
+import contextlib
+import importlib.util
+import io
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from torchrl.envs import TransformedEnv
+
+from sbp_rl.mapping import load_decoder, load_map, save_decoder
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.transforms import LatentMapTransform
+from tests.mocks import CAM, MockRGBDEnv
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPE = ROOT / "recipes" / "build_maps"
+TINY = [
+    "threads=1",
+    "scenes.pretrain_ids=[0,1]",
+    "scenes.new_ids=[2]",
+    "scan.num_views=3",
+    "scan.held_out_views=1",
+    "env.image_size=64",
+    "fit.pretrain_steps=20",
+    "fit.new_steps=15",
+    "fit.batch_size=512",
+    "decoder.hidden_dim=32",
+    "query.objects=[red cube]",
+    "pictures.scene_ids=[2]",
+    "pictures.viewpoints=[[40,-60]]",
+    "pictures.dpi=30",
+]
+
+
+def run_recipe(run_dir: Path, *overrides: str, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run the script's Hydra entry point in this process (as ``python build_maps.py ...`` would).
+
+    In-process, the run skips a fresh interpreter's imports. The script's ``from utils import ...``
+    gets the recipe's utils; the working folder, torch's thread count and ``sys.argv`` are restored
+    afterwards. Returns what the script printed.
+    """
+    monkeypatch.setitem(sys.modules, "utils", load_utils())
+    script = load_module("build_maps_script", RECIPE / "build_maps.py")
+    argv = ["build_maps.py", f"--config-path={RECIPE}", f"hydra.run.dir={run_dir}", *overrides]
+    monkeypatch.setattr(sys, "argv", argv)
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+    cwd, threads, out = os.getcwd(), torch.get_num_threads(), io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            script.main()
+    finally:
+        torch.set_num_threads(threads)
+        assert os.getcwd() == cwd
+    return out.getvalue()
+
+
+def load_module(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def load_utils():
+    return load_module("build_maps_utils", RECIPE / "utils.py")
+
+
+def config(*overrides: str):
+    with initialize_config_dir(config_dir=str(RECIPE), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("build_maps")
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        printed = run_recipe(run_dir, *TINY, monkeypatch=monkeypatch)
+    return run_dir, printed
+
+
+@pytest.mark.maniskill
+def test_tiny_run_writes_maps_decoder_summary_and_pictures(tiny_run):
+    run_dir, printed = tiny_run
+    assert "held-out cos" in printed and "render_ms_per_view_median" in printed
+    summary = json.loads((run_dir / "summary.json").read_text())
+    decoder = load_decoder(run_dir / summary["decoder_file"])
+    assert decoder.fingerprint() == summary["decoder_fingerprint"]
+    assert [s["scene_id"] for s in summary["scenes"]] == [0, 1, 2]
+    assert [s["group"] for s in summary["scenes"]] == ["pretrain", "pretrain", "new"]
+    for scene in summary["scenes"]:
+        assert -1 <= scene["held_out_cosine"] <= 1 and scene["held_out_points"] > 0
+        assert math.isfinite(scene["localisation_error_m"]["red cube"])
+        prior = load_map(
+            run_dir / scene["map_file"],
+            expect={
+                "encoder_name": summary["encoder"],
+                "embed_dim": 384,
+                "decoder_fingerprint": decoder.fingerprint(),
+                **summary["grid"],
+            },
+        )
+        assert prior.num_rows > 0
+    for name in ("pca_train_002.png", "pca_train_002.ply", "query_red_cube_train_002.png"):
+        assert (run_dir / "figures" / name).stat().st_size > 100
+    timings = summary["timings"]
+    assert {"scan_s", "fit_pretrain_s", "fit_new_s", "render_ms_per_view_median", "total_s"} <= set(
+        timings
+    )
+
+
+@pytest.mark.maniskill
+def test_the_maps_are_priors_of_the_latent_map_transform(tiny_run):
+    run_dir, _ = tiny_run
+    summary = json.loads((run_dir / "summary.json").read_text())
+    paths = {int(k): run_dir / v for k, v in summary["maps"].items()}
+    decoder = load_decoder(run_dir / summary["decoder_file"])
+    config_ = load_map(paths[0]).config
+    transform = LatentMapTransform(
+        config_, decoder, None, cameras=[CAM], mode="offline", priors=paths, exclude_ids=None
+    )
+    env = TransformedEnv(MockRGBDEnv(obs_mode="state", num_scenes=3), transform)
+    for scene in (0, 1, 2):
+        td = env.reset()
+        assert int(td["extra", "scene_id"]) == scene
+        expected = HashGridMap.from_config(config_, init_scale=0.0)
+        load_map(paths[scene], expected, map_id=0)
+        latents, _ = expected(expected.vertex_coords(-1))
+        torch.testing.assert_close(td["map", "latent"], latents.detach())
+        mask = expected.observed_mask(-1)[0] & expected.vertex_in_bounds(-1)
+        assert torch.equal(td["map", "mask"], mask) and mask.any()
+
+
+def test_unknown_keys_fail_at_composition():
+    with pytest.raises(ConfigCompositionException, match="bogus"):
+        config("scan.bogus=1")
+
+
+def test_config_errors_name_the_problem(tmp_path):
+    utils = load_utils()
+    check = utils.check_config
+    for overrides, match in (
+        (["scenes.new_ids=[150]"], r"scenes \[150\] do not exist in split 'train'"),
+        (
+            ["env.task=PickCub-v1"],
+            r"env.task 'PickCub-v1' is not a registered .* did you mean \['PickCube-v1'",
+        ),
+        (["scenes.new_ids=[1]"], r"scenes \[1\] are in both"),
+        (["env.split=test"], "env.split must be one of"),
+        (["scan.held_out_views=20"], "scan.held_out_views"),
+        (["encoder.name=dinov2"], "encoder.name must be one of"),
+        (["grid.resolutions=[0.02,0.08]"], "grid: resolutions must be strictly decreasing"),
+        (["pictures.scene_ids=[9]"], r"pictures.scene_ids \[9\] are not scenes of this run"),
+        (["scenes.pretrain_ids=[]"], "nothing trains the decoder"),
+    ):
+        with pytest.raises(utils.ConfigError, match=match):
+            check(config(*overrides))
+    plan = check(config())
+    assert [s.scene_id for s in plan.scenes] == [0, 1, 2, 3] and plan.scene_kwargs
+
+    # A decoder file: compatible, incompatible (other grid, other encoder), missing.
+    cfg = config()
+    grid_config = utils.make_grid_config(cfg)
+    d = len(grid_config.resolutions) * grid_config.features_per_level
+    good, bad = tmp_path / "good.pt", tmp_path / "bad.pt"
+    save_decoder(
+        good, LatentDecoder(d, 384), encoder_name=plan.encoder_name, grid_config=grid_config
+    )
+    save_decoder(bad, LatentDecoder(d, 16), encoder_name="dinov2/vit_small_patch14_dinov2")
+    reuse = ["scenes.pretrain_ids=[]", "scenes.new_ids=[4]"]
+    assert check(config(*reuse, f"decoder.load={good}")).scenes[0].group == "new"
+    with pytest.raises(utils.ConfigError, match="features_per_level: expected 16, found 8"):
+        check(config(*reuse, f"decoder.load={good}", "grid.features_per_level=16"))
+    with pytest.raises(utils.ConfigError, match="out_dim: expected 384, found 16.*encoder_name"):
+        check(config(*reuse, f"decoder.load={bad}"))
+    with pytest.raises(utils.ConfigError, match="no decoder file"):
+        check(config(*reuse, f"decoder.load={tmp_path / 'missing.pt'}"))
+    with pytest.raises(utils.ConfigError, match="set scenes.pretrain_ids=\\[\\]"):
+        check(config(f"decoder.load={good}"))
+
+
+def test_a_config_error_stops_the_script_before_any_work(tmp_path, monkeypatch, capsys):
+    with pytest.raises(SystemExit) as info:
+        run_recipe(tmp_path, "scenes.new_ids=[150]", monkeypatch=monkeypatch)
+    assert info.value.code != 0
+    err = capsys.readouterr().err
+    assert "scenes [150] do not exist in split 'train'" in err
+    assert not (tmp_path / "maps").exists() and not (tmp_path / "summary.json").exists()
+    assert "scan:" not in err  # no scanning started
