@@ -5,7 +5,7 @@
 #   python recipes/build_maps/build_maps.py scan.num_views=8 fit.pretrain_steps=100
 
 seed: 0  # seeds the view sampling, the grid/decoder initialisation, the minibatches and env resets
-threads: null  # torch CPU threads (1 is fastest on a busy 2-core machine); null = torch's default
+threads: 1  # torch CPU threads; 1 avoids OpenMP stalls on a busy 2-core CPU (8x faster there); null = torch's default
 
 env:
   task: SequentialPickPlace-v1  # a registered ManiSkill task (sbp-rl's tasks register on import)
@@ -68,7 +68,7 @@ query:
 pictures:
   scene_ids: null  # scenes drawn; null = the first pre-training scene and the first new scene
   viewpoints: [[35.0, -60.0], [35.0, 30.0], [85.0, -90.0]]  # (elevation, azimuth) of each panel, degrees
-  point_size: 6.0  # marker area of a vertex, points^2
+  point_size: 14.0  # marker area of a vertex, points^2
   dpi: 80  # resolution of the PNGs
 
 output:

@@ -8,7 +8,10 @@ ManiSkill's keys (``("sensor_data", CAM, "rgb" | "depth" | "segmentation")`` and
 dimension, ready for :func:`sbp_rl.mapping.dataset.build_dataset`.
 
 Rendering dominates the cost: about 35-40 ms per view on a 2-core CPU with lavapipe, whatever the
-resolution (:attr:`Scan.render_seconds` records it per view).
+resolution (:attr:`Scan.render_seconds` records it per view). The first frame of a process costs
+far more (5-20 s: lavapipe compiles the renderer's shaders); the compiled shaders live as long as
+some env is open, so scan many scenes with one env (reset it to each scene) rather than one env per
+scene.
 """
 
 from __future__ import annotations

@@ -192,7 +192,7 @@ def render_points_png(
                 [p[1]],
                 [p[2]],
                 c=_MARKER_COLORS[j % len(_MARKER_COLORS)],
-                s=90,
+                s=60,
                 marker="X",
                 edgecolors="black",
                 linewidths=0.8,
