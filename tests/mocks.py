@@ -18,7 +18,7 @@ from sbp_rl.modules.patch_encoders import PatchEncoder
 
 CAM = "cam"
 FLOOR, BOX, ROBOT = 1, 2, 3
-BOX_MIN, BOX_MAX, BOX_HEIGHT = (0.05, -0.1), (0.25, 0.1), 0.2
+BOX_MIN, BOX_MAX, BOX_HEIGHT = (-0.15, -0.2), (0.25, 0.2), 0.2
 
 
 def camera_pose(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -61,6 +61,7 @@ class MockRGBDEnv(EnvBase):
         self.float_depth = float_depth
         self.render_calls = 0
         self.depth_override: torch.Tensor | None = None  # e.g. all-NaN depth, for bad-input tests
+        self.box_offset = 0.0  # move the box along +x (metres), e.g. to test a moved object
         self.register_buffer("t", torch.zeros(self.batch_size, dtype=torch.long))
         self.register_buffer("scene", torch.zeros(self.batch_size, dtype=torch.long))
         self.register_buffer("episodes", torch.zeros(self.batch_size, dtype=torch.long))
@@ -135,7 +136,8 @@ class MockRGBDEnv(EnvBase):
         uv = (torch.arange(s) + 0.5 - s / 2) / s  # at 1 m, one pixel is 1/s metres
         wx = x[..., None, None] + uv[None, :].expand(s, s)
         wy = -uv[:, None].expand(s, s).expand(*b, s, s)
-        on_box = (wx >= BOX_MIN[0]) & (wx <= BOX_MAX[0]) & (wy >= BOX_MIN[1]) & (wy <= BOX_MAX[1])
+        bx0, bx1 = BOX_MIN[0] + self.box_offset, BOX_MAX[0] + self.box_offset
+        on_box = (wx >= bx0) & (wx <= bx1) & (wy >= BOX_MIN[1]) & (wy <= BOX_MAX[1])
         depth = torch.where(on_box, 1.0 - BOX_HEIGHT, 1.0)
         seg = torch.where(on_box, BOX, FLOOR)
         robot = torch.zeros(s, s, dtype=torch.bool)

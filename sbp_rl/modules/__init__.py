@@ -1,65 +1,59 @@
 """TensorDict-ready neural modules: the latent map, encoders, aggregators, fusion and policy heads.
 
 Plain tensor modules (usable without TensorDict) come with small factories that give them keys.
+Names load on first use, so ``import sbp_rl.modules.hash_grid`` (the offline pipeline's way in)
+does not pull in torchrl.
 """
 
-from sbp_rl.modules.act import ACTLoss, ACTPolicy, TemporalEnsemble
-from sbp_rl.modules.aggregators import PointNetAggregator, PointSet
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.decoder import LatentDecoder, cosine_loss
-from sbp_rl.modules.encoding import SinusoidalEncoding
-from sbp_rl.modules.fusion import GatedMapFusion
-from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap
-from sbp_rl.modules.image_encoders import DINOv2ImageEncoder, SmallCNN, make_image_encoder_module
-from sbp_rl.modules.map_token import MapTokenEncoder, make_map_token_module
-from sbp_rl.modules.patch_encoders import OracleSemanticEncoder, PatchEncoder
-from sbp_rl.modules.point_transformer import (
-    PointTransformerAggregator,
-    farthest_point_sample,
-    knn_query,
-)
-from sbp_rl.modules.ppo_heads import make_ppo_actor, make_ppo_actor_critic, make_ppo_critic
-from sbp_rl.modules.row_adam import RowSparseAdam
-from sbp_rl.modules.task_embedding import (
-    CommandEmbedding,
-    TaskEmbedding,
-    make_task_embedding_module,
-)
-from sbp_rl.modules.text import TextEncoder
-from sbp_rl.modules.vit_patch_encoders import DINOv2PatchEncoder, EVACLIPPatchEncoder
+from __future__ import annotations
 
-__all__ = [
-    "ACTLoss",
-    "ACTPolicy",
-    "AttentionPool",
-    "CommandEmbedding",
-    "DINOv2ImageEncoder",
-    "DINOv2PatchEncoder",
-    "EVACLIPPatchEncoder",
-    "GatedMapFusion",
-    "GridConfig",
-    "HashGridMap",
-    "LatentDecoder",
-    "MapTokenEncoder",
-    "OracleSemanticEncoder",
-    "PatchEncoder",
-    "PointNetAggregator",
-    "PointSet",
-    "PointTransformerAggregator",
-    "RowSparseAdam",
-    "SinusoidalEncoding",
-    "SmallCNN",
-    "SparseMap",
-    "TaskEmbedding",
-    "TemporalEnsemble",
-    "TextEncoder",
-    "cosine_loss",
-    "farthest_point_sample",
-    "knn_query",
-    "make_image_encoder_module",
-    "make_map_token_module",
-    "make_ppo_actor",
-    "make_ppo_actor_critic",
-    "make_ppo_critic",
-    "make_task_embedding_module",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "ACTLoss": "sbp_rl.modules.act",
+    "ACTPolicy": "sbp_rl.modules.act",
+    "TemporalEnsemble": "sbp_rl.modules.act",
+    "PointNetAggregator": "sbp_rl.modules.aggregators",
+    "PointSet": "sbp_rl.modules.aggregators",
+    "AttentionPool": "sbp_rl.modules.attention_pool",
+    "LatentDecoder": "sbp_rl.modules.decoder",
+    "cosine_loss": "sbp_rl.modules.decoder",
+    "SinusoidalEncoding": "sbp_rl.modules.encoding",
+    "GatedMapFusion": "sbp_rl.modules.fusion",
+    "GridConfig": "sbp_rl.modules.hash_grid",
+    "HashGridMap": "sbp_rl.modules.hash_grid",
+    "SparseMap": "sbp_rl.modules.hash_grid",
+    "DINOv2ImageEncoder": "sbp_rl.modules.image_encoders",
+    "SmallCNN": "sbp_rl.modules.image_encoders",
+    "make_image_encoder_module": "sbp_rl.modules.image_encoders",
+    "MapTokenEncoder": "sbp_rl.modules.map_token",
+    "make_map_token_module": "sbp_rl.modules.map_token",
+    "OracleSemanticEncoder": "sbp_rl.modules.patch_encoders",
+    "PatchEncoder": "sbp_rl.modules.patch_encoders",
+    "PointTransformerAggregator": "sbp_rl.modules.point_transformer",
+    "farthest_point_sample": "sbp_rl.modules.point_transformer",
+    "knn_query": "sbp_rl.modules.point_transformer",
+    "make_ppo_actor": "sbp_rl.modules.ppo_heads",
+    "make_ppo_actor_critic": "sbp_rl.modules.ppo_heads",
+    "make_ppo_critic": "sbp_rl.modules.ppo_heads",
+    "RowSparseAdam": "sbp_rl.modules.row_adam",
+    "CommandEmbedding": "sbp_rl.modules.task_embedding",
+    "TaskEmbedding": "sbp_rl.modules.task_embedding",
+    "make_task_embedding_module": "sbp_rl.modules.task_embedding",
+    "TextEncoder": "sbp_rl.modules.text",
+    "DINOv2PatchEncoder": "sbp_rl.modules.vit_patch_encoders",
+    "EVACLIPPatchEncoder": "sbp_rl.modules.vit_patch_encoders",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -16,7 +16,7 @@ from torchrl.envs import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
 from sbp_rl import _keys
-from sbp_rl.geometry import backproject_patches
+from sbp_rl.geometry import backproject_patches, depth_to_metres, project
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap
 from sbp_rl.modules.patch_encoders import PatchEncoder
 from sbp_rl.modules.row_adam import RowSparseAdam
@@ -99,20 +99,30 @@ class LatentMapTransform(Transform):
         far (float, optional): depth beyond this (metres) is invalid.
         min_valid_fraction (float): fraction of a patch's pixels that must be valid. Defaults to
             ``0.5``.
+        clear_free_space (bool): beyond the paper: on each update, finest vertices that the frame
+            sees through (in front of the observed depth by more than half a finest cell) are
+            marked unobserved, so the old place of a moved object leaves ``("map", "mask")`` and
+            the map's queries. Defaults to ``False`` (Algorithm 1 as published).
         num_maps (int, optional): number of maps when ``grid`` is a config; defaults to the
             env's batch size.
 
     Examples:
-        >>> import torch
-        >>> from torchrl.envs import TransformedEnv
-        >>> from sbp_rl.modules import GridConfig, LatentDecoder
-        >>> from sbp_rl.transforms import LatentMapTransform
-        >>> from tests.mocks import MockRGBDEnv, SegmentationPatchEncoder  # doctest: +SKIP
-        >>> env = TransformedEnv(MockRGBDEnv(), LatentMapTransform(  # doctest: +SKIP
-        ...     GridConfig((-1, -1, -0.1), (1, 1, 1), (0.2, 0.1), 4, False, None),
-        ...     LatentDecoder(8, 8, hidden_dim=16), SegmentationPatchEncoder(), cameras=["cam"]))
-        >>> env.rollout(5)["next", "map", "latent"].shape  # doctest: +SKIP
-        torch.Size([5, 3751, 8])
+        >>> from torchrl.data import Composite
+        >>> from sbp_rl.modules.decoder import LatentDecoder
+        >>> from sbp_rl.modules.hash_grid import GridConfig
+        >>> from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+        >>> grid = GridConfig((-1, -1, 0), (1, 1, 1), (0.24, 0.12), 32, False, None)
+        >>> encoder = OracleSemanticEncoder({16: "table", 18: "cube"})
+        >>> t = LatentMapTransform(grid, LatentDecoder(64, encoder.embed_dim), encoder, cameras=["base_camera"])
+        >>> t.num_vertices, t.latent_dim
+        (3240, 64)
+        >>> spec = t.transform_observation_spec(Composite(shape=(4,)))
+        >>> spec["map", "latent"].shape, spec["map", "mask"].dtype
+        (torch.Size([4, 3240, 64]), torch.bool)
+
+        Wrap any env whose observations (or ``render_cameras()``) hold the cameras:
+        ``TransformedEnv(ManiSkillEnv("PickCube-v1"), t)``; the map is refreshed every
+        ``update_every`` steps and read out as ``("map", ...)`` entries.
     """
 
     def __init__(
@@ -136,6 +146,7 @@ class LatentMapTransform(Transform):
         decoder_lr: float = 1e-4,
         far: float | None = None,
         min_valid_fraction: float = 0.5,
+        clear_free_space: bool = False,
         num_maps: int | None = None,
         reset_key: NestedKey | None = None,
     ) -> None:
@@ -173,6 +184,7 @@ class LatentMapTransform(Transform):
         self.train_decoder = train_decoder
         self.decoder_lr = decoder_lr
         self.far, self.min_valid_fraction = far, min_valid_fraction
+        self.clear_free_space = clear_free_space
         self.num_maps = grid.num_maps if isinstance(grid, HashGridMap) else num_maps
         self._exclude = exclude_ids
         self._priors = priors
@@ -310,11 +322,7 @@ class LatentMapTransform(Transform):
                 ) from err
         if key not in self._prior_cache:
             prior = _load_prior(source)
-            diff = prior.config.differences(self.config)
-            if diff:
-                raise ValueError(
-                    f"prior for scene {key} does not match the grid: {diff} (prior, grid)"
-                )
+            self._check_prior(key, prior)
             self._prior_cache[key] = prior.to(self.grid.table.device, self.grid.table.dtype)
         return self._prior_cache[key]
 
@@ -467,7 +475,8 @@ class LatentMapTransform(Transform):
         return torch.cat(points, 1), torch.cat(targets, 1), torch.cat(valid, 1)
 
     def _update(self, next_tensordict: TensorDictBase, ids: Tensor) -> None:
-        points, targets, valid = self._dataset(next_tensordict, ids)
+        frames = self._frames(next_tensordict)
+        points, targets, valid = self._dataset(frames, ids)
         has_points = valid.any(-1)
         if not has_points.all():  # a frame with no valid point gives no update for that env
             ids, points, targets, valid = (
@@ -482,6 +491,8 @@ class LatentMapTransform(Transform):
         self.decoder.train(self.train_decoder)
         with torch.enable_grad():  # collectors and batched-env workers step under no_grad
             self._fit(ids, points, targets, weight)
+        if self.clear_free_space:
+            self._clear_free_space(frames, ids)
         self.grid.mark_observed(points, ids)
         self._refresh_latents(ids)
         self.num_updates += 1
@@ -499,6 +510,34 @@ class LatentMapTransform(Transform):
             self._optim.step()
             if self._decoder_optim is not None:
                 self._decoder_optim.step()
+
+    @torch.no_grad()
+    def _clear_free_space(self, frames: TensorDictBase, ids: Tensor) -> None:
+        margin = 0.5 * self.config.resolutions[-1]
+        device = self.grid.table.device
+        free = torch.zeros(ids.numel(), self._coords.shape[0], dtype=torch.bool, device=device)
+        for cam in self.cameras:
+            depth = self._camera(frames, cam, _keys.DEPTH, _keys.SENSOR_DATA, (-1, -1, 1))
+            k = self._camera(frames, cam, _keys.INTRINSIC_CV, _keys.SENSOR_PARAM, (3, 3))
+            ext = self._camera(frames, cam, _keys.EXTRINSIC_CV, _keys.SENSOR_PARAM, (3, 4))
+            sel = ids.to(depth.device)
+            depth, k, ext = (x.index_select(0, sel).to(device) for x in (depth, k, ext))
+            h, w = depth.shape[1:3]
+            metres = depth_to_metres(depth[..., 0]).to(self._coords.dtype).flatten(1)  # [u, H*W]
+            seen = project(
+                self._coords.expand(ids.numel(), -1, -1),
+                k,
+                extrinsic_cv=ext,
+                image_size=(h, w),
+                near=1e-3,
+            )
+            u = seen.uv[..., 0].floor().clamp(0, w - 1).long()
+            v = seen.uv[..., 1].floor().clamp(0, h - 1).long()
+            surface = metres.gather(1, v * w + u)
+            hit = seen.in_view & torch.isfinite(surface) & (surface > 0)
+            free |= hit & (seen.depth < surface - margin)
+        observed = self.grid.observed_mask(-1)  # a view of the grid's buffer
+        observed[ids] = observed[ids] & ~free
 
     @torch.no_grad()
     def _refresh_latents(self, ids: Tensor) -> None:

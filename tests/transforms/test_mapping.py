@@ -201,6 +201,22 @@ def test_robot_pixels_never_enter_the_map(exclude):
         assert top > 0.45
 
 
+@pytest.mark.parametrize("clear", [True, False])
+def test_clear_free_space_forgets_a_moved_object(clear):
+    env = make_env(clear_free_space=clear)
+    td = run(env, [NO_GRASP] * T)[-1]
+    top = td["map", "coords"][td["map", "mask"]][:, 2].max().item()
+    assert top > 0.15  # the box top (0.2 m) is mapped
+    env.base_env.box_offset = 3.0  # the box is taken away
+    for _ in range(T):
+        td = env.step(td.set("action", NO_GRASP))["next"]
+    top = td["map", "coords"][td["map", "mask"]][:, 2].max().item()
+    if clear:
+        assert top < 0.15  # the frame sees the floor through where the box was
+    else:
+        assert top > 0.15  # Algorithm 1 alone never forgets the box
+
+
 def test_offline_mode_uses_the_prior_as_is_and_never_renders():
     online = make_env()
     run(online, [NO_GRASP] * T)
@@ -250,6 +266,20 @@ def test_missing_scene_prior_fails_clearly():
     env = make_env(priors={5: HashGridMap.from_config(CONFIG).export_sparse(0)})
     with pytest.raises(KeyError, match="no offline map prior for scene id 0"):
         env.reset()
+
+
+def test_priors_of_another_grid_decoder_or_encoder_fail_clearly():
+    other = GridConfig((-0.5, -0.5, -0.1), (1.0, 0.5, 0.7), (0.2, 0.05), 4, False, None)
+    env = make_env(priors=HashGridMap.from_config(other).export_sparse(0))
+    with pytest.raises(ValueError, match="resolutions"):
+        env.reset()
+    sparse = HashGridMap.from_config(CONFIG).export_sparse(0)
+    fitted_elsewhere = type(sparse)(**{**sparse.__dict__, "decoder_fingerprint": "0123abcd"})
+    with pytest.raises(ValueError, match="decoder_fingerprint"):
+        make_env(priors=fitted_elsewhere).reset()
+    wrong_encoder = type(sparse)(**{**sparse.__dict__, "encoder_name": "dinov2"})
+    with pytest.raises(ValueError, match="encoder_name.*dinov2.*mock-segmentation"):
+        make_env(priors=wrong_encoder).reset()
 
 
 def test_partial_reset_leaves_other_envs_untouched():
