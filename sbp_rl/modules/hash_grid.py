@@ -30,6 +30,8 @@ __all__ = ["GridConfig", "HashGridMap", "SparseMap"]
 # Instant-NGP's spatial-hash primes (Mueller et al. 2022, eq. 4): h(x) = (XOR_i x_i * pi_i) mod T.
 HASH_PRIMES = (1, 2654435761, 805459861)
 _INT32_MAX = 2**31 - 1
+# Below this many bags, corner tables are built with 3 broadcast ops instead of 12 contiguous ones.
+_FEW_BAGS = 512
 _FLOAT_TOL = 1e-9
 
 MapIds = Tensor | Sequence[int] | int | None
@@ -233,6 +235,12 @@ def _corner_table(op: Any, t0: Tensor, t1: Tensor) -> Tensor:
     """
     num_levels, num_points = t0.shape[1:]
     out = torch.empty(num_points, num_levels, 8, dtype=t0.dtype, device=t0.device)
+    if num_points * num_levels <= _FEW_BAGS:  # per-op overhead dominates: 3 broadcast ops
+        t = torch.stack((t0, t1), -1)  # [3, L, P, 2]
+        xy = op(t[0, ..., :, None], t[1, ..., None, :])  # [L, P, 2, 2]
+        view5 = out.view(num_points, num_levels, 2, 2, 2).permute(1, 0, 2, 3, 4)
+        op(xy[..., None], t[2, ..., None, None, :], out=view5)
+        return out.view(num_points * num_levels, 8)
     view = out.permute(1, 0, 2)  # [L, P, 8], written through with contiguous [L, P] inputs
     axes = [(t0[a], t1[a]) for a in range(3)]
     for i in range(2):

@@ -4,6 +4,7 @@ import pytest
 import torch
 from torch.testing import assert_close
 
+from sbp_rl.modules import hash_grid
 from sbp_rl.modules.decoder import LatentDecoder, cosine_loss
 from sbp_rl.modules.hash_grid import HASH_PRIMES, GridConfig, HashGridMap, SparseMap
 from sbp_rl.modules.row_adam import RowSparseAdam
@@ -87,8 +88,10 @@ def reference_features(grid, points, map_ids, table=None):
     return torch.cat(feats, -1), valid
 
 
+@pytest.mark.parametrize("few_bags", [0, 10**9])  # both ways of building the corner tables
 @pytest.mark.parametrize("hashed", [False, True])
-def test_matches_brute_force(hashed):
+def test_matches_brute_force(hashed, few_bags, monkeypatch):
+    monkeypatch.setattr(hash_grid, "_FEW_BAGS", few_bags)
     grid = make_grid(hashed)
     pts = sample_points(3, 300)
     feats, valid = grid(pts)
