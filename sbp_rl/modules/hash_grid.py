@@ -617,7 +617,7 @@ class HashGridMap(nn.Module):
     def reset_maps(
         self,
         map_ids: MapIds = None,
-        values: SparseMap | Sequence[SparseMap] | Tensor | None = None,
+        values: SparseMap | Sequence[SparseMap | None] | Tensor | None = None,
         *,
         generator: torch.Generator | None = None,
     ) -> None:
@@ -631,9 +631,10 @@ class HashGridMap(nn.Module):
         Args:
             map_ids (Tensor | Sequence[int] | int, optional): maps to reset. Defaults to ``None``
                 (all).
-            values (SparseMap | Sequence[SparseMap] | Tensor, optional): a prior for every reset
-                map, one prior per map, or full tables ``[len(map_ids), R, c]`` (observed masks
-                then stay cleared). Defaults to ``None`` (fresh maps).
+            values (SparseMap | Sequence[SparseMap | None] | Tensor, optional): a prior for every
+                reset map, one prior (or ``None``: fresh) per map, or full tables
+                ``[len(map_ids), R, c]`` (observed masks then stay cleared). Defaults to ``None``
+                (fresh maps).
 
         Keyword Args:
             generator (torch.Generator, optional): random source of the initialisation.

@@ -275,8 +275,10 @@ def test_export_and_prior_round_trip(hashed):
     )
     feats, valid = grid(pts[0][None].expand(3, -1, -1))
     assert_close(feats[1][valid[1]], feats[0][valid[0]], rtol=0, atol=0)
-    # A list of priors and a full-table copy.
-    grid.reset_maps([2], [prior])
+    # A list of priors (None: fresh) and a full-table copy.
+    grid.reset_maps([2, 0], [prior, None])
+    assert not grid.observed[0].any() and (grid.table[0] == 0).all()
+    assert torch.equal(grid.observed[2], grid.observed[1])
     grid.reset_maps([1], before[[2]])
     assert torch.equal(grid.table[1], before[2]) and not grid.observed[1].any()
 
