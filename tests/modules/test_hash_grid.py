@@ -353,12 +353,12 @@ def test_fits_a_smooth_field_through_the_decoder():
         return torch.nn.functional.normalize(torch.sin(x @ freqs + phase), dim=-1)
 
     grid = HashGridMap(LO, HI, (0.5, 0.25), 8)
-    decoder = LatentDecoder(grid.get_out_dim(), 16, hidden_dim=64)
+    decoder = LatentDecoder(grid.get_out_dim(), 16, hidden_dim=32)
     opt_grid = RowSparseAdam(grid.parameters(), lr=0.05)
     opt_dec = torch.optim.Adam(decoder.parameters(), lr=3e-3)
     lo, hi = torch.tensor(LO), torch.tensor(HI)
-    for _ in range(120):
-        x = torch.rand(1, 512, 3) * (hi - lo) + lo
+    for _ in range(80):
+        x = torch.rand(1, 256, 3) * (hi - lo) + lo
         feats, valid = grid(x)
         loss = cosine_loss(decoder(feats), field(x), valid)
         opt_grid.zero_grad()
@@ -366,7 +366,7 @@ def test_fits_a_smooth_field_through_the_decoder():
         loss.backward()
         opt_grid.step()
         opt_dec.step()
-    x = torch.rand(1, 4096, 3) * (hi - lo) + lo
+    x = torch.rand(1, 2048, 3) * (hi - lo) + lo  # held-out points
     with torch.no_grad():
         cos = torch.nn.functional.cosine_similarity(decoder(grid(x)[0]), field(x), dim=-1)
     assert cos.mean() > 0.95
