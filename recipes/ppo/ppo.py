@@ -132,23 +132,21 @@ def main(cfg: DictConfig) -> None:
     num_mini_batches = frames_per_batch // cfg.loss.mini_batch_size
     total_updates = (total_frames // frames_per_batch) * cfg.loss.ppo_epochs * num_mini_batches
 
+    random_stats: dict[str, float] = {}  # the random policy never changes: evaluated once
+
     def run_eval() -> dict[str, float]:
         actor.eval()
         out: dict[str, float] = {}
         for name, env in eval_envs.items():
-            policies = {"": actor}
+            args = (env, list(cfg.eval.seeds), cfg.eval.episodes_per_seed, cfg.eval.max_steps)
+            with timeit(f"eval/{name}"):
+                stats = evaluate(actor, *args)
+            out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
             if cfg.eval.random_baseline:
-                policies["random/"] = random_policy(env)
-            for prefix, policy in policies.items():
-                with timeit(f"eval/{name}"):
-                    stats = evaluate(
-                        policy,
-                        env,
-                        list(cfg.eval.seeds),
-                        cfg.eval.episodes_per_seed,
-                        cfg.eval.max_steps,
-                    )
-                out.update({f"eval/{name}/{prefix}{k}": v for k, v in stats.items()})
+                if not any(k.startswith(f"eval/{name}/") for k in random_stats):
+                    stats = evaluate(random_policy(env), *args)
+                    random_stats.update({f"eval/{name}/random/{k}": v for k, v in stats.items()})
+                out.update({k: v for k, v in random_stats.items() if k.startswith(f"eval/{name}/")})
         actor.train()
         return out
 
@@ -182,10 +180,12 @@ def main(cfg: DictConfig) -> None:
         run_frames = 0
         collector_iter = iter(collector)
         while True:
+            collect_start = time.perf_counter()
             with timeit("collecting"):
                 data = next(collector_iter, None)
             if data is None:
                 break
+            collect_time = time.perf_counter() - collect_start
             frames = data.numel()
             collected_frames += frames
             run_frames += frames
@@ -237,6 +237,7 @@ def main(cfg: DictConfig) -> None:
                 log["train/map_gate"] = parts["fusion"].gate.mean().item()
                 log["train/map_observed"] = data["next", "map", "mask"].float().mean().item()
             log["time/fps"] = run_frames / (time.perf_counter() - start)
+            log["time/collect_fps"] = frames / collect_time
 
             last = collected_frames >= total_frames
             interval = cfg.eval.interval_frames
