@@ -254,3 +254,33 @@ def test_config_errors_name_the_problem(tmp_path):
     for needle, overrides in cases.items():
         with pytest.raises(utils.ConfigError, match=needle.replace(".", r"\.")):
             utils.check_config(tiny_cfg(*overrides))
+
+
+def test_collector_reset_keeps_the_camera_intrinsics():
+    """A collector's in-place reset must not zero ManiSkill's cached camera intrinsics."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import RandomPolicy
+
+    utils = load_utils()
+    cfg = tiny_cfg(
+        "env.env_id=PickCube-v1", "env.split=null", "env.obs_mode=rgb", "env.camera_size=32"
+    )
+    factory = utils.env_factory(cfg, None)
+    env = factory()
+    collector = Collector(
+        factory,
+        RandomPolicy(env.full_action_spec),
+        frames_per_batch=4,
+        total_frames=8,
+        auto_register_policy_transforms=False,
+    )
+    try:
+        utils.reseed(collector, 3, single=True)
+        key = ("next", "sensor_param", "base_camera", "intrinsic_cv")
+        for i, batch in enumerate(collector):
+            assert batch[key].abs().sum(dim=(-1, -2)).gt(0).all()
+            if i == 0:  # like the recipe: reseed between batches, never after the last
+                utils.reseed(collector, 4, single=True)
+    finally:
+        collector.shutdown()
+        env.close()
