@@ -132,6 +132,10 @@ def _first(data: Mapping[str, Any]) -> dict:
     return {k: _first(v) if isinstance(v, Mapping) else v[0] for k, v in data.items()}
 
 
+def _clone(data: Mapping[str, Any]) -> dict:
+    return {k: _clone(v) if isinstance(v, Mapping) else v.clone() for k, v in data.items()}
+
+
 def _info_spec(value: torch.Tensor, batch: torch.Size, device: torch.device) -> TensorSpec:
     shape = batch + value.shape[1:]
     if value.dtype == torch.bool:
@@ -310,6 +314,10 @@ class ManiSkillEnv(EnvBase):
         return out
 
     def _finish(self, data: dict) -> TensorDict:
+        if (
+            _keys.SENSOR_PARAM in data
+        ):  # ManiSkill hands out cached camera matrices: never alias them
+            data[_keys.SENSOR_PARAM] = _clone(data[_keys.SENSOR_PARAM])
         if self._unbatch:  # one CPU env: drop ManiSkill's leading env dim of 1
             data = _first(data)
         td = TensorDict(data, batch_size=self.batch_size, device=self._sim_device)

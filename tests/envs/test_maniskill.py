@@ -254,3 +254,19 @@ def test_gpu_batched_env_specs_and_partial_reset():
         assert not torch.allclose(after[[0, 2]], moved[[0, 2]])
     finally:
         env.close()
+
+
+def test_camera_matrices_are_not_shared_with_the_simulator():
+    env = make_rgbd_env()
+    try:
+        td = env.reset()
+        k = td["sensor_param", CAM, "intrinsic_cv"].clone()
+        td["sensor_param", CAM, "intrinsic_cv"].zero_()  # e.g. a collector's in-place reset
+        td["action"] = torch.zeros(8)
+        nxt = env.step(td)["next"]
+        torch.testing.assert_close(nxt["sensor_param", CAM, "intrinsic_cv"], k)
+        rendered = env.render_cameras()["sensor_param", CAM, "intrinsic_cv"]
+        rendered.zero_()
+        torch.testing.assert_close(env.render_cameras()["sensor_param", CAM, "intrinsic_cv"], k)
+    finally:
+        env.close()
