@@ -6,7 +6,6 @@ import argparse
 import logging
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -43,17 +42,9 @@ def save_png(picture: np.ndarray, path: str | os.PathLike) -> Path:
     """Write a uint8 HxWx3 picture as PNG atomically (a temporary file, then a rename)."""
     from PIL import Image
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png.tmp")
-    os.close(fd)
-    try:
-        Image.fromarray(picture).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    from sbp_rl._io import atomic_write
+
+    return atomic_write(path, lambda tmp: Image.fromarray(picture).save(tmp, format="PNG"), ".png")
 
 
 def _render(args: argparse.Namespace) -> int:

@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 from torchrl.envs import TransformedEnv
 
+from sbp_rl._io import atomic_write
 from sbp_rl.envs import ManiSkillEnv
 from sbp_rl.mapping import build_dataset, fit_maps, localize, sample_views, scan_scene
 from sbp_rl.modules.decoder import LatentDecoder
@@ -157,12 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
         r = result[name]
         print(f"| {label} | {r['before_error_m']:.3f} | {r['after_error_m']:.3f} |")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(tmp, path)
+        atomic_write(args.json, lambda tmp: Path(tmp).write_text(json.dumps(result, indent=2)))
     return result
 
 

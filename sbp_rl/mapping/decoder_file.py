@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from sbp_rl.mapping.map_file import _atomic_save
+from sbp_rl._io import atomic_torch_save
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import GridConfig, _same
 
@@ -93,7 +93,7 @@ def save_decoder(
         "encoder_name": encoder_name,
         "grid": None if grid_config is None else grid_config.to_dict(),
     }
-    _atomic_save(payload, Path(path))
+    atomic_torch_save(payload, Path(path))
     return fingerprint
 
 

@@ -20,7 +20,6 @@ returned :class:`~sbp_rl.modules.hash_grid.SparseMap` on the grid's device; at e
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from sbp_rl._io import atomic_torch_save
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap, _same
 
 __all__ = [
@@ -139,7 +139,7 @@ def save_map(
             for r, v, o in zip(sparse.rows, sparse.values, sparse.observed, strict=True)
         ],
     }
-    _atomic_save(payload, Path(path))
+    atomic_torch_save(payload, Path(path))
     return sparse
 
 
@@ -224,21 +224,6 @@ def _cpu(t: Tensor) -> Tensor:
 
 def _plain(value: Any) -> Any:
     return tuple(value) if isinstance(value, list | tuple) else value
-
-
-def _atomic_save(payload: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _parse(payload: Any, path: Path) -> SparseMap:

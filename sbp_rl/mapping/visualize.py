@@ -9,33 +9,20 @@ atomically (a temporary file in the same folder, then ``os.replace``).
 from __future__ import annotations
 
 import os
-import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from sbp_rl._io import atomic_write
+
 __all__ = ["pca_colors", "render_points_png", "similarity_colors", "write_ply"]
 
 DEFAULT_VIEWPOINTS = ((35.0, -60.0), (35.0, 30.0), (85.0, -90.0))
 """``(elevation, azimuth)`` in degrees of the three default panels: two obliques and a top view."""
 _MARKER_COLORS = ("cyan", "lime", "magenta", "white")
-
-
-def _atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A fresh name, created by the writer itself: the file gets the usual (umask) permissions.
-    tmp = str(path.parent / f".{path.name}.{uuid.uuid4().hex}{suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
 
 
 def _check_points(coords: Tensor, colors: Tensor | None = None) -> None:
@@ -210,7 +197,7 @@ def render_points_png(
     if title:
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92 if title else 1, wspace=0)
-    return _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi), ".png.tmp")
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi), ".png.tmp")
 
 
 def write_ply(
@@ -264,4 +251,4 @@ def write_ply(
             f.flush()
             os.fsync(f.fileno())
 
-    return _atomic_write(path, write, ".ply.tmp")
+    return atomic_write(path, write, ".ply.tmp")
