@@ -7,6 +7,8 @@ from collections.abc import Callable, Iterable, Sequence
 import torch
 from torch import Tensor
 
+from sbp_rl.modules.hash_grid import empty_table
+
 __all__ = ["RowSparseAdam"]
 
 
@@ -82,8 +84,8 @@ class RowSparseAdam(torch.optim.Optimizer):
         state = self.state[p]
         if not state:
             state["step"] = torch.zeros(p.shape[:-1], dtype=torch.int32, device=p.device)
-            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.contiguous_format)
-            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.contiguous_format)
+            for key in ("exp_avg", "exp_avg_sq"):  # huge pages for big tables (random rows)
+                state[key] = empty_table(*p.shape, dtype=p.dtype, device=p.device).zero_()
         elif state["step"].device != p.device:  # e.g. after load_state_dict onto another device
             state["step"] = state["step"].to(p.device)
         return state
