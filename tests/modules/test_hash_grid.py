@@ -6,7 +6,7 @@ from torch.testing import assert_close
 
 from sbp_rl.modules import hash_grid
 from sbp_rl.modules.decoder import LatentDecoder, cosine_loss
-from sbp_rl.modules.hash_grid import HASH_PRIMES, GridConfig, HashGridMap, SparseMap
+from sbp_rl.modules.hash_grid import HASH_PRIMES, GridConfig, HashGridMap, SparseMap, empty_table
 from sbp_rl.modules.row_adam import RowSparseAdam
 
 LO, HI = (-1.0, -1.0, 0.0), (1.0, 1.0, 1.0)
@@ -300,6 +300,13 @@ def test_state_dict_round_trip_and_from_config():
     copy.load_state_dict(grid.state_dict())
     assert torch.equal(copy.table, grid.table) and torch.equal(copy.observed, grid.observed)
     assert set(grid.state_dict()) == {"table", "observed"}
+
+
+def test_empty_table_large_and_small():
+    big = empty_table(2**23 + 5, dtype=torch.float32)  # above the huge-page threshold
+    big.fill_(2.0)
+    assert big.shape == (2**23 + 5,) and big.sum().item() == 2.0 * (2**23 + 5)
+    assert empty_table(2, 3, dtype=torch.float64).dtype == torch.float64
 
 
 def test_to_moves_every_buffer():
