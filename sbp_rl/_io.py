@@ -48,3 +48,46 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
             os.fsync(f.fileno())
 
     return atomic_write(path, write)
+
+
+def load_versioned(
+    path: str | os.PathLike,
+    *,
+    file_format: str,
+    max_version: int,
+    error: type[Exception],
+    what: str,
+    map_location: Any = "cpu",
+    weights_only: bool = True,
+) -> dict:
+    """``torch.load`` a ``{"format", "version", ...}`` payload, or raise ``error`` saying what is wrong.
+
+    Args:
+        path: the file (it must exist).
+        file_format (str): the ``"format"`` string the payload must carry.
+        max_version (int): the newest ``"version"`` this code reads.
+        error (type): exception raised for an unreadable, foreign or too new file.
+        what (str): the kind of file, for messages (e.g. ``"decoder file"``).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "x.pt"
+        >>> _ = atomic_torch_save({"format": "demo", "version": 2}, path)
+        >>> load_versioned(path, file_format="demo", max_version=1, error=ValueError, what="demo file")
+        Traceback (most recent call last):
+        ...
+        ValueError: demo file '...x.pt' has format version 2; this sbp-rl reads up to 1
+    """
+    name = os.fspath(path)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=weights_only)
+    except Exception as err:  # truncated zip, bad pickle, foreign objects, ...
+        raise error(f"cannot read {what} {name!r} ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise error(f"{name!r} is not an sbp-rl {what} (format {file_format!r})")
+    version = payload.get("version")
+    if not isinstance(version, int) or version > max_version:
+        raise error(
+            f"{what} {name!r} has format version {version!r}; this sbp-rl reads up to {max_version}"
+        )
+    return payload

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sbp_rl._io import atomic_torch_save
+from sbp_rl._io import atomic_torch_save, load_versioned
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -166,20 +166,13 @@ def load_checkpoint(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file at {os.fspath(path)!r}")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as err:
-        raise CheckpointError(
-            f"cannot read checkpoint {os.fspath(path)!r} ({type(err).__name__}: {err})"
-        ) from err
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(
-            f"{os.fspath(path)!r} is not an sbp-rl checkpoint (no format {CHECKPOINT_FORMAT!r})"
-        )
-    version = payload.get("version")
-    if not isinstance(version, int) or version > CHECKPOINT_VERSION:
-        raise CheckpointError(
-            f"checkpoint {os.fspath(path)!r} has version {version!r}; this sbp-rl reads up to "
-            f"{CHECKPOINT_VERSION}"
-        )
+    payload = load_versioned(
+        path,
+        file_format=CHECKPOINT_FORMAT,
+        max_version=CHECKPOINT_VERSION,
+        error=CheckpointError,
+        what="checkpoint",
+        map_location=map_location,
+        weights_only=False,
+    )
     return payload["state"]

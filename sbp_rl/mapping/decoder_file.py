@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from sbp_rl._io import atomic_torch_save
+from sbp_rl._io import atomic_torch_save, load_versioned
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import GridConfig, _same
 
@@ -132,22 +132,13 @@ def load_decoder(
         raise ValueError(f"unknown expect fields {unknown}; use some of {list(EXPECT_FIELDS)}")
     if not path.is_file():
         raise FileNotFoundError(f"no decoder file at {os.fspath(path)!r}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise DecoderFileError(
-            f"cannot read decoder file {os.fspath(path)!r} ({type(err).__name__}: {err})"
-        ) from err
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise DecoderFileError(
-            f"{os.fspath(path)!r} is not an sbp-rl decoder file (format {FORMAT!r})"
-        )
-    version = payload.get("version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise DecoderFileError(
-            f"decoder file {os.fspath(path)!r} has format version {version!r}; this sbp-rl reads up to "
-            f"{FORMAT_VERSION}"
-        )
+    payload = load_versioned(
+        path,
+        file_format=FORMAT,
+        max_version=FORMAT_VERSION,
+        error=DecoderFileError,
+        what="decoder file",
+    )
     try:
         arch = {k: int(payload["architecture"][k]) for k in _ARCH_FIELDS}
         state, grid = payload["state_dict"], payload["grid"]

@@ -259,7 +259,6 @@ class LatentMapTransform(Transform):
         if self.train_decoder:
             self._decoder_optim = torch.optim.Adam(self.decoder.parameters(), lr=self.decoder_lr)
         self._coords = self.grid.vertex_coords(-1)
-        self._in_bounds = self.grid.vertex_in_bounds(-1)
         self._latent = torch.zeros(n, self._coords.shape[0], self.grid.get_out_dim(), device=device)
         self._mask = torch.zeros(n, self._coords.shape[0], dtype=torch.bool, device=device)
 
@@ -543,10 +542,9 @@ class LatentMapTransform(Transform):
     def _refresh_latents(self, ids: Tensor) -> None:
         # Functional updates: tensors already written to tensordicts are never modified in place,
         # so each step can hand out the cached readouts without copying them.
-        coords = self._coords.expand(ids.numel(), -1, -1)
-        features, _ = self.grid(coords, ids)
+        features, mask = self.grid.vertex_features(-1, ids)
         self._latent = self._latent.index_put((ids,), features)
-        self._mask = self.grid.observed_mask(-1) & self._in_bounds
+        self._mask = self._mask.index_put((ids,), mask)
 
     def _write(self, td: TensorDictBase) -> TensorDictBase:
         coords_key, latent_key, mask_key = self.out_keys

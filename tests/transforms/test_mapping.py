@@ -233,7 +233,7 @@ def test_offline_mode_uses_the_prior_as_is_and_never_renders():
     mask = online.transform.grid.observed_mask(-1)[0]
     torch.testing.assert_close(out[-1]["map", "latent"][mask], fitted[mask])
     assert torch.equal(out[0]["map", "mask"], out[-1]["map", "mask"])
-    assert torch.equal(out[-1]["map", "mask"], mask & env.transform._in_bounds)
+    assert torch.equal(out[-1]["map", "mask"], mask & env.transform.grid.vertex_in_bounds(-1))
 
 
 def test_reset_starts_each_env_from_its_scene_prior_with_fresh_optimiser():

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 import sapien
 import sapien.render
+import torch
 from mani_skill.envs.scene import ManiSkillScene
 from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.link import Link
@@ -35,22 +36,22 @@ __all__ = [
 _BODY_TYPES = ("dynamic", "kinematic", "static")
 
 
-def yaw_to_quat(yaw: np.ndarray | float) -> np.ndarray:
-    """Quaternions (w, x, y, z) of rotations by ``yaw`` radians about +z.
+def yaw_to_quat(yaw: torch.Tensor) -> torch.Tensor:
+    """Quaternions (w, x, y, z) of rotations by ``yaw`` radians about +z, batched.
 
     Args:
-        yaw (np.ndarray | float): angle(s) in radians, any shape.
+        yaw (torch.Tensor): angle(s) in radians, any shape.
 
     Returns:
-        np.ndarray: shape ``(*yaw.shape, 4)``.
+        torch.Tensor: shape ``(*yaw.shape, 4)``, on ``yaw``'s device.
 
     Examples:
-        >>> yaw_to_quat(np.pi).round(6).tolist()
-        [0.0, 0.0, 0.0, 1.0]
+        >>> q = yaw_to_quat(torch.tensor([0.0, torch.pi / 2]))
+        >>> torch.allclose(q, torch.tensor([[1.0, 0, 0, 0], [0.5**0.5, 0, 0, 0.5**0.5]]))
+        True
     """
-    yaw = np.asarray(yaw, dtype=np.float64)
-    zeros = np.zeros_like(yaw)
-    return np.stack([np.cos(yaw / 2), zeros, zeros, np.sin(yaw / 2)], axis=-1)
+    zeros = torch.zeros_like(yaw)
+    return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=-1)
 
 
 def _material(color: Sequence[float]) -> sapien.render.RenderMaterial:

@@ -22,6 +22,7 @@ from sbp_rl.envs.tasks._primitives import (
     build_room_walls,
     build_shelf,
     build_table,
+    yaw_to_quat,
 )
 from sbp_rl.envs.tasks.scene_splits import (
     FURNITURE,
@@ -75,11 +76,6 @@ _FURNITURE_COLORS = {
     "kitchen counter": (0.85, 0.85, 0.82),
     "bookshelf": (0.45, 0.3, 0.2),
 }
-
-
-def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
-    zeros = torch.zeros_like(yaw)
-    return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=-1)
 
 
 @register_env("OutOfViewPick-v1", max_episode_steps=400)
@@ -215,9 +211,9 @@ class OutOfViewPickEnv(BaseEnv):
             furniture = self._cfg_furniture[ids]
             for k, actor in enumerate(self.furniture):
                 p = torch.cat([furniture[:, k, :2], torch.zeros(b, 1)], dim=1)
-                actor.set_pose(Pose.create_from_pq(p, _yaw_quat(furniture[:, k, 2])))
+                actor.set_pose(Pose.create_from_pq(p, yaw_to_quat(furniture[:, k, 2])))
             target = self._cfg_target[ids]
-            self.target.set_pose(Pose.create_from_pq(target[:, :3], _yaw_quat(target[:, 3])))
+            self.target.set_pose(Pose.create_from_pq(target[:, :3], yaw_to_quat(target[:, 3])))
             self._target_rest_z[env_idx] = target[:, 2]
 
             qpos = torch.as_tensor(self.agent.keyframes["rest"].qpos, dtype=torch.float32).repeat(

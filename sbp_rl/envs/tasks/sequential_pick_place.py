@@ -16,7 +16,12 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
-from sbp_rl.envs.tasks._primitives import build_basket, build_upright_cylinder, hide_link_visual
+from sbp_rl.envs.tasks._primitives import (
+    build_basket,
+    build_upright_cylinder,
+    hide_link_visual,
+    yaw_to_quat,
+)
 from sbp_rl.envs.tasks.scene_splits import (
     BASKET_INNER_HALF,
     CLUTTER_HALF_SIZES,
@@ -54,11 +59,6 @@ CLUTTER_NAMES = ("yellow box", "gray box", "green box")
 _CLUTTER_COLORS = ((0.95, 0.8, 0.1), (0.5, 0.5, 0.52), (0.2, 0.65, 0.25))
 _WALL_HEIGHT = 0.06
 _WALL_THICKNESS = 0.008
-
-
-def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
-    zeros = torch.zeros_like(yaw)
-    return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=-1)
 
 
 @register_env("SequentialPickPlace-v1", max_episode_steps=400)
@@ -195,17 +195,17 @@ class SequentialPickPlaceEnv(BaseEnv):
             basket = self._cfg_basket[ids]
             self.basket.set_pose(
                 Pose.create_from_pq(
-                    torch.cat([basket[:, :2], torch.zeros(b, 1)], dim=1), _yaw_quat(basket[:, 2])
+                    torch.cat([basket[:, :2], torch.zeros(b, 1)], dim=1), yaw_to_quat(basket[:, 2])
                 )
             )
             targets = self._cfg_targets[ids]
             for k, actor in enumerate(self.targets):
                 p = torch.cat([targets[:, k, :2], self._target_z[k].expand(b, 1)], dim=1)
-                actor.set_pose(Pose.create_from_pq(p, _yaw_quat(targets[:, k, 2])))
+                actor.set_pose(Pose.create_from_pq(p, yaw_to_quat(targets[:, k, 2])))
             clutter = self._cfg_clutter[ids]
             for k, actor in enumerate(self.clutter):
                 p = torch.cat([clutter[:, k, :2], self._clutter_z[k].expand(b, 1)], dim=1)
-                actor.set_pose(Pose.create_from_pq(p, _yaw_quat(clutter[:, k, 2])))
+                actor.set_pose(Pose.create_from_pq(p, yaw_to_quat(clutter[:, k, 2])))
 
     # ----------------------------------------------------------------------------------------- #
     # Task logic
