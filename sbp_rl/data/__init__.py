@@ -1,0 +1,5 @@
+"""Demonstrations: ManiSkill trajectory files (``.h5`` + ``.json``) as TensorDicts, and ACT action chunks."""
+
+from sbp_rl.data.trajectories import action_chunks, read_trajectories, trajectory_paths
+
+__all__ = ["action_chunks", "read_trajectories", "trajectory_paths"]
