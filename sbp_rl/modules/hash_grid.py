@@ -21,14 +21,14 @@ import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-__all__ = ["GridConfig", "HashGridMap", "SparseMap", "empty_table"]
+__all__ = ["GridConfig", "HashGridMap", "RowPlan", "SparseMap", "empty_table"]
 
 _log = logging.getLogger(__name__)
 
@@ -294,6 +294,28 @@ def _corner_table(op: Any, t0: Tensor, t1: Tensor) -> Tensor:
             for k in range(2):
                 op(xy, axes[2][k], out=view[:, :, 4 * i + 2 * j + k])
     return out.view(num_points * num_levels, 8)
+
+
+class RowPlan(NamedTuple):
+    """What a fixed set of points reads from a :class:`HashGridMap`: for many steps on the same points.
+
+    Built once by :meth:`HashGridMap.plan`; :meth:`HashGridMap.interpolate` then reads the points'
+    features from the gathered rows alone (``table.view(-1, c)[rows]``), with no locating, hashing
+    or sorting per step.
+
+    Attributes:
+        rows (Tensor): ``[R]`` int64, the distinct flat rows (into ``table.view(-1, c)``) that the
+            valid points' corners read, ascending: the rows a gradient step on these points touches.
+        local_ids (Tensor): ``[B, 8]`` indices into ``rows`` of each bag's corners (``B = K * N * L``
+            bags, point-major); invalid points read row 0 with weight 0.
+        weights (Tensor): ``[B, 8]`` trilinear weights, zero for invalid points.
+        valid (Tensor): ``[K, N]`` bool, the points in bounds and finite.
+    """
+
+    rows: Tensor
+    local_ids: Tensor
+    weights: Tensor
+    valid: Tensor
 
 
 class _TrilinearGather(torch.autograd.Function):
@@ -596,6 +618,61 @@ class HashGridMap(nn.Module):
         out = _TrilinearGather.apply(self.table, ids, weights, valid, self.sparse_grad)
         shape = pts.shape[1:2] if squeeze else pts.shape[:2]  # views: no select in the graph
         return out.view(*shape, self.get_out_dim()), valid.view(shape)
+
+    @torch.no_grad()
+    def plan(self, points: Tensor, map_ids: MapIds = None) -> RowPlan:
+        """Locate ``points`` once, for repeated reads of the same points (see :class:`RowPlan`).
+
+        Args:
+            points (Tensor): ``[K, N, 3]`` points, as in :meth:`forward` (``[N, 3]`` is read as
+                ``K = 1``).
+            map_ids (Tensor | Sequence[int] | int, optional): as in :meth:`forward`.
+
+        Returns:
+            RowPlan: the rows the valid points read and how to blend them.
+
+        Examples:
+            >>> import torch
+            >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), resolutions=(1.0,), features_per_level=2)
+            >>> plan = grid.plan(torch.tensor([[0.5, 0.5, 0.5], [9.0, 0.0, 0.0]]))
+            >>> plan.rows.numel(), plan.valid.tolist()  # the 8 corners of one voxel
+            (8, [[True, False]])
+            >>> rows = grid.table.detach().view(-1, 2)[plan.rows]
+            >>> torch.equal(grid.interpolate(rows, plan), grid(torch.tensor([[[0.5, 0.5, 0.5],
+            ...                                                            [9.0, 0.0, 0.0]]]))[0])
+            True
+        """
+        pts, maps, _ = self._check_points(points, map_ids)
+        valid, base, frac = self._locate(pts)
+        ids = self._corner_ids(base, maps, lattice=False)
+        weights = self._corner_weights(frac, valid)
+        per_point = ids.view(valid.numel(), -1)
+        read = per_point if bool(valid.all()) else per_point[valid]
+        rows, inverse = torch.unique(read.reshape(-1).long(), return_inverse=True)
+        local = torch.zeros(per_point.shape, dtype=torch.long, device=ids.device)
+        local[valid] = inverse.view(-1, per_point.shape[1])
+        shape = pts.shape[:2]
+        return RowPlan(rows, local.view_as(ids), weights, valid.view(shape))
+
+    def interpolate(self, rows: Tensor, plan: RowPlan) -> Tensor:
+        """Features ``[K, N, d]`` of a :meth:`plan`'s points from its gathered rows ``[R, c]``.
+
+        Differentiable in ``rows`` (a dense ``[R, c]`` gradient): the inner loop of fitting many
+        steps on the same points (:meth:`RowSparseAdam.fit_rows
+        <sbp_rl.modules.row_adam.RowSparseAdam.fit_rows>`). Invalid points read zeros.
+
+        Args:
+            rows (Tensor): ``[R, c]``, e.g. ``table.view(-1, c)[plan.rows]``.
+            plan (RowPlan): from :meth:`plan`.
+        """
+        c = self.features_per_level
+        if rows.shape != (plan.rows.numel(), c):
+            raise ValueError(
+                f"rows must have shape [{plan.rows.numel()}, {c}] (the plan's rows), got "
+                f"{tuple(rows.shape)}."
+            )
+        out = F.embedding_bag(plan.local_ids, rows, per_sample_weights=plan.weights, mode="sum")
+        return out.view(*plan.valid.shape, self.get_out_dim())
 
     @torch.no_grad()
     def mark_observed(self, points: Tensor, map_ids: MapIds = None) -> None:

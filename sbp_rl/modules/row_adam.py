@@ -141,6 +141,68 @@ class RowSparseAdam(torch.optim.Optimizer):
         return loss
 
     @torch.no_grad()
+    def fit_rows(
+        self, param: Tensor, rows: Tensor, loss_fn: Callable[[Tensor], Tensor], num_steps: int
+    ) -> Tensor:
+        """``num_steps`` steps on the rows ``rows`` of ``param`` alone, for a loss that reads only them.
+
+        Equal to ``num_steps`` rounds of ``loss.backward(); step()`` when each round's gradient
+        touches exactly ``rows`` (e.g. the same points every round: :meth:`HashGridMap.plan
+        <sbp_rl.modules.hash_grid.HashGridMap.plan>`), but the rows, their moments and step counts
+        are gathered once, stepped as small dense tensors and written back once, so a step costs
+        the loss and a few ops on ``[R, c]``, not a sparse gradient of the whole table.
+
+        Args:
+            param (Tensor): a parameter of this optimiser, ``[*rows, c]``.
+            rows (Tensor): ``[R]`` distinct flat row ids into ``param.view(-1, c)``.
+            loss_fn (Callable[[Tensor], Tensor]): maps the gathered rows ``[R, c]`` (a leaf that
+                requires grad) to a scalar loss.
+            num_steps (int): optimiser steps.
+
+        Returns:
+            Tensor: the loss of the last step (detached).
+
+        Examples:
+            >>> import torch
+            >>> table = torch.nn.Parameter(torch.zeros(1, 4, 2))
+            >>> opt = RowSparseAdam([table], lr=0.1)
+            >>> loss = opt.fit_rows(table, torch.tensor([1, 3]), lambda r: (r - 1).square().sum(), 3)
+            >>> (table[0, :, 0] * 1000).round().tolist(), opt.state[table]["step"].tolist()
+            ([0.0, 298.0, 0.0, 298.0], [[0, 3, 0, 3]])
+        """
+        group = next((g for g in self.param_groups if any(p is param for p in g["params"])), None)
+        if group is None:
+            raise ValueError("param is not a parameter of this optimiser.")
+        if not param.is_contiguous():
+            raise ValueError("RowSparseAdam needs contiguous parameters.")
+        lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
+        state = self._state(param)
+        c = param.shape[-1]
+        flat, m, v = (t.view(-1, c) for t in (param, state["exp_avg"], state["exp_avg_sq"]))
+        steps = state["step"].view(-1)
+        rows = rows.to(device=param.device, dtype=torch.long)
+        local = flat.index_select(0, rows).requires_grad_(True)
+        m_rows, v_rows, t = (
+            m.index_select(0, rows),
+            v.index_select(0, rows),
+            steps.index_select(0, rows),
+        )
+        loss = param.new_zeros(())
+        for _ in range(num_steps):
+            with torch.enable_grad():
+                loss = loss_fn(local)
+                (grad,) = torch.autograd.grad(loss, local)
+            t += 1
+            m_rows.lerp_(grad, 1.0 - beta1)
+            v_rows.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+            local.add_(_adam_update(m_rows, v_rows, t, lr, beta1, beta2, eps))
+        flat.index_copy_(0, rows, local.detach())
+        m.index_copy_(0, rows, m_rows)
+        v.index_copy_(0, rows, v_rows)
+        steps.index_copy_(0, rows, t)
+        return loss.detach()
+
+    @torch.no_grad()
     def reset_state(self, map_ids: Tensor | Sequence[int] | int) -> None:
         """Clear the moments and step counts of the given indices along dim 0 (the maps).
 

@@ -496,19 +496,28 @@ class LatentMapTransform(Transform):
         self._refresh_latents(ids)
         self.num_updates += 1
 
+    def _loss(self, features: Tensor, targets: Tensor, weight: Tensor) -> Tensor:
+        cos = F.cosine_similarity(self.decoder(features), targets, dim=-1)
+        return ((1.0 - cos) * weight).sum()
+
     def _fit(self, ids: Tensor, points: Tensor, targets: Tensor, weight: Tensor) -> None:
+        if self._decoder_optim is None:
+            # The same points for all K steps: locate them once and step only the rows they read.
+            plan = self.grid.plan(points, ids)
+            self._optim.fit_rows(
+                self.grid.table,
+                plan.rows,
+                lambda rows: self._loss(self.grid.interpolate(rows, plan), targets, weight),
+                self.steps_per_update,
+            )
+            return
         for _ in range(self.steps_per_update):
-            features, _ = self.grid(points, ids)
-            loss = (
-                (1.0 - F.cosine_similarity(self.decoder(features), targets, dim=-1)) * weight
-            ).sum()
+            loss = self._loss(self.grid(points, ids)[0], targets, weight)
             self._optim.zero_grad(set_to_none=True)
-            if self._decoder_optim is not None:
-                self._decoder_optim.zero_grad(set_to_none=True)
+            self._decoder_optim.zero_grad(set_to_none=True)
             loss.backward()
             self._optim.step()
-            if self._decoder_optim is not None:
-                self._decoder_optim.step()
+            self._decoder_optim.step()
 
     @torch.no_grad()
     def _clear_free_space(self, frames: TensorDictBase, ids: Tensor) -> None:

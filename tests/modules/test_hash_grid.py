@@ -188,6 +188,28 @@ def test_sparse_gradients_accumulate():
 
 
 @pytest.mark.parametrize("hashed", [False, True])
+def test_plan_reads_the_same_features_and_gradients_as_forward(hashed):
+    grid = make_grid(hashed=hashed, table_size=16)  # a small hashed table: rows collide
+    pts, map_ids = sample_points(2, 40, seed=3), [2, 0]
+    features, valid = grid(pts, map_ids)
+    (features * torch.arange(features.shape[-1], dtype=features.dtype)).sum().backward()
+    sparse = grid.table.grad.coalesce()
+    touched = sparse.indices()[0] * grid.table.shape[1] + sparse.indices()[1]
+    dense_grad = sparse.to_dense().view(-1, grid.features_per_level)
+
+    plan = grid.plan(pts, map_ids)
+    assert torch.equal(plan.valid, valid)
+    assert torch.equal(plan.rows, touched)  # the rows a gradient step touches, ascending
+    rows = grid.table.detach().view(-1, grid.features_per_level)[plan.rows].requires_grad_()
+    planned = grid.interpolate(rows, plan)
+    assert_close(planned, features)
+    (planned * torch.arange(planned.shape[-1], dtype=planned.dtype)).sum().backward()
+    assert_close(rows.grad, dense_grad[plan.rows])
+    with pytest.raises(ValueError, match="rows must have shape"):
+        grid.interpolate(rows[1:], plan)
+
+
+@pytest.mark.parametrize("hashed", [False, True])
 def test_observed_marks_corner_vertices(hashed):
     grid = make_grid(hashed)
     pts = sample_points(3, 30, seed=4)

@@ -165,3 +165,37 @@ def test_bad_arguments():
     opt.step()
     with pytest.raises(IndexError, match="map_ids"):
         opt.reset_state([2])
+
+
+@pytest.mark.parametrize("hashed", [False, True])
+def test_fit_rows_equals_repeated_backward_and_step(hashed):
+    decoder = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.ReLU(), torch.nn.Linear(16, 5))
+    decoder = decoder.double().requires_grad_(False)
+    pts = points(2, 30, seed=4)
+    pts[0, :4] = float("nan")  # invalid points read nothing and touch nothing
+    targets = torch.randn(2, 30, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    map_ids = [2, 0]
+
+    def loss_of(features):
+        return (1 - torch.nn.functional.cosine_similarity(decoder(features), targets, dim=-1)).sum()
+
+    stepped, fitted = make_grid(hashed=hashed), make_grid(hashed=hashed)
+    opt_a, opt_b = RowSparseAdam([stepped.table], lr=0.05), RowSparseAdam([fitted.table], lr=0.05)
+    for opt, grid in ((opt_a, stepped), (opt_b, fitted)):  # some history on other rows first
+        grid(points(3, 10, seed=9))[0].square().sum().backward()
+        opt.step()
+        opt.zero_grad()
+    for _ in range(6):
+        loss_of(stepped(pts, map_ids)[0]).backward()
+        opt_a.step()
+        opt_a.zero_grad()
+    plan = fitted.plan(pts, map_ids)
+    last = opt_b.fit_rows(
+        fitted.table, plan.rows, lambda rows: loss_of(fitted.interpolate(rows, plan)), 6
+    )
+    assert_close(fitted.table, stepped.table)
+    for key in ("exp_avg", "exp_avg_sq", "step"):
+        assert_close(opt_b.state[fitted.table][key], opt_a.state[stepped.table][key])
+    assert last.requires_grad is False and last > 0
+    with pytest.raises(ValueError, match="not a parameter"):
+        opt_b.fit_rows(torch.nn.Parameter(torch.zeros(2, 3)), plan.rows, loss_of, 1)
