@@ -136,3 +136,112 @@ def test_temporal_ensemble_matches_brute_force(m):
     torch.testing.assert_close(got[:, 1], _reference_ensemble(chunks[:, 1], m, [0, 25]))
     ens.reset()
     torch.testing.assert_close(ens(chunks[0]), chunks[0][:, 0])
+
+
+def _seq_policy(rope=True, **kw):
+    torch.manual_seed(0)
+    return ACTPolicy(
+        [5, 4],
+        A,
+        token_keys=["patches", "proprio"],
+        sequence_keys=["patches"],
+        mask_keys={"patches": "valid"},
+        position_keys={"patches": "xyz"} if rope else None,
+        chunk_size=4,
+        d_model=24,
+        num_heads=2,
+        num_encoder_layers=2,
+        num_decoder_layers=1,
+        dim_feedforward=32,
+        dropout=0.0,
+        **kw,
+    )
+
+
+def _seq_data(batch=3, n=6):
+    g = torch.Generator().manual_seed(1)
+    valid = torch.ones(batch, n, dtype=torch.bool)
+    valid[0, 4:] = False
+    return TensorDict(
+        {
+            "patches": torch.randn(batch, n, 5, generator=g),
+            "xyz": torch.rand(batch, n, 3, generator=g),
+            "valid": valid,
+            "proprio": torch.randn(batch, 4, generator=g),
+        },
+        [batch],
+    )
+
+
+def test_sequence_tokens_with_masks_and_rope():
+    policy = _seq_policy()
+    assert policy.in_keys == ["patches", "proprio", "valid", "xyz"]
+    assert len(policy.encoder.layers) == 2
+    td = _seq_data()
+    ref = policy(td.clone())["action_chunk"]
+    assert ref.shape == (3, 4, A)
+    # masked tokens are ignored, whatever they hold (features and positions)
+    junk = td.clone()
+    junk["patches"][0, 4:] = 1e4
+    junk["xyz"][0, 4:] = -50.0
+    torch.testing.assert_close(policy(junk)["action_chunk"], ref)
+    # a different number of tokens per call works
+    assert policy(_seq_data(n=9))["action_chunk"].shape == (3, 4, A)
+    # positions matter
+    moved = td.clone()
+    moved["xyz"][1, 0] += 0.5
+    out = policy(moved)["action_chunk"]
+    torch.testing.assert_close(out[0], ref[0])
+    assert not torch.allclose(out[1], ref[1])
+    # extra leading dims are batch dims
+    stacked = td.unsqueeze(0).expand(2, 3).clone()
+    torch.testing.assert_close(policy(stacked)["action_chunk"][1], ref)
+
+
+def test_rope_policy_of_positioned_tokens_only_is_translation_invariant():
+    torch.manual_seed(0)
+    policy = ACTPolicy(
+        [5],
+        A,
+        token_keys=["patches"],
+        sequence_keys=["patches"],
+        position_keys={"patches": "xyz"},
+        chunk_size=4,
+        d_model=12,
+        num_heads=2,
+        num_encoder_layers=2,
+        num_decoder_layers=1,
+        dim_feedforward=16,
+        dropout=0.0,
+        dtype=torch.float64,
+    )
+    td = _seq_data().exclude("valid").apply(lambda x: x.double() if x.is_floating_point() else x)
+    ref = policy(td.clone())["action_chunk"]
+    td["xyz"] = td["xyz"] + torch.tensor([1.0, -2.0, 0.3], dtype=torch.float64)
+    torch.testing.assert_close(policy(td)["action_chunk"], ref)
+
+
+def test_sequence_without_rope_and_errors():
+    policy = _seq_policy(rope=False)
+    assert isinstance(policy.encoder, torch.nn.TransformerEncoder)
+    td = _seq_data()
+    ref = policy(td.clone())["action_chunk"]
+    junk = td.clone()
+    junk["patches"][0, 4:] = 1e4
+    torch.testing.assert_close(policy(junk)["action_chunk"], ref)
+    with pytest.raises(ValueError, match=r"'patches' must have last dimension 5 \(\[..., N, E\]\)"):
+        policy.predict(torch.randn(3, 5), torch.randn(3, 4))
+    with pytest.raises(ValueError, match="multiple of 6"):
+        ACTPolicy(
+            [5],
+            A,
+            token_keys=["p"],
+            sequence_keys=["p"],
+            position_keys={"p": "x"},
+            d_model=16,
+            num_heads=2,
+        )
+    with pytest.raises(ValueError, match="must be sequence_keys"):
+        ACTPolicy([5], A, token_keys=["p"], position_keys={"p": "x"}, d_model=12, num_heads=2)
+    with pytest.raises(ValueError, match="positions of"):
+        _seq_policy().predict(td["patches"], td["proprio"])
