@@ -1,0 +1,386 @@
+"""Factories and checks of the collect_demos recipe: config validation, experts, env, episode plan, files."""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import json
+import os
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+from omegaconf import DictConfig, OmegaConf
+
+from sbp_rl._io import atomic_write
+from sbp_rl.data import trajectory_paths
+
+# ManiSkill observation modes: a named mode, or "+"-joined image textures (e.g. rgb+depth+segmentation).
+OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgbd", "pointcloud")
+TEXTURES = ("rgb", "depth", "segmentation", "normal", "albedo", "position")
+
+
+class ConfigError(ValueError):
+    """The recipe's config cannot work; raised before any env is built."""
+
+
+@dataclass(frozen=True)
+class Expert:
+    """An expert of one task: a ``solve(env, seed=..., options=...)`` function and what it needs."""
+
+    module: str  # where the solver lives
+    function: str  # its name
+    control_modes: tuple[str, ...]  # controllers it can drive; the first is the default
+    source_type: str  # RecordEpisode's source_type ("motionplanning", "scripted", ...)
+    takes_options: bool  # the solver accepts reset options (scene ids)
+
+    def load(self) -> Callable[..., Any]:
+        return getattr(importlib.import_module(self.module), self.function)
+
+
+_MS_SOLUTIONS = "mani_skill.examples.motionplanning.panda.solutions"
+_JOINT_POS = ("pd_joint_pos", "pd_joint_pos_vel")
+EXPERTS: dict[str, Expert] = {
+    "SequentialPickPlace-v1": Expert(
+        "sbp_rl.envs.experts", "solve_sequential_pick_place", _JOINT_POS, "motionplanning", True
+    ),
+    "OutOfViewPick-v1": Expert(
+        "sbp_rl.envs.experts", "solve_out_of_view_pick", ("pd_joint_pos",), "scripted", True
+    ),
+    # ManiSkill's own motion-planning solutions (no scenes; they reset with a seed only)
+    "PickCube-v1": Expert(_MS_SOLUTIONS, "solvePickCube", _JOINT_POS, "motionplanning", False),
+    "StackCube-v1": Expert(_MS_SOLUTIONS, "solveStackCube", _JOINT_POS, "motionplanning", False),
+    "PushCube-v1": Expert(_MS_SOLUTIONS, "solvePushCube", _JOINT_POS, "motionplanning", False),
+}
+"""The expert of each task that has one (``expert.name=auto`` picks it)."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the run will do, derived from the config by :func:`check_config` (no env built yet)."""
+
+    env_id: str
+    expert: Expert
+    control_mode: str
+    split: str | None  # the task's split (None: the task has no scenes)
+    scene_ids: tuple[int, ...] | None  # cycled over the episodes (None: no scenes)
+    seeds: tuple[int, ...]  # reset seed of each episode
+    output: Path  # the final .h5 file
+    map_dir: Path | None
+
+    def scene_of(self, episode: int) -> int | None:
+        """The scene id episode ``episode`` is reset into (None for a task without scenes)."""
+        return None if self.scene_ids is None else self.scene_ids[episode % len(self.scene_ids)]
+
+    def map_file(self, pattern: str, scene_id: int | None) -> str | None:
+        """The map file of a scene, relative to the map dir (None for a task without scenes)."""
+        return None if scene_id is None else pattern.format(split=self.split, scene_id=scene_id)
+
+
+# --------------------------------------------------------------------------------------------- #
+# Config checks
+# --------------------------------------------------------------------------------------------- #
+def _registered_tasks() -> dict[str, Any]:
+    import mani_skill.envs  # noqa: F401  (registers ManiSkill's tasks)
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    import sbp_rl.envs.tasks  # noqa: F401  (registers sbp-rl's tasks)
+
+    return REGISTERED_ENVS
+
+
+def task_splits(env_id: str) -> dict[str, tuple[int, ...]] | None:
+    """Split name -> scene ids of sbp-rl's scene tasks; None for a task without scenes.
+
+    ``SequentialPickPlace-v1`` numbers the arrangements of each split from 0; ``OutOfViewPick-v1``
+    uses global layout ids (train: 0, ood: 1, pretrain: 2..17).
+    """
+    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
+
+    if env_id == "SequentialPickPlace-v1":
+        return {s: tuple(range(n)) for s, n in TABLETOP_NUM_SCENES.items()}
+    if env_id == "OutOfViewPick-v1":
+        return {s: tuple(ids) for s, ids in ROOM_SPLITS.items()}
+    return None
+
+
+def resolve_path(path: str | os.PathLike) -> Path:
+    """A config path: absolute as it is, relative to the folder the recipe was launched from."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.utils import get_original_cwd
+
+    p = Path(path).expanduser()
+    if p.is_absolute():
+        return p
+    return Path(get_original_cwd() if HydraConfig.initialized() else os.getcwd()) / p
+
+
+def _check_obs_mode(obs_mode: str) -> None:
+    if obs_mode in OBS_MODES:
+        return
+    parts = str(obs_mode).split("+")
+    unknown = [p for p in parts if p not in TEXTURES]
+    if unknown:
+        raise ConfigError(
+            f"env.obs_mode {obs_mode!r} is not a ManiSkill observation mode: use one of {list(OBS_MODES)} "
+            f"or '+'-joined textures of {list(TEXTURES)} (e.g. 'rgb+depth+segmentation')"
+        )
+
+
+def _int_list(name: str, value: Any) -> list[int]:
+    values = list(value)
+    if not values or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise ConfigError(f"{name} must be a non-empty list of ints, got {values!r}")
+    return values
+
+
+def check_config(cfg: DictConfig) -> Plan:
+    """Check everything that can be checked without building an env; return the run's plan.
+
+    Raises:
+        ConfigError: naming the key and the problem (unknown task, no expert for it, a split or
+            scene the task lacks, a control mode the expert cannot drive, an existing output file
+            without ``output.overwrite=true``, a missing map dir or map file, bad counts).
+    """
+    tasks = _registered_tasks()
+    env_id = cfg.env.env_id
+    if env_id not in tasks:
+        close = difflib.get_close_matches(str(env_id), list(tasks), n=3)
+        raise ConfigError(
+            f"env.env_id {env_id!r} is not a registered ManiSkill task"
+            + (f"; did you mean {close}?" if close else "")
+        )
+    if cfg.expert.name != "auto":
+        raise ConfigError(
+            f"expert.name must be 'auto' (the task's own expert), got {cfg.expert.name!r}"
+        )
+    if env_id not in EXPERTS:
+        raise ConfigError(
+            f"no expert for {env_id}: collect_demos has experts for {sorted(EXPERTS)}"
+        )
+    expert = EXPERTS[env_id]
+    control_mode = cfg.env.control_mode or expert.control_modes[0]
+    if control_mode not in expert.control_modes:
+        raise ConfigError(
+            f"env.control_mode {control_mode!r}: the {env_id} expert drives {list(expert.control_modes)}"
+        )
+    _check_obs_mode(cfg.env.obs_mode)
+    if not isinstance(cfg.env.camera_size, int) or cfg.env.camera_size < 1:
+        raise ConfigError(f"env.camera_size must be a positive int, got {cfg.env.camera_size!r}")
+
+    splits = task_splits(env_id)
+    split = cfg.env.split
+    scene_ids: tuple[int, ...] | None = None
+    if splits is None:
+        if split is not None:
+            raise ConfigError(
+                f"env.split={split!r}: {env_id} has no scene splits; set env.split=null"
+            )
+        if cfg.episodes.scene_ids is not None:
+            raise ConfigError(f"episodes.scene_ids: {env_id} has no scenes; set it to null")
+    else:
+        if split not in splits:
+            raise ConfigError(
+                f"env.split must be one of {sorted(splits)} for {env_id}, got {split!r}"
+            )
+        valid = splits[split]
+        if cfg.episodes.scene_ids is None:
+            scene_ids = valid
+        else:
+            scene_ids = tuple(_int_list("episodes.scene_ids", cfg.episodes.scene_ids))
+            missing = [s for s in scene_ids if s not in valid]
+            if missing:
+                raise ConfigError(
+                    f"episodes.scene_ids {missing} are not scenes of split {split!r} of {env_id} "
+                    f"(it holds {min(valid)}..{max(valid)})"
+                )
+
+    n = cfg.episodes.num_episodes
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ConfigError(f"episodes.num_episodes must be a positive int, got {n!r}")
+    seeds = tuple(int(cfg.seed) + i for i in range(n))
+
+    pattern = cfg.mapping.map_file
+    try:
+        pattern.format(split=split or "train", scene_id=0)
+    except (KeyError, IndexError, ValueError, AttributeError) as err:
+        raise ConfigError(
+            f"mapping.map_file {pattern!r} must be a str.format pattern of {{split}} and {{scene_id}}: {err!r}"
+        ) from err
+    map_dir = None
+    if cfg.mapping.map_dir is not None:
+        map_dir = resolve_path(cfg.mapping.map_dir)
+        if not map_dir.is_dir():
+            raise ConfigError(f"mapping.map_dir {str(map_dir)!r} is not a folder")
+        if scene_ids is not None:
+            used = sorted({scene_ids[i % len(scene_ids)] for i in range(n)})
+            absent = [
+                s for s in used if not (map_dir / pattern.format(split=split, scene_id=s)).is_file()
+            ]
+            if absent:
+                raise ConfigError(
+                    f"mapping.map_dir {str(map_dir)!r} has no map file for scenes {absent} of split {split!r} "
+                    f"(mapping.map_file={pattern!r}); build them with recipes/build_maps or set mapping.map_dir=null"
+                )
+
+    output = resolve_path(cfg.output.path)
+    if output.suffix != ".h5":
+        raise ConfigError(f"output.path must name a .h5 file, got {str(output)!r}")
+    existing = [p for p in trajectory_paths(output) if p.exists()]
+    if existing and not cfg.output.overwrite:
+        raise ConfigError(
+            f"output {', '.join(map(str, existing))} exists; choose another output.path or set output.overwrite=true"
+        )
+    return Plan(env_id, expert, control_mode, split, scene_ids, seeds, output, map_dir)
+
+
+# --------------------------------------------------------------------------------------------- #
+# Env and expert
+# --------------------------------------------------------------------------------------------- #
+def temp_name(output: Path) -> str:
+    """A fresh hidden trajectory name beside ``output`` (RecordEpisode adds ``.h5`` / ``.json``)."""
+    return f".{output.stem}.{uuid.uuid4().hex}.tmp"
+
+
+def make_env(cfg: DictConfig, plan: Plan, trajectory_name: str) -> gym.Env:
+    """The task as a CPU gym env (``num_envs=1``), recorded by ManiSkill's ``RecordEpisode``.
+
+    Episodes are saved only through ``env.flush_trajectory(save=...)`` (``save_on_reset=False``), so
+    the recipe decides which ones are kept. ``enhanced_determinism`` is on, as in
+    :class:`sbp_rl.envs.ManiSkillEnv`, so a seed replays the same episode there.
+    """
+    from mani_skill.utils.wrappers import RecordEpisode
+
+    kwargs: dict[str, Any] = dict(OmegaConf.to_container(cfg.env.kwargs, resolve=True) or {})
+    size = cfg.env.camera_size
+    kwargs["sensor_configs"] = {"width": size, "height": size}
+    if cfg.env.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = cfg.env.max_episode_steps
+    if plan.split is not None:
+        kwargs["split"] = plan.split
+    kwargs.setdefault("enhanced_determinism", True)
+    env = gym.make(
+        plan.env_id,
+        num_envs=1,
+        obs_mode=cfg.env.obs_mode,
+        control_mode=plan.control_mode,
+        sim_backend="cpu",
+        **kwargs,
+    )
+    return RecordEpisode(
+        env,
+        str(plan.output.parent),
+        trajectory_name=trajectory_name,
+        save_video=False,
+        save_on_reset=False,
+        record_env_state=cfg.output.record_env_state,
+        source_type=plan.expert.source_type,
+        source_desc=f"sbp-rl collect_demos: {plan.expert.module}.{plan.expert.function}",
+    )
+
+
+@dataclass
+class Outcome:
+    """One expert episode: success, steps, the failed phase and the scene id the env really held."""
+
+    success: bool
+    steps: int
+    failure: str | None
+    scene_id: int | None
+
+
+def run_expert(
+    env: gym.Env, plan: Plan, solve: Callable[..., Any], seed: int, scene_id: int | None
+) -> Outcome:
+    """Reset ``env`` into ``(seed, scene_id)`` through the expert and let it act; never raises for a failed plan.
+
+    An episode counts as solved only when the env reports success within the task's step limit.
+    """
+    from mani_skill.utils.gym_utils import find_max_episode_steps_value
+
+    try:
+        if plan.expert.takes_options:
+            options = None if scene_id is None else {"scene_id": scene_id}
+            result = solve(env, seed=seed, options=options)
+            success, steps, failure, info = (
+                result.success,
+                result.steps,
+                result.failure,
+                result.info,
+            )
+        else:
+            result = solve(env, seed=seed, debug=False, vis=False)
+            info = result[-1] if isinstance(result, tuple) else {}
+            success = bool(info["success"][0]) if "success" in info else False
+            steps = int(env.unwrapped.elapsed_steps[0])
+            failure = (
+                None if success else ("plan failed" if not info else "final check: no success")
+            )
+            limit = find_max_episode_steps_value(env)
+            if success and limit is not None and steps > limit:
+                success, failure = False, f"time limit: {steps} > {limit} steps"
+    except Exception as err:  # a crashing planner loses one episode, not the run
+        success, failure, info = False, f"error: {type(err).__name__}: {err}", {}
+        steps = int(env.unwrapped.elapsed_steps[0])
+    real = scene_id
+    if scene_id is not None and "scene_id" in info:
+        real = int(info["scene_id"][0])
+        if real != scene_id:
+            raise RuntimeError(f"the env held scene {real} after a reset into scene {scene_id}")
+    return Outcome(success, steps, failure, real)
+
+
+# --------------------------------------------------------------------------------------------- #
+# Files
+# --------------------------------------------------------------------------------------------- #
+def finalize(
+    tmp_h5: Path,
+    output: Path,
+    records: Sequence[dict[str, Any]],
+    header: dict[str, Any],
+) -> tuple[Path, Path]:
+    """Add sbp-rl's fields to the recorded JSON and move the pair onto ``output`` (atomic per file).
+
+    ``records`` holds one dict (``seed``, ``scene_id``, ``split``, ``map_file``, ``solved``) per saved episode, in
+    the order RecordEpisode saved them; ``header`` goes under the JSON's ``"collect_demos"`` key.
+    """
+    _, tmp_json = trajectory_paths(tmp_h5)
+    with open(tmp_json) as f:
+        data = json.load(f)
+    episodes = data["episodes"]
+    if len(episodes) != len(records):
+        raise RuntimeError(
+            f"{tmp_json} holds {len(episodes)} episodes, the recipe saved {len(records)}"
+        )
+    for entry, record in zip(episodes, records, strict=True):
+        if entry.get("episode_seed") != record["seed"]:
+            raise RuntimeError(
+                f"episode {entry['episode_id']} has seed {entry.get('episode_seed')}, expected {record['seed']}"
+            )
+        entry.update({k: record[k] for k in ("scene_id", "split", "map_file", "solved")})
+    data["collect_demos"] = header
+    h5, js = trajectory_paths(output)
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+
+    os.replace(tmp_h5, h5)
+    atomic_write(js, write)
+    tmp_json.unlink()
+    return h5, js
+
+
+def write_json(path: str | os.PathLike, data: Any) -> Path:
+    """Write ``data`` as indented JSON, atomically."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+
+    return atomic_write(path, write)

@@ -1,0 +1,181 @@
+"""The collect_demos recipe end to end through Hydra: expert demos, their metadata, config errors.
+
+Runs ``python recipes/collect_demos/collect_demos.py key=value ...`` in subprocesses with tiny
+overrides (2 SequentialPickPlace episodes with 32-px cameras, ~6 s each on 2 CPU cores), then reads
+the file back with :func:`sbp_rl.data.read_trajectories`.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from sbp_rl.data import read_trajectories
+
+pytestmark = pytest.mark.maniskill
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPE_DIR = ROOT / "recipes" / "collect_demos"
+RECIPE = RECIPE_DIR / "collect_demos.py"
+SCENES = [3, 5]
+TINY = [
+    "episodes.num_episodes=2",
+    f"episodes.scene_ids=[{','.join(map(str, SCENES))}]",
+    "env.camera_size=32",
+    "logger.progress_bar=false",
+]
+
+
+def run_recipe(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(
+        [sys.executable, str(RECIPE), f"hydra.run.dir={run_dir}", *TINY, *overrides],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "HYDRA_FULL_ERROR": "1"},
+        timeout=300,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def load_utils():
+    spec = importlib.util.spec_from_file_location(
+        "collect_demos_recipe_utils", RECIPE_DIR / "utils.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def tiny_cfg(*overrides: str):
+    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
+        return compose("config", overrides=[*TINY, *overrides])
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("collect")
+    output = root / "demos" / "spp.h5"
+    run_recipe(root / "run", f"output.path={output}")
+    return root, output
+
+
+def test_demos_hold_the_envs_scenes_and_successes(collected):
+    root, output = collected
+    td, meta = read_trajectories(output)
+    assert len(meta) == 2
+    assert [m["scene_id"] for m in meta] == SCENES
+    assert [m["split"] for m in meta] == ["train", "train"]
+    assert [m["map_file"] for m in meta] == [f"train/scene_{s:03d}.pt" for s in SCENES]
+    assert [m["episode_seed"] for m in meta] == [0, 1]
+    assert [m["reset_kwargs"]["options"]["scene_id"] for m in meta] == SCENES
+    assert all(m["success"] and m["solved"] for m in meta)
+    for index, entry in enumerate(meta):
+        rows = td[td["episode"] == index]
+        assert len(rows) == entry["elapsed_steps"]
+        # what the env itself reported in every observation of the episode
+        assert rows["extra", "scene_id"].unique().tolist() == [entry["scene_id"]]
+        assert bool(rows["next", "success"][-1]) and bool(rows["next", "done"][-1])
+        assert rows["step"].tolist() == list(range(len(rows)))
+    rgb = td["sensor_data", "hand_camera", "rgb"]
+    assert rgb.dtype == torch.uint8 and rgb.shape[1:] == torch.Size([32, 32, 3])
+    assert td["sensor_data", "hand_camera", "depth"].dtype == torch.int16
+    assert td["agent", "qpos"].shape[-1] == 9 and td["action"].shape[-1] == 8
+    header = json.loads(output.with_suffix(".json").read_text())
+    assert header["env_info"]["env_kwargs"]["control_mode"] == "pd_joint_pos"
+    assert header["collect_demos"]["successes"] == 2 and header["collect_demos"]["complete"]
+    assert sorted(p.name for p in output.parent.iterdir()) == [
+        "spp.h5",
+        "spp.json",
+    ]  # no temp files
+    summary = json.loads((root / "run" / "summary.json").read_text())
+    assert summary["attempted"] == 2 and summary["success_rate"] == 1.0
+    assert [e["scene_id"] for e in summary["episodes"]] == SCENES
+
+
+def test_existing_output_fails_before_any_work(collected):
+    root, output = collected
+    before = output.stat().st_mtime_ns
+    proc = run_recipe(root / "run2", f"output.path={output}", check=False)
+    assert proc.returncode != 0
+    assert "exists; choose another output.path or set output.overwrite=true" in proc.stderr
+    assert "in check_config" in proc.stderr  # raised by the checks, before make_env
+    assert output.stat().st_mtime_ns == before
+    assert not (root / "run2" / "summary.json").exists()
+
+
+def test_failed_episodes_are_dropped_or_kept_with_their_flags(tmp_path):
+    # PickCube's motion planner needs ~75 steps: a 20-step limit makes every episode a failure
+    common = [
+        "env.env_id=PickCube-v1",
+        "env.split=null",
+        "episodes.scene_ids=null",
+        "env.obs_mode=state",
+        "env.max_episode_steps=20",
+    ]
+    kept = tmp_path / "kept.h5"
+    run_recipe(tmp_path / "run", *common, f"output.path={kept}", "episodes.only_successful=false")
+    td, meta = read_trajectories(kept)
+    assert len(meta) == 2 and not any(m["solved"] for m in meta)
+    for index in range(2):  # the env still reports its own flags, truncation at step 20 included
+        rows = td[td["episode"] == index]
+        assert rows["next", "truncated"].squeeze(-1).nonzero().flatten().tolist()[0] == 19
+    assert [m["scene_id"] for m in meta] == [None, None]
+    assert [m["map_file"] for m in meta] == [None, None]
+    assert td["observation"].ndim == 2
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["successes"] == 0 and summary["kept"] == 2
+    assert all("time limit" in e["failure"] for e in summary["episodes"])
+
+
+def test_config_errors_name_the_problem(tmp_path):
+    utils = load_utils()
+    maps = tmp_path / "maps"
+    (maps / "train").mkdir(parents=True)
+    (maps / "train" / "scene_003.pt").write_bytes(b"")
+    existing = tmp_path / "old.json"
+    existing.write_text("{}")
+    cases = [
+        (["env.env_id=PickCub-v1"], "not a registered ManiSkill task; did you mean"),
+        (
+            ["env.env_id=PlaceSphere-v1", "env.split=null", "episodes.scene_ids=null"],
+            "no expert for",
+        ),
+        (["env.split=pretrain"], "env.split must be one of \\['ood', 'train'\\]"),
+        (["env.env_id=PickCube-v1", "episodes.scene_ids=null"], "has no scene splits"),
+        (["episodes.scene_ids=[3,100]"], "\\[100\\] are not scenes of split 'train'"),
+        (["env.env_id=OutOfViewPick-v1", "episodes.scene_ids=[1]"], "\\[1\\] are not scenes"),
+        (["env.control_mode=pd_ee_delta_pose"], "expert drives"),
+        (["env.obs_mode=rgb+dept"], "not a ManiSkill observation mode"),
+        (["episodes.num_episodes=0"], "num_episodes must be a positive int"),
+        ([f"mapping.map_dir={maps}"], "no map file for scenes \\[5\\]"),
+        ([f"mapping.map_dir={tmp_path / 'none'}"], "is not a folder"),
+        (["mapping.map_file='{scene}.pt'"], "mapping.map_file"),
+        ([f"output.path={tmp_path / 'old.h5'}"], "old.json exists"),
+        ([f"output.path={tmp_path / 'x.hdf5'}"], "must name a .h5 file"),
+    ]
+    for overrides, match in cases:
+        if not any(o.startswith("output.path=") for o in overrides):
+            overrides = [f"output.path={tmp_path / 'new.h5'}", *overrides]
+        with pytest.raises(utils.ConfigError, match=match):
+            utils.check_config(tiny_cfg(*overrides))
+    plan = utils.check_config(
+        tiny_cfg(f"output.path={tmp_path / 'old.h5'}", "output.overwrite=true")
+    )
+    assert [plan.scene_of(i) for i in range(3)] == [3, 5, 3]
+    assert plan.seeds == (0, 1) and plan.control_mode == "pd_joint_pos"
+    plan = utils.check_config(
+        tiny_cfg(f"output.path={tmp_path / 'new.h5'}", "episodes.scene_ids=null", "env.split=ood")
+    )
+    assert plan.scene_ids == tuple(range(20))
