@@ -2,6 +2,7 @@
 #   python recipes/ppo/ppo.py                                   # stage 1: zero map token
 #   python recipes/ppo/ppo.py curriculum.stage=2 mapping.mode=online \
 #       curriculum.init_from=/path/to/stage1/run/checkpoints    # stage 2: map token through the gate
+#   python recipes/ppo/ppo.py eval.checkpoint=/path/to/run/checkpoints  # evaluate a checkpoint only
 # Every run writes its resolved config to <run dir>/.hydra/config.yaml.
 
 seed: 0                        # base seed: torch/numpy/python, envs, per-batch reseeding
@@ -83,9 +84,21 @@ curriculum:
   init_from: null              # stage 2: a stage-1 checkpoint file, or a folder of them (the latest is used)
 
 collector:
-  backend: single              # single (one process; one batched env on GPU) or multi (MultiSyncCollector,
-                               # one CPU env per worker: fastest on 2 cores)
-  num_workers: 2               # workers of the multi backend
+  backend: single              # single (one process; one batched env on GPU), multi (MultiSyncCollector,
+                               # one CPU env per worker: fastest on 2 cores) or ray (TorchRL's RayCollector,
+                               # one env per Ray actor, on a local or remote Ray cluster)
+  num_workers: 2               # workers of the multi and ray backends
+  ray:
+    address: null              # null: start a local Ray cluster of num_workers * num_cpus CPUs (shut down at
+                               # the end); auto: join the cluster of `ray start` on this machine;
+                               # ray://host:10001: a remote cluster (only disconnects at the end)
+    num_cpus: 1                # CPUs reserved per worker actor
+    num_gpus: 0                # GPUs reserved per worker actor (GPU-sim envs on the workers)
+    sync: true                 # true: each batch takes frames_per_batch / num_workers frames from every
+                               # worker, reseeded per batch (exact resume); false: first ready, first
+                               # served (a worker's own frames_per_batch, its weights updated as it hands
+                               # the batch in; no per-batch reseed, so a resume is not bitwise identical)
+    object_store_memory: null  # bytes of the local cluster's object store; null: Ray's default
   frames_per_batch: 2000       # frames per PPO iteration (over all workers)
   total_frames: 200000         # frames of the whole run
   reseed_each_batch: true      # reseed and reset every env at each batch: a batch then depends only on the
@@ -121,6 +134,9 @@ eval:
   max_steps: 1000              # step cap of one eval episode (episodes end at the task's limit first)
   ood_split: ood               # the novel-scene split evaluated next to the training split; null: none
   random_baseline: false       # also evaluate a uniform random policy with the same seeds
+  checkpoint: null             # evaluate only: a checkpoint file, or a folder (its newest); env and model
+                               # come from the config saved in it, and only eval.*, logger.*, seed and
+                               # hydra.* overrides apply; writes eval.json and eval_config.yaml in the run dir
 
 logger:
   backend: csv                 # csv, wandb, tensorboard, or empty for none

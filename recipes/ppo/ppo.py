@@ -9,6 +9,7 @@ the success rate (SR) and episode reward (ER) of the deterministic policy on in-
     python recipes/ppo/ppo.py                                    # stage 1 (see config.yaml)
     python recipes/ppo/ppo.py curriculum.stage=2 mapping.mode=online curriculum.init_from=<ckpt>
     python recipes/ppo/ppo.py hydra.run.dir=<run dir> checkpoint.resume=true  # continue a run
+    python recipes/ppo/ppo.py eval.checkpoint=<run dir>/checkpoints  # evaluate only, write eval.json
 """
 
 from __future__ import annotations
@@ -19,13 +20,13 @@ from omegaconf import DictConfig
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    import json
-    import os
+    import contextlib
     import time
     from pathlib import Path
 
     import torch
     import tqdm
+    from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
     from tensordict import TensorDict
     from torchrl._utils import logger as torchrl_logger
@@ -34,23 +35,30 @@ def main(cfg: DictConfig) -> None:
     from torchrl.objectives.value import GAE
     from utils import (
         batch_seed,
+        behaviour_log_ratio,
         check_config,
         check_resume,
         env_factory,
         episode_stats,
+        eval_only_config,
         eval_splits,
+        eval_table,
         evaluate,
+        load_eval_checkpoint,
         load_stage1,
         make_collector,
         make_logger,
         make_ppo_models,
         random_policy,
+        ray_session,
         reseed,
         resolve_checkpoint,
         shared_text_encoder,
         trainable,
+        write_eval_json,
     )
 
+    from sbp_rl._io import atomic_write
     from sbp_rl.checkpoint import (
         checkpoint_path,
         latest_checkpoint,
@@ -60,13 +68,25 @@ def main(cfg: DictConfig) -> None:
         set_rng_state,
     )
 
+    # Evaluation only: the run is the checkpoint's own config, with eval/logger/seed overrides.
+    eval_from, evaluated = None, None
+    if cfg.eval.checkpoint is not None:
+        eval_from, evaluated = load_eval_checkpoint(cfg.eval.checkpoint)
+        cfg = eval_only_config(
+            cfg, evaluated["config"], HydraConfig.get().overrides.task, eval_from
+        )
+        text = OmegaConf.to_yaml(cfg)
+        atomic_write("eval_config.yaml", lambda tmp: Path(tmp).write_text(text))
+        torchrl_logger.info(f"evaluating {eval_from} (config: eval_config.yaml)")
+
     # Checks first: a bad config fails here, before any env, model or worker exists.
     check_config(cfg)
-    resume_from = latest_checkpoint(cfg.checkpoint.dir) if cfg.checkpoint.resume else None
+    resume = cfg.checkpoint.resume and eval_from is None
+    resume_from = latest_checkpoint(cfg.checkpoint.dir) if resume else None
     saved = load_checkpoint(resume_from) if resume_from is not None else None
     if saved is not None:
         check_resume(cfg, saved, resume_from)
-    elif cfg.checkpoint.resume:
+    elif resume:
         torchrl_logger.info(
             f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, starting afresh"
         )
@@ -79,7 +99,6 @@ def main(cfg: DictConfig) -> None:
     else:
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     policy_device = torch.device(cfg.collector.device) if cfg.collector.device else None
-    single = cfg.collector.backend == "single"
 
     # Envs of the main process: evaluation on each split ("id" also gives the specs).
     splits = eval_splits(cfg)
@@ -87,9 +106,10 @@ def main(cfg: DictConfig) -> None:
     eval_envs = {name: env_factory(cfg, split, text_encoder)() for name, split in splits.items()}
     spec_env = eval_envs["id"]
 
-    # Models
+    # Models, seeded here: building envs may draw from the global generators (one env or two)
+    torch.manual_seed(cfg.seed)
     parts, actor, critic = make_ppo_models(cfg, spec_env, device)
-    if cfg.curriculum.stage == 2 and saved is None:
+    if cfg.curriculum.stage == 2 and saved is None and evaluated is None:
         load_stage1(parts, resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from"))
     params = trainable(parts)
     optim = torch.optim.Adam(
@@ -125,6 +145,9 @@ def main(cfg: DictConfig) -> None:
         logger_state = saved["logger"]
         set_rng_state(saved["rng"])
         torchrl_logger.info(f"resumed from {resume_from} at {collected_frames} frames")
+    if evaluated is not None:
+        parts.load_state_dict(evaluated["model"])
+        collected_frames = evaluated["collected_frames"]
     logger = make_logger(cfg, logger_state)
 
     total_frames = cfg.collector.total_frames
@@ -167,121 +190,131 @@ def main(cfg: DictConfig) -> None:
             checkpoint_path(cfg.checkpoint.dir, iteration), state, keep=cfg.checkpoint.keep
         )
 
-    remaining = total_frames - collected_frames
+    remaining = 0 if eval_from is not None else total_frames - collected_frames
     last_eval: dict[str, float] = {}
-    if remaining > 0:
-        collector = make_collector(cfg, actor, remaining, policy_device, device, text_encoder)
-        if cfg.collector.reseed_each_batch:
-            reseed(collector, batch_seed(cfg.seed, iteration), single)
-        pbar = tqdm.tqdm(
-            total=total_frames, initial=collected_frames, disable=not cfg.logger.progress_bar
-        )
-        start = time.perf_counter()
-        run_frames = 0
-        collector_iter = iter(collector)
-        while True:
-            collect_start = time.perf_counter()
-            with timeit("collecting"):
-                data = next(collector_iter, None)
-            if data is None:
-                break
-            collect_time = time.perf_counter() - collect_start
-            frames = data.numel()
-            collected_frames += frames
-            run_frames += frames
-            log = episode_stats(data)
-            data = data.to(device)
+    eval_checkpoint = eval_from if eval_from is not None else resume_from
+    # Collection (and the Ray runtime of collector.backend=ray) ends cleanly, errors included.
+    backend = cfg.collector.backend
+    ray_async = backend == "ray" and not cfg.collector.ray.sync
+    reseed_each_batch = cfg.collector.reseed_each_batch and not ray_async
+    with ray_session(cfg), contextlib.ExitStack() as cleanup:
+        if remaining > 0:
+            collector = make_collector(cfg, actor, remaining, policy_device, device, text_encoder)
+            cleanup.callback(collector.shutdown)
+            if cfg.collector.reseed_each_batch:
+                reseed(collector, batch_seed(cfg.seed, iteration), backend)
+            pbar = tqdm.tqdm(
+                total=total_frames, initial=collected_frames, disable=not cfg.logger.progress_bar
+            )
+            start = time.perf_counter()
+            run_frames = 0
+            collector_iter = iter(collector)
+            while True:
+                collect_start = time.perf_counter()
+                with timeit("collecting"):
+                    data = next(collector_iter, None)
+                if data is None:
+                    break
+                collect_time = time.perf_counter() - collect_start
+                frames = data.numel()
+                collected_frames += frames
+                run_frames += frames
+                log = episode_stats(data)
+                data = data.to(device)
 
-            with timeit("training"):
-                losses = TensorDict(batch_size=[cfg.loss.ppo_epochs, num_mini_batches])
-                for epoch in range(cfg.loss.ppo_epochs):
-                    with torch.no_grad():
-                        data = adv_module(data)
-                    flat = data.reshape(-1)
-                    order = torch.randperm(flat.numel(), device=flat.device)
-                    for k, idx in enumerate(order.split(cfg.loss.mini_batch_size)):
-                        batch = flat[idx]
-                        alpha = 1.0 - num_updates / total_updates if cfg.optim.anneal_lr else 1.0
-                        for group in optim.param_groups:
-                            group["lr"] = cfg.optim.lr * alpha
-                        if cfg.loss.anneal_clip_epsilon:
-                            loss_module.clip_epsilon.copy_(
-                                cfg.loss.clip_epsilon * (1.0 - num_updates / total_updates)
+                with timeit("training"):
+                    losses = TensorDict(batch_size=[cfg.loss.ppo_epochs, num_mini_batches])
+                    for epoch in range(cfg.loss.ppo_epochs):
+                        with torch.no_grad():
+                            data = adv_module(data)
+                        flat = data.reshape(-1)
+                        order = torch.randperm(flat.numel(), device=flat.device)
+                        for k, idx in enumerate(order.split(cfg.loss.mini_batch_size)):
+                            batch = flat[idx]
+                            alpha = (
+                                1.0 - num_updates / total_updates if cfg.optim.anneal_lr else 1.0
                             )
-                        num_updates += 1
-                        loss = loss_forward(batch)
-                        total = loss["loss_objective"] + loss["loss_critic"]
-                        if "loss_entropy" in loss.keys():
-                            total = total + loss["loss_entropy"]
-                        optim.zero_grad(set_to_none=True)
-                        total.backward()
-                        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.max_grad_norm)
-                        optim.step()
-                        losses[epoch, k] = (
-                            loss.select(
-                                "loss_objective",
-                                "loss_critic",
-                                *(["loss_entropy"] if "loss_entropy" in loss.keys() else []),
+                            for group in optim.param_groups:
+                                group["lr"] = cfg.optim.lr * alpha
+                            if cfg.loss.anneal_clip_epsilon:
+                                loss_module.clip_epsilon.copy_(
+                                    cfg.loss.clip_epsilon * (1.0 - num_updates / total_updates)
+                                )
+                            if epoch == 0 and k == 0:
+                                log["train/behaviour_log_ratio"] = behaviour_log_ratio(actor, batch)
+                            num_updates += 1
+                            loss = loss_forward(batch)
+                            total = loss["loss_objective"] + loss["loss_critic"]
+                            if "loss_entropy" in loss.keys():
+                                total = total + loss["loss_entropy"]
+                            optim.zero_grad(set_to_none=True)
+                            total.backward()
+                            grad_norm = torch.nn.utils.clip_grad_norm_(
+                                params, cfg.optim.max_grad_norm
                             )
-                            .detach()
-                            .set("grad_norm", grad_norm.detach())
-                        )
-            collector.update_policy_weights_()
-            iteration += 1
+                            optim.step()
+                            losses[epoch, k] = (
+                                loss.select(
+                                    "loss_objective",
+                                    "loss_critic",
+                                    *(["loss_entropy"] if "loss_entropy" in loss.keys() else []),
+                                )
+                                .detach()
+                                .set("grad_norm", grad_norm.detach())
+                            )
+                if not ray_async:  # async Ray workers get theirs as they hand in a batch
+                    collector.update_policy_weights_()
+                iteration += 1
 
-            for key, value in losses.apply(lambda x: x.float().mean(), batch_size=[]).items():
-                log[f"train/{key}"] = value.item()
-            log["train/lr"] = optim.param_groups[0]["lr"]
-            log["train/clip_epsilon"] = float(loss_module.clip_epsilon)
-            if "map_token" in parts:
-                log["train/map_gate"] = parts["fusion"].gate.mean().item()
-                log["train/map_observed"] = data["next", "map", "mask"].float().mean().item()
-            log["time/fps"] = run_frames / (time.perf_counter() - start)
-            log["time/collect_fps"] = frames / collect_time
+                for key, value in losses.apply(lambda x: x.float().mean(), batch_size=[]).items():
+                    log[f"train/{key}"] = value.item()
+                log["train/lr"] = optim.param_groups[0]["lr"]
+                log["train/clip_epsilon"] = float(loss_module.clip_epsilon)
+                if "map_token" in parts:
+                    log["train/map_gate"] = parts["fusion"].gate.mean().item()
+                    log["train/map_observed"] = data["next", "map", "mask"].float().mean().item()
+                log["time/fps"] = run_frames / (time.perf_counter() - start)
+                log["time/collect_fps"] = frames / collect_time
 
-            last = collected_frames >= total_frames
-            interval = cfg.eval.interval_frames
-            if (
-                interval and collected_frames // interval > (collected_frames - frames) // interval
-            ) or (last and cfg.eval.at_end):
-                last_eval = run_eval()
-                log.update(last_eval)
-            log.update(timeit.todict(prefix="time"))
-            timeit.erase()
+                last = collected_frames >= total_frames
+                interval = cfg.eval.interval_frames
+                if (
+                    interval
+                    and collected_frames // interval > (collected_frames - frames) // interval
+                ) or (last and cfg.eval.at_end):
+                    last_eval = run_eval()
+                    log.update(last_eval)
+                    eval_checkpoint = checkpoint_path(cfg.checkpoint.dir, iteration)
+                log.update(timeit.todict(prefix="time"))
+                timeit.erase()
+                if logger is not None:
+                    logger.log_metrics(log, step=collected_frames)
+                sr = last_eval.get("eval/id/success_once", log.get("train/success_at_end"))
+                pbar.update(frames)
+                pbar.set_postfix(
+                    fps=f"{log['time/fps']:.0f}", sr="-" if sr is None else f"{sr:.2f}"
+                )
+                if last or iteration % cfg.checkpoint.interval == 0:
+                    save(final=last)
+                if not last and reseed_each_batch:
+                    reseed(collector, batch_seed(cfg.seed, iteration), backend)
+            pbar.close()
+            torchrl_logger.info(
+                f"{run_frames} frames in {time.perf_counter() - start:.1f} s "
+                f"({run_frames / (time.perf_counter() - start):.1f} frames/s)"
+            )
+        elif cfg.eval.at_end or eval_from is not None:
+            last_eval = run_eval()
             if logger is not None:
-                logger.log_metrics(log, step=collected_frames)
-            sr = last_eval.get("eval/id/success_once", log.get("train/success_at_end"))
-            pbar.update(frames)
-            pbar.set_postfix(fps=f"{log['time/fps']:.0f}", sr="-" if sr is None else f"{sr:.2f}")
-            if last or iteration % cfg.checkpoint.interval == 0:
-                save(final=last)
-            if not last and cfg.collector.reseed_each_batch:
-                reseed(collector, batch_seed(cfg.seed, iteration), single)
-        pbar.close()
-        collector.shutdown()
-        torchrl_logger.info(
-            f"{run_frames} frames in {time.perf_counter() - start:.1f} s "
-            f"({run_frames / (time.perf_counter() - start):.1f} frames/s)"
-        )
-    elif cfg.eval.at_end:
-        last_eval = run_eval()
+                logger.log_metrics(
+                    {**last_eval, **timeit.todict(prefix="time")}, step=collected_frames
+                )
 
     if last_eval:
-        summary = dict(last_eval)
-        summary["collected_frames"] = collected_frames
-        tmp = Path("eval.json.tmp")
-        tmp.write_text(json.dumps(summary, indent=2))
-        os.replace(tmp, "eval.json")
-        rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in last_eval})
-        lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
-        for row in rows:
-            name, _, rnd = row.partition("/")
-            p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
-            lines.append(
-                f"| {row} | {last_eval[p + 'success_once']:.3f} | {last_eval[p + 'success_at_end']:.3f} "
-                f"| {last_eval[p + 'reward']:.3f} | {last_eval[p + 'episodes']} |"
-            )
-        torchrl_logger.info("evaluation (deterministic policy):\n" + "\n".join(lines))
+        if eval_checkpoint is not None and not Path(eval_checkpoint).is_file():
+            eval_checkpoint = None  # the evaluated weights were not saved, or no longer kept
+        write_eval_json("eval.json", cfg, last_eval, collected_frames, eval_checkpoint)
+        torchrl_logger.info("evaluation (deterministic policy):\n" + eval_table(last_eval))
     for env in eval_envs.values():
         env.close()
 

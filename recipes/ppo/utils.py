@@ -6,10 +6,13 @@ is not in ``config.yaml``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import importlib.util
 import os
+import sys
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +24,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.collectors import Collector
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -42,6 +46,7 @@ from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 # ------------------------------------------------------------------------------------------------
 
 MAP_MODES = ("none", "offline", "online")
+BACKENDS = ("single", "multi", "ray")
 IMAGE_OBS_MODES = ("rgb", "rgbd", "sensor_data", "rgb+depth", "rgb+depth+segmentation")
 RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim")
 """Config groups that must not change when a run resumes (the total frame count may)."""
@@ -84,14 +89,18 @@ def shared_text_encoder(cfg: DictConfig) -> Any:
     return TextEncoder()
 
 
+def evaluates(cfg: DictConfig) -> bool:
+    """Whether the run evaluates: during or after training, or only (``eval.checkpoint``)."""
+    return bool(cfg.eval.at_end or cfg.eval.interval_frames or cfg.eval.checkpoint is not None)
+
+
 def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
     """Evaluation name -> task split: ``id`` is the training split, ``ood`` the novel one.
 
     ``ood`` is there only when the run evaluates and the task has splits (``env.split``).
     """
     splits: dict[str, str | None] = {"id": cfg.env.split}
-    evaluates = cfg.eval.at_end or cfg.eval.interval_frames
-    if evaluates and cfg.env.split is not None and cfg.eval.ood_split:
+    if evaluates(cfg) and cfg.env.split is not None and cfg.eval.ood_split:
         splits["ood"] = cfg.eval.ood_split
     return splits
 
@@ -251,30 +260,41 @@ def check_config(cfg: DictConfig) -> None:
             raise ConfigError(
                 "curriculum.stage=2 feeds the map token to the policy: set mapping.mode=offline or online"
             )
-        if cfg.curriculum.init_from is None and not cfg.checkpoint.resume:
+        eval_only = cfg.eval.checkpoint is not None  # the weights come from that checkpoint
+        if cfg.curriculum.init_from is None and not cfg.checkpoint.resume and not eval_only:
             raise ConfigError(
                 "curriculum.stage=2 fine-tunes a stage-1 policy: set curriculum.init_from to a "
                 "stage-1 checkpoint file or checkpoint folder"
             )
-        if cfg.curriculum.init_from is not None:
+        if cfg.curriculum.init_from is not None and not eval_only:
             resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from")
     if m.mode == "offline" and m.map_dir is None:
         raise ConfigError("mapping.mode=offline reads prior maps: set mapping.map_dir")
     if m.update_every < 1 or m.steps_per_update < 1:
         raise ConfigError("mapping.update_every and mapping.steps_per_update must be >= 1")
-    if c.backend not in ("single", "multi"):
-        raise ConfigError(f"collector.backend must be 'single' or 'multi', got {c.backend!r}")
+    if c.backend not in BACKENDS:
+        raise ConfigError(f"collector.backend must be one of {BACKENDS}, got {c.backend!r}")
     if c.backend == "multi":
         if cfg.env.sim_backend == "gpu" or cfg.env.num_envs != 1:
             raise ConfigError(
                 "collector.backend=multi runs one CPU env per worker: set env.num_envs=1 and "
                 "env.sim_backend=cpu (on GPU use collector.backend=single with a batched env)"
             )
+    if c.backend == "ray":
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError(
+                "collector.backend=ray needs Ray: pip install 'sbp-rl[distributed]' (or ray)"
+            )
+        if c.ray.num_cpus <= 0 or c.ray.num_gpus < 0:
+            raise ConfigError("collector.ray.num_cpus must be > 0 and collector.ray.num_gpus >= 0")
+    if c.backend == "multi" or (c.backend == "ray" and c.ray.sync):
         if c.num_workers < 1 or c.frames_per_batch % c.num_workers:
             raise ConfigError(
                 f"collector.frames_per_batch={c.frames_per_batch} must split evenly over "
                 f"collector.num_workers={c.num_workers}"
             )
+    elif c.num_workers < 1:
+        raise ConfigError(f"collector.num_workers must be >= 1, got {c.num_workers}")
     if c.frames_per_batch < 1 or c.total_frames < c.frames_per_batch:
         raise ConfigError(
             f"collector.total_frames ({c.total_frames}) must be >= collector.frames_per_batch "
@@ -304,9 +324,7 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError(
             f"logger.backend must be csv, wandb, tensorboard or empty, got {cfg.logger.backend!r}"
         )
-    if (cfg.eval.at_end or cfg.eval.interval_frames) and (
-        not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1
-    ):
+    if evaluates(cfg) and (not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1):
         raise ConfigError("eval.seeds must be non-empty and eval.episodes_per_seed >= 1")
     if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
         raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
@@ -336,6 +354,79 @@ def check_resume(cfg: DictConfig, saved: Mapping[str, Any], path: Path) -> None:
             f"checkpoint.resume=true: {str(path)!r} was written with another config: "
             + "; ".join(diffs)
         )
+
+
+EVAL_OVERRIDES = ("eval", "logger", "seed")
+"""Config groups (and keys) that a command line may change in an evaluation-only run."""
+
+
+def eval_only_config(
+    cfg: DictConfig, saved_config: Mapping[str, Any], overrides: Sequence[str], checkpoint: Path
+) -> DictConfig:
+    """The config of an evaluation-only run (``eval.checkpoint``): the checkpoint's own config,
+    with the command line's ``eval.*``, ``logger.*`` and ``seed`` overrides on top.
+
+    Keys added to ``config.yaml`` after the checkpoint was written take their defaults, so older
+    checkpoints stay readable. ``hydra.*`` overrides never reach the job's config (Hydra applies
+    them itself). Any other override is refused: the env and the model must be the ones the
+    weights were trained with.
+
+    Args:
+        cfg (DictConfig): the config composed from ``config.yaml`` and the command line.
+        saved_config (Mapping): the ``"config"`` entry of the checkpoint.
+        overrides (sequence of str): the command line's task overrides
+            (``HydraConfig.get().overrides.task``).
+        checkpoint (Path): the checkpoint file; ``eval.checkpoint`` is set to it.
+
+    Raises:
+        ConfigError: for an override outside ``eval.*``, ``logger.*`` and ``seed``.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    keys = [o.key_or_group for o in parsed]
+    refused = [
+        o for o, k in zip(overrides, keys, strict=True) if k.split(".")[0] not in EVAL_OVERRIDES
+    ]
+    if refused:
+        raise ConfigError(
+            f"eval.checkpoint: the env and the model are rebuilt from the config saved in "
+            f"{str(checkpoint)!r}; only eval.*, logger.*, seed and hydra.* overrides apply, "
+            f"not {refused}"
+        )
+    merged = OmegaConf.to_container(cfg, resolve=True)
+
+    def overlay(into: dict, saved: Mapping[str, Any]) -> None:
+        for key, value in saved.items():
+            if isinstance(value, Mapping) and isinstance(into.get(key), dict) and key != "kwargs":
+                overlay(into[key], value)
+            else:
+                into[key] = value
+
+    overlay(merged, dict(saved_config))
+    out = OmegaConf.create(merged)
+    for key in dict.fromkeys(keys):
+        OmegaConf.update(out, key, OmegaConf.select(cfg, key), merge=False)
+    out.eval.checkpoint = str(checkpoint)
+    OmegaConf.set_struct(out, True)
+    return out
+
+
+def load_eval_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+    """The checkpoint file of ``eval.checkpoint`` (a file, or a folder's newest) and its state."""
+    from sbp_rl.checkpoint import CheckpointError
+
+    file = resolve_checkpoint(path, "eval.checkpoint")
+    try:
+        state = load_checkpoint(file)
+    except CheckpointError as err:
+        raise ConfigError(f"eval.checkpoint: {err}") from err
+    missing = [k for k in ("config", "model", "stage", "collected_frames") if k not in state]
+    if missing:
+        raise ConfigError(
+            f"eval.checkpoint: {str(file)!r} is not a PPO recipe checkpoint (it lacks {missing})"
+        )
+    return file, state
 
 
 # ------------------------------------------------------------------------------------------------
@@ -645,8 +736,21 @@ def make_collector(
     storing_device: torch.device,
     text_encoder: Any = None,
 ):
-    """A ``Collector`` (one process or one batched GPU env) or a ``MultiSyncCollector``."""
-    from torchrl.collectors import Collector, MultiSyncCollector
+    """The collector of ``collector.backend``.
+
+    - ``single``: a ``Collector`` in this process (one CPU env, or one batched GPU env);
+    - ``multi``: a ``MultiSyncCollector``, one CPU env per worker process, weights through
+      shared memory;
+    - ``ray``: TorchRL's ``RayCollector``, one :class:`ReseedingCollector` per Ray actor
+      (``collector.num_workers`` of them, ``collector.ray.num_cpus`` / ``num_gpus`` each), on the
+      Ray runtime of :func:`ray_session`; weights go out through ``RayWeightSyncScheme`` (a gloo
+      process group). ``collector.ray.sync`` gathers ``frames_per_batch / num_workers`` frames
+      from every worker per batch; async hands out each worker's batch of ``frames_per_batch``
+      frames as it comes and updates that worker's weights right after.
+
+    Every worker builds its env with the same :func:`env_factory`.
+    """
+    from torchrl.collectors import MultiSyncCollector
 
     c = cfg.collector
     split = cfg.env.split
@@ -659,15 +763,102 @@ def make_collector(
     }
     if c.backend == "single":
         return Collector(env_factory(cfg, split, text_encoder), policy, **common)
-    from torchrl.weight_update import SharedMemWeightSyncScheme
+    if c.backend == "multi":
+        from torchrl.weight_update import SharedMemWeightSyncScheme
 
-    return MultiSyncCollector(
+        return MultiSyncCollector(
+            [env_factory(cfg, split, text_encoder)] * c.num_workers,
+            policy,
+            cat_results="stack",
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **common,
+        )
+    from ray import cloudpickle
+    from torchrl.collectors.distributed import RayCollector
+
+    # The workers import sbp_rl, but not this recipe folder: its functions travel by value.
+    if __name__ in sys.modules:
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    remote = {"num_cpus": c.ray.num_cpus, "num_gpus": c.ray.num_gpus or None}
+    collector = RayCollector(
         [env_factory(cfg, split, text_encoder)] * c.num_workers,
         policy,
-        cat_results="stack",
-        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-        **common,
+        frames_per_batch=c.frames_per_batch,
+        total_frames=total_frames,
+        device=policy_device,
+        collector_class=ReseedingCollector,
+        collector_kwargs={"auto_register_policy_transforms": False},
+        remote_configs=remote,
+        sync=c.ray.sync,
+        update_after_each_batch=not c.ray.sync,
     )
+    collector.update_policy_weights_()  # connects the weight transport before the first batch
+    return collector
+
+
+@contextlib.contextmanager
+def ray_session(cfg: DictConfig) -> Iterator[None]:
+    """The Ray runtime of ``collector.backend=ray``, shut down on exit if this call started it.
+
+    ``collector.ray.address`` null starts a local cluster of ``collector.num_workers *
+    collector.ray.num_cpus`` CPUs (no dashboard; ``collector.ray.object_store_memory``); an
+    address (``auto`` for the cluster of ``ray start`` on this machine, ``ray://host:10001`` for
+    a remote one) joins that cluster, and on exit only disconnects from it. Does nothing for the
+    other backends, or when Ray is already initialised (its owner shuts it down).
+    """
+    if cfg.collector.backend != "ray":
+        yield
+        return
+    import ray
+
+    if ray.is_initialized():
+        yield
+        return
+    r = cfg.collector.ray
+    kwargs: dict[str, Any] = {"logging_level": "warning", "include_dashboard": False}
+    if r.address is None:
+        kwargs["num_cpus"] = cfg.collector.num_workers * r.num_cpus
+        kwargs["num_gpus"] = cfg.collector.num_workers * r.num_gpus
+        kwargs["object_store_memory"] = r.object_store_memory
+    else:
+        kwargs = {"address": r.address, "logging_level": "warning"}
+    ray.init(**kwargs)
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+class ReseedingCollector(Collector):
+    """A ``Collector`` whose ``set_seed`` also seeds its process and resets its envs.
+
+    What ``MultiSyncCollector`` does in each worker (seed the env, ``torch.manual_seed`` and
+    ``np.random.seed`` with the same seed, then reset), for the Ray actors of
+    :func:`make_collector`: there, ``set_seed`` is the only call that reaches the workers, so a
+    batch after a reseed depends only on the weights and the seed, as with the other backends.
+    """
+
+    def __repr__(self) -> str:  # Ray prefixes every line a worker logs with its actor's repr
+        return f"{type(self).__name__}(worker={self.worker_idx})"
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        out = super().set_seed(seed, static_seed=static_seed)
+        torch.manual_seed(seed)
+        np.random.seed(seed % 2**32)
+        self.reset()
+        return out
+
+
+def behaviour_log_ratio(actor: nn.Module, batch: TensorDictBase) -> float:
+    """Mean ``|log pi(a|s) - log mu(a|s)|`` over ``batch``: ``pi`` the policy now, ``mu`` the one
+    that collected it (its ``action_log_prob``).
+
+    Before the first gradient step on a batch, 0 (up to float error) means the collector ran the
+    current weights; with asynchronous workers it measures their policy lag.
+    """
+    with torch.no_grad():
+        log_prob = actor.get_dist(batch.copy()).log_prob(batch["action"])
+    return (log_prob - batch["action_log_prob"]).abs().mean().item()
 
 
 def batch_seed(seed: int, iteration: int) -> int:
@@ -675,11 +866,11 @@ def batch_seed(seed: int, iteration: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(iteration)]).generate_state(1)[0])
 
 
-def reseed(collector, seed: int, single: bool) -> None:
+def reseed(collector, seed: int, backend: str) -> None:
     """Reseed every env of the collector and the exploration noise, then reset the envs."""
     torch.manual_seed(seed)
     collector.set_seed(seed)
-    if single:  # MultiSyncCollector.set_seed resets its workers itself (and seeds their torch RNG)
+    if backend == "single":  # the others reset their workers in set_seed (and seed their RNGs)
         collector.reset()
 
 
@@ -791,6 +982,56 @@ def make_logger(cfg: DictConfig, state: Mapping[str, Any] | None = None):
         state_dict=state,
         wandb_kwargs=wandb_kwargs,
     )
+
+
+EVAL_METRICS = ("success_once", "success_at_end", "reward", "episodes")
+"""The metrics of ``eval.json`` (one per split, and per split for the random baseline)."""
+
+
+def method_name(cfg: DictConfig) -> str:
+    """The method of the paper's Table II that the run trains: Image-RL or Map-RL (offline/online)."""
+    if cfg.curriculum.stage == 1:
+        return "Image-RL"
+    return f"Map-RL ({cfg.mapping.mode})"
+
+
+def write_eval_json(
+    path: str | os.PathLike,
+    cfg: DictConfig,
+    metrics: Mapping[str, float],
+    collected_frames: int,
+    checkpoint: str | os.PathLike | None,
+) -> Path:
+    """Write the evaluation summary (one flat JSON object) atomically.
+
+    Keys: ``method``, ``task``, ``eval/{split}/{metric}`` (and ``eval/{split}/random/{metric}``)
+    for the metrics of :data:`EVAL_METRICS`, ``collected_frames`` and ``checkpoint`` (the
+    absolute path of the evaluated checkpoint, or ``None`` when its weights were not saved).
+    """
+    import json
+
+    from sbp_rl._io import atomic_write
+
+    summary: dict[str, Any] = {"method": method_name(cfg), "task": cfg.env.env_id}
+    summary.update({k: v for k, v in metrics.items() if k.rsplit("/", 1)[-1] in EVAL_METRICS})
+    summary["collected_frames"] = int(collected_frames)
+    summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
+    text = json.dumps(summary, indent=2)
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def eval_table(metrics: Mapping[str, float]) -> str:
+    """The evaluation as a markdown table: one row per split (and random baseline)."""
+    rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in metrics})
+    lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
+    for row in rows:
+        name, _, rnd = row.partition("/")
+        p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
+        lines.append(
+            f"| {row} | {metrics[p + 'success_once']:.3f} | {metrics[p + 'success_at_end']:.3f} "
+            f"| {metrics[p + 'reward']:.3f} | {metrics[p + 'episodes']} |"
+        )
+    return "\n".join(lines)
 
 
 def episode_stats(data: TensorDictBase) -> dict[str, float]:

@@ -11,6 +11,8 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -60,13 +62,25 @@ TINY = [
 """Overrides that make a run take seconds: 2 iterations of 40 frames."""
 
 
-def run_recipe(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+EVAL = ["eval.at_end=true", "eval.seeds=[7]", "eval.episodes_per_seed=1"]
+"""A small evaluation: one episode per split."""
+
+
+def run_recipe(
+    run_dir: Path, *overrides: str, check: bool = True, tiny: bool = True, env: dict | None = None
+) -> subprocess.CompletedProcess:
     proc = subprocess.run(
-        [sys.executable, str(RECIPE), f"hydra.run.dir={run_dir}", *TINY, *overrides],
+        [
+            sys.executable,
+            str(RECIPE),
+            f"hydra.run.dir={run_dir}",
+            *(TINY if tiny else []),
+            *overrides,
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env={**os.environ, "HYDRA_FULL_ERROR": "1"},
+        env={**os.environ, "HYDRA_FULL_ERROR": "1", **(env or {})},
         timeout=300,
     )
     if check and proc.returncode != 0:
@@ -110,9 +124,10 @@ def csv_rows(run_dir: Path, metric: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def stage1(tmp_path_factory) -> Path:
-    """A stage-1 run (no map, zero token) of 2 iterations: the reference of the resume test."""
+    """A stage-1 run (no map, zero token) of 2 iterations, evaluated at the end: the reference of
+    the resume test and the checkpoint of the evaluation-only tests."""
     run_dir = tmp_path_factory.mktemp("stage1")
-    run_recipe(run_dir)
+    run_recipe(run_dir, *EVAL)
     return run_dir
 
 
@@ -126,6 +141,60 @@ def test_stage1_run_writes_config_logs_and_checkpoints(stage1):
     rows = csv_rows(stage1, "train/loss_objective")
     assert [r.split(",")[0] for r in rows] == ["40", "80"]
     assert len(csv_rows(stage1, "time/fps")) == 2
+
+
+def test_training_writes_eval_json(stage1):
+    result = json.loads((stage1 / "eval.json").read_text())
+    assert result["method"] == "Image-RL" and result["task"] == "SequentialPickPlace-v1"
+    assert result["collected_frames"] == 80
+    assert result["checkpoint"] == str(latest_checkpoint(stage1 / "checkpoints").resolve())
+    metrics = {f"eval/{s}/{m}" for s in ("id", "ood") for m in load_utils().EVAL_METRICS}
+    assert set(result) == {"method", "task", "collected_frames", "checkpoint", *metrics}
+    assert result["eval/id/episodes"] == result["eval/ood/episodes"] == 1
+
+
+def test_eval_only_rebuilds_the_run_from_the_checkpoint(stage1, tmp_path):
+    """Evaluation only, without the training overrides: the checkpoint's config rebuilds the env
+    and the model (the defaults would build PickCube-v1 and a 256-wide policy, which the weights
+    do not fit), the numbers repeat from run to run and match the training run's evaluation."""
+    from omegaconf import OmegaConf
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    run_recipe(first, f"eval.checkpoint={stage1 / 'checkpoints'}", tiny=False)
+    ckpt = latest_checkpoint(stage1 / "checkpoints")
+    run_recipe(second, f"eval.checkpoint={ckpt}", "logger.backend=", "seed=5", tiny=False)
+    a, b = (json.loads((d / "eval.json").read_text()) for d in (first, second))
+    reference = json.loads((stage1 / "eval.json").read_text())
+    assert a == b == reference  # same weights, same eval seeds: same episodes
+    assert a["checkpoint"] == str(ckpt.resolve())
+    used = OmegaConf.to_container(OmegaConf.load(first / "eval_config.yaml"))
+    saved = load_checkpoint(ckpt)["config"]
+    assert used.pop("eval")["checkpoint"] == str(ckpt.resolve())
+    saved.pop("eval")
+    assert used == saved
+    used = OmegaConf.load(second / "eval_config.yaml")
+    assert used.seed == 5 and not used.logger.backend  # eval/logger/seed overrides apply
+    assert (first / "ppo_logging").is_dir() and not (second / "ppo_logging").exists()
+    assert not (first / "checkpoints").exists()  # nothing trained
+
+
+def test_eval_only_refuses_other_overrides(stage1, tmp_path):
+    utils = load_utils()
+    ckpt = latest_checkpoint(stage1 / "checkpoints")
+    saved = load_checkpoint(ckpt)["config"]
+    cfg = tiny_cfg(f"eval.checkpoint={ckpt}", "eval.episodes_per_seed=3")
+    out = utils.eval_only_config(
+        cfg, saved, [f"eval.checkpoint={ckpt}", "eval.episodes_per_seed=3"], ckpt
+    )
+    assert out.eval.episodes_per_seed == 3 and out.eval.seeds == [7]
+    with pytest.raises(utils.ConfigError, match=r"env\.env_id=PickCube-v1"):
+        utils.eval_only_config(cfg, saved, ["env.env_id=PickCube-v1", "seed=1"], ckpt)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(utils.ConfigError, match="eval.checkpoint: no checkpoint file"):
+        utils.load_eval_checkpoint(tmp_path / "empty")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(utils.ConfigError, match="eval.checkpoint: cannot read"):
+        utils.load_eval_checkpoint(tmp_path / "junk.pt")
 
 
 def test_resume_continues_identically(stage1, tmp_path):
@@ -173,6 +242,50 @@ def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
             assert f"eval/{split}/{name}" in result
             assert f"eval/{split}/random/{name}" in result
         assert result[f"eval/{split}/episodes"] == 1
+
+
+def processes_using(path: Path) -> list[str]:
+    """Command lines of the running processes that mention ``path``."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if str(path) in cmdline:
+            found.append(cmdline)
+    return found
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray")
+def test_ray_backend_two_workers(tmp_path):
+    """Two Ray workers on a local cluster: frames per iteration, weights reaching the workers
+    (the collected actions' log-probs are the current policy's), and a clean end."""
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths
+    small = {
+        "RAY_TMPDIR": str(ray_tmp),
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_memory_monitor_refresh_ms": "0",
+    }
+    overrides = [
+        "collector.backend=ray",
+        "collector.num_workers=2",
+        "collector.ray.object_store_memory=100000000",
+        "optim.lr=0.01",  # large steps: stale weights on the workers would show at once
+    ]
+    proc = run_recipe(tmp_path, *overrides, env=small)
+    state = final_state(tmp_path)
+    assert state["iteration"] == 2 and state["collected_frames"] == 80 and state["final"]
+    assert [r.split(",")[0] for r in csv_rows(tmp_path, "train/loss_objective")] == ["40", "80"]
+    ratios = [float(r.split(",")[1]) for r in csv_rows(tmp_path, "train/behaviour_log_ratio")]
+    assert len(ratios) == 2 and max(ratios) < 1e-4, ratios
+    assert "Traceback" not in proc.stderr
+    for _ in range(50):  # the cluster's processes may take a moment to exit
+        if not processes_using(ray_tmp):
+            break
+        time.sleep(0.2)
+    assert processes_using(ray_tmp) == []  # the local cluster is gone
+    assert any(ray_tmp.iterdir())  # it was there
 
 
 def test_stage1_weights_load_into_stage2(stage1, tmp_path):
@@ -275,12 +388,12 @@ def test_collector_reset_keeps_the_camera_intrinsics():
         auto_register_policy_transforms=False,
     )
     try:
-        utils.reseed(collector, 3, single=True)
+        utils.reseed(collector, 3, backend="single")
         key = ("next", "sensor_param", "base_camera", "intrinsic_cv")
         for i, batch in enumerate(collector):
             assert batch[key].abs().sum(dim=(-1, -2)).gt(0).all()
             if i == 0:  # like the recipe: reseed between batches, never after the last
-                utils.reseed(collector, 4, single=True)
+                utils.reseed(collector, 4, backend="single")
     finally:
         collector.shutdown()
         env.close()
