@@ -33,7 +33,6 @@ from torchrl.envs import (
     ExplorationType,
     RewardSum,
     StepCounter,
-    Transform,
     TransformedEnv,
     set_exploration_type,
 )
@@ -434,32 +433,6 @@ def load_eval_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]
 # ------------------------------------------------------------------------------------------------
 
 
-class CopyEntries(Transform):
-    """Replace entries with copies on every step and reset, so that nothing downstream aliases them.
-
-    ManiSkill hands out one cached ``intrinsic_cv`` tensor per camera, and ``ManiSkillEnv`` passes
-    it on without a copy; a collector's in-place reset of its buffers (``Collector.reset()``,
-    which reseeding each batch calls) then zeroes the simulator's own camera intrinsics, and
-    every later frame back-projects through a zero matrix. Copying the (small) entries right
-    after the env cuts that link.
-    """
-
-    def __init__(self, keys: Sequence[NestedKey]) -> None:
-        super().__init__(in_keys=list(keys), out_keys=list(keys))
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key in self.in_keys:
-            value = next_tensordict.get(key, None)
-            if value is not None:
-                next_tensordict.set(key, value.clone())
-        return next_tensordict
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-
 def state_keys(cfg_model: Mapping[str, Any], observation_keys: Sequence[NestedKey]) -> list:
     """The entries concatenated into ``"proprio"`` (see ``model.state_keys``)."""
     if cfg_model["state_keys"] is not None:
@@ -485,8 +458,7 @@ def make_env(
     :class:`~sbp_rl.modules.text.TextEncoder`) lets the envs of one process share the text model
     of the oracle patch encoder; it pickles without its weights, so each worker loads its own.
 
-    Transforms, in order: :class:`CopyEntries` of the cameras' cached intrinsics (image obs
-    modes), :class:`~torchrl.envs.StepCounter`, :class:`~torchrl.envs.RewardSum`,
+    Transforms, in order: :class:`~torchrl.envs.StepCounter`, :class:`~torchrl.envs.RewardSum`,
     :class:`~torchrl.envs.CatTensors` of the state keys into ``"proprio"``, then (map modes
     offline / online) :class:`~sbp_rl.transforms.LatentMapTransform` and an
     :class:`~torchrl.envs.ExcludeTransform` of the depth and segmentation images it consumed.
@@ -519,9 +491,7 @@ def make_env(
             f"model.state_keys: {missing} not in the observation of {cfg_env['env_id']} with "
             f"obs_mode={cfg_env['obs_mode']!r}; it has {observation_keys}"
         )
-    cached = [k for k in observation_keys if isinstance(k, tuple) and k[-1] == _keys.INTRINSIC_CV]
     transforms = [
-        *([CopyEntries(cached)] if cached else []),
         StepCounter(),
         RewardSum(),
         CatTensors(in_keys=keys, out_key=_keys.PROPRIO, del_keys=False, sort=False),
