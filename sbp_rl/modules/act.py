@@ -236,7 +236,7 @@ class ACTPolicy(TensorDictModuleBase):
             zip(self.token_keys, self.token_dims, tokens, strict=True)
         ):
             is_seq = key in self.sequence_keys
-            if value.shape[-1] != dim or (is_seq and value.ndim < 3):
+            if value.shape[-1] != dim or (is_seq and value.ndim < 2):
                 shape = "[..., N, E]" if is_seq else "[..., E]"
                 raise ValueError(
                     f"ACTPolicy: {key!r} must have last dimension {dim} ({shape}), got "

@@ -1,0 +1,894 @@
+"""Factories of the BC recipe: config checks, demonstrations, map banks, models, evaluation, outputs.
+
+Everything the loop in ``bc.py`` needs, in sections. Nothing here reads a hyperparameter that is
+not in ``config.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from hydra.utils import to_absolute_path
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+
+from sbp_rl import _keys
+from sbp_rl.checkpoint import latest_checkpoint
+
+# ------------------------------------------------------------------------------------------------
+# Config checks: everything that can be wrong is found before the data, a model or an env exists
+# ------------------------------------------------------------------------------------------------
+
+METHODS = {
+    "map_bc": "Map-BC",
+    "image_bc": "Image-BC",
+    "point_cloud": "Point Cloud",
+    "uplifted": "Uplifted",
+}
+"""``model.method`` -> the method's name in tables and ``eval.json``."""
+
+DEPTH_OBS_MODES = ("rgbd", "sensor_data", "rgb+depth", "rgb+depth+segmentation")
+RGB_OBS_MODES = ("rgb", *DEPTH_OBS_MODES)
+RESUME_GROUPS = ("seed", "env", "data", "mapping", "model", "loss", "optim")
+"""Config groups that must not change when a run resumes (the step count may)."""
+EVAL_ONLY_GROUPS = ("eval", "logger", "seed", "hydra")
+"""Command-line overrides that apply on top of a checkpoint's config in eval-only mode."""
+
+
+class ConfigError(ValueError):
+    """The recipe's config cannot work; the message names the key and what to change."""
+
+
+def nested_key(name: str) -> NestedKey:
+    """``"agent/qpos"`` -> ``("agent", "qpos")``; ``"observation"`` stays a string."""
+    parts = tuple(p for p in str(name).split("/") if p)
+    if not parts:
+        raise ConfigError(f"empty observation key {name!r}")
+    return parts[0] if len(parts) == 1 else parts
+
+
+def key_path(key: NestedKey) -> str:
+    """``("agent", "qpos")`` -> ``"agent/qpos"`` (how the demo file names it)."""
+    return key if isinstance(key, str) else "/".join(key)
+
+
+def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
+    """A checkpoint file, or the latest checkpoint of a folder; ``what`` names the config key."""
+    path = Path(to_absolute_path(str(path)))
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is None:
+            raise ConfigError(f"{what}: no checkpoint file in folder {str(path)!r}")
+        return latest
+    if not path.is_file():
+        raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
+    return path
+
+
+def uses_image(cfg: DictConfig) -> bool:
+    """Methods with a global image token (all but Uplifted, whose patch tokens are the image)."""
+    return cfg.model.method in ("map_bc", "image_bc", "point_cloud")
+
+
+def uses_depth(cfg: DictConfig) -> bool:
+    """Methods that back-project the policy camera's depth."""
+    return cfg.model.method in ("point_cloud", "uplifted")
+
+
+def state_keys(cfg: DictConfig) -> list[NestedKey]:
+    """The entries concatenated into ``"proprio"`` (``model.state_keys``)."""
+    return [nested_key(k) for k in cfg.model.state_keys]
+
+
+def task_key(cfg: DictConfig) -> NestedKey | None:
+    """The task-id entry of the task embedding, or ``None`` without one."""
+    te = cfg.model.task_embedding
+    return nested_key(te.key) if te.dim > 0 else None
+
+
+def demo_meta(cfg: DictConfig) -> tuple[Path, dict, dict[str, tuple[int, ...]]]:
+    """The demo file, its JSON metadata and the shapes of its first episode's observation entries."""
+    import h5py
+
+    from sbp_rl.data import trajectory_paths
+
+    if not cfg.data.path:
+        raise ConfigError(
+            "data.path: set the demonstration file (.h5 of ManiSkill's RecordEpisode)"
+        )
+    h5_path, json_path = trajectory_paths(Path(to_absolute_path(str(cfg.data.path))))
+    for path in (h5_path, json_path):
+        if not path.is_file():
+            raise ConfigError(f"data.path: no demonstration file {str(path)!r}")
+    meta = json.loads(json_path.read_text())
+    if not meta.get("episodes"):
+        raise ConfigError(f"data.path: {str(json_path)!r} lists no episodes")
+    shapes: dict[str, tuple[int, ...]] = {}
+    with h5py.File(h5_path, "r") as f:
+        first = f"traj_{meta['episodes'][0]['episode_id']}"
+        if first not in f or "obs" not in f[first] or "actions" not in f[first]:
+            raise ConfigError(
+                f"data.path: {str(h5_path)!r} has no obs and actions for episode {first}"
+            )
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                shapes[name] = tuple(obj.shape[1:])
+
+        f[first]["obs"].visititems(visit)
+        shapes["__actions__"] = tuple(f[first]["actions"].shape[1:])
+    return h5_path, meta, shapes
+
+
+def policy_camera(cfg: DictConfig, shapes: Mapping[str, tuple[int, ...]]) -> str:
+    """``model.camera``, or the demo file's first camera."""
+    if cfg.model.camera is not None:
+        return str(cfg.model.camera)
+    cameras = sorted({k.split("/")[1] for k in shapes if k.startswith("sensor_data/")})
+    if not cameras:
+        raise ConfigError(
+            "data.path: the demonstrations hold no camera frames (sensor_data); record them with "
+            "an image obs_mode (rgb, or rgb+depth+segmentation for Point Cloud and Uplifted)"
+        )
+    return cameras[0]
+
+
+def required_obs(cfg: DictConfig, camera: str | None) -> list[NestedKey]:
+    """Observation entries the method reads from each step (the demo file must hold them)."""
+    keys: list[NestedKey] = list(state_keys(cfg))
+    if task_key(cfg) is not None:
+        keys.append(task_key(cfg))
+    if camera is not None and (uses_image(cfg) or uses_depth(cfg)):
+        keys.append(_keys.camera_key(camera, _keys.RGB))
+    if camera is not None and uses_depth(cfg):
+        keys.append(_keys.camera_key(camera, _keys.DEPTH))
+        keys.append(_keys.camera_key(camera, _keys.INTRINSIC_CV, _keys.SENSOR_PARAM))
+        keys.append(_keys.camera_key(camera, _keys.EXTRINSIC_CV, _keys.SENSOR_PARAM))
+    return list(dict.fromkeys(keys))
+
+
+def _check_demos(cfg: DictConfig) -> None:
+    h5_path, meta, shapes = demo_meta(cfg)
+    env_id = meta.get("env_info", {}).get("env_id")
+    if env_id is not None and env_id != cfg.env.env_id:
+        raise ConfigError(
+            f"data.path: the demonstrations are of {env_id!r}, env.env_id is {cfg.env.env_id!r}"
+        )
+    modes = {ep.get("control_mode") for ep in meta["episodes"]} - {None}
+    if modes and modes != {cfg.env.control_mode}:
+        raise ConfigError(
+            f"data.path: the demonstrations use control_mode {sorted(modes)}, env.control_mode is "
+            f"{cfg.env.control_mode!r} (the policy's actions must mean the same)"
+        )
+    camera = policy_camera(cfg, shapes) if (uses_image(cfg) or uses_depth(cfg)) else None
+    missing = [key_path(k) for k in required_obs(cfg, camera) if key_path(k) not in shapes]
+    if missing:
+        raise ConfigError(
+            f"data.path: {str(h5_path)!r} lacks observation entries {missing} that "
+            f"model.method={cfg.model.method!r} reads; it has {sorted(shapes)[:12]}"
+        )
+    if camera is not None:
+        height, width = shapes[key_path(_keys.camera_key(camera, _keys.RGB))][:2]
+        size = cfg.env.camera_size
+        if (height, width) != (size, size):
+            raise ConfigError(
+                f"env.camera_size={size} but the demonstrations' {camera} frames are "
+                f"{height}x{width}: evaluate with the camera the policy was trained on"
+            )
+    if cfg.model.method == "map_bc":
+        for ep in meta["episodes"]:
+            expected = expected_map_file(cfg, ep.get("split"), ep.get("scene_id"))
+            if ep.get("split", cfg.env.split) != cfg.env.split:
+                raise ConfigError(
+                    f"data.path: episode {ep['episode_id']} is of split {ep.get('split')!r}, "
+                    f"env.split is {cfg.env.split!r} (the map bank holds one split's scenes)"
+                )
+            if ep.get("map_file") is not None and ep["map_file"] != expected:
+                raise ConfigError(
+                    f"data.path: episode {ep['episode_id']} names map file {ep['map_file']!r}, "
+                    f"mapping.map_file gives {expected!r}"
+                )
+
+
+def expected_map_file(cfg: DictConfig, split: str | None, scene_id: int | None) -> str:
+    """The map file (relative to ``mapping.map_dir``) of one scene, from ``mapping.map_file``."""
+    split_name = split if split is not None else "train"
+    return cfg.mapping.map_file.format(split=split_name, scene_id=int(scene_id or 0))
+
+
+def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
+    """Evaluation name -> task split: ``id`` is the training split, ``ood`` the novel one."""
+    splits: dict[str, str | None] = {"id": cfg.env.split}
+    if cfg.env.split is not None and cfg.eval.ood_split:
+        splits["ood"] = cfg.eval.ood_split
+    return splits
+
+
+def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
+    """Scene ids that need a map in ``split``: ``mapping.scene_ids``, else all of the task's."""
+    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
+
+    if cfg.mapping.scene_ids is not None:
+        return [int(i) for i in cfg.mapping.scene_ids]
+    name = split if split is not None else "train"
+    try:
+        if cfg.env.env_id == "SequentialPickPlace-v1":
+            return list(range(TABLETOP_NUM_SCENES[name]))
+        if cfg.env.env_id == "OutOfViewPick-v1":
+            return [int(i) for i in ROOM_SPLITS[name]]
+    except KeyError as err:
+        raise ConfigError(f"{cfg.env.env_id} has no scene split {name!r}") from err
+    return [0]
+
+
+def map_files(cfg: DictConfig, split: str | None) -> dict[int, Path]:
+    """``{scene_id: map file}`` of ``split``."""
+    folder = Path(to_absolute_path(str(cfg.mapping.map_dir)))
+    return {i: folder / expected_map_file(cfg, split, i) for i in scene_ids(cfg, split)}
+
+
+def grid_config(cfg: DictConfig):
+    """The :class:`~sbp_rl.modules.hash_grid.GridConfig` of ``mapping.grid``."""
+    from sbp_rl.modules.hash_grid import GridConfig
+
+    g = cfg.mapping.grid
+    try:
+        return GridConfig.from_dict(
+            {
+                "bounds_min": list(g.bounds_min),
+                "bounds_max": list(g.bounds_max),
+                "resolutions": list(g.resolutions),
+                "features_per_level": g.features_per_level,
+                "hashed": g.hashed,
+                "table_size": g.table_size,
+            }
+        )
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"mapping.grid: {err}") from err
+
+
+def encoder_identity(cfg: DictConfig) -> tuple[str, int]:
+    """Name and embedding size of the patch encoder the maps were fitted for (nothing loaded)."""
+    from sbp_rl.modules.text import TextEncoder
+
+    if cfg.mapping.encoder.type != "oracle":
+        raise ConfigError(
+            f"mapping.encoder.type must be 'oracle', got {cfg.mapping.encoder.type!r}"
+        )
+    text = TextEncoder()
+    return f"oracle-semantic/{text.name}", text.embed_dim
+
+
+def make_decoder(cfg: DictConfig) -> nn.Module:
+    """The frozen decoder of ``mapping.decoder``: a decoder file, else seeded random weights."""
+    from sbp_rl.mapping.decoder_file import DecoderFileError, load_decoder
+    from sbp_rl.modules.decoder import LatentDecoder
+
+    grid = grid_config(cfg)
+    name, embed_dim = encoder_identity(cfg)
+    d = cfg.mapping.decoder
+    latent_dim = grid.features_per_level * len(grid.resolutions)
+    if d.path is None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(d.seed)
+            decoder = LatentDecoder(latent_dim, embed_dim, d.hidden_dim, d.num_layers)
+    else:
+        path = Path(to_absolute_path(str(d.path)))
+        expect = {"in_dim": latent_dim, "out_dim": embed_dim, "encoder_name": name}
+        try:
+            decoder = load_decoder(path, expect=expect)
+        except FileNotFoundError as err:
+            raise ConfigError(f"mapping.decoder.path: no decoder file at {str(path)!r}") from err
+        except DecoderFileError as err:
+            raise ConfigError(
+                f"mapping.decoder.path: {err} (expected from mapping.grid and mapping.encoder)"
+            ) from err
+    decoder.requires_grad_(False)
+    return decoder.eval()
+
+
+def map_expect(cfg: DictConfig, decoder: nn.Module) -> dict[str, Any]:
+    """What every map file must match: the grid, the encoder and the decoder's fingerprint."""
+    name, embed_dim = encoder_identity(cfg)
+    return {
+        **grid_config(cfg).to_dict(),
+        "encoder_name": name,
+        "embed_dim": embed_dim,
+        "decoder_fingerprint": decoder.fingerprint(),
+    }
+
+
+def _check_maps(cfg: DictConfig, decoder: nn.Module, splits: Sequence[str | None]) -> None:
+    from sbp_rl.mapping.map_file import MapFileError, load_map
+
+    expect = map_expect(cfg, decoder)
+    for split in dict.fromkeys(splits):
+        paths = list(map_files(cfg, split).values())
+        missing = [p for p in paths if not p.is_file()]
+        if missing:
+            shown = ", ".join(repr(str(p)) for p in missing[:3])
+            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+            raise ConfigError(
+                f"mapping.map_dir: missing map file {shown}{more} ({len(missing)} of {len(paths)} "
+                f"scenes of split {split or 'train'!r}; files follow mapping.map_file="
+                f"{cfg.mapping.map_file!r})"
+            )
+        for path in paths:
+            try:
+                load_map(path, expect=expect)
+            except MapFileError as err:
+                raise ConfigError(
+                    f"mapping.map_dir: {err} (the grid comes from mapping.grid, the decoder from "
+                    "mapping.decoder, the encoder from mapping.encoder)"
+                ) from err
+
+
+def check_config(cfg: DictConfig, *, train: bool = True) -> None:
+    """Raise :class:`ConfigError` naming the first problem of ``cfg`` (nothing is built).
+
+    With ``train`` also checks the demonstration file (present, same task and controller, holding
+    every entry the method reads); for Map-BC every map file of the training and evaluated
+    splits (present, matching the grid, the encoder and the decoder).
+    """
+    m = cfg.model
+    if m.method not in METHODS:
+        raise ConfigError(f"model.method must be one of {list(METHODS)}, got {m.method!r}")
+    if uses_depth(cfg) and cfg.env.obs_mode not in DEPTH_OBS_MODES:
+        raise ConfigError(
+            f"model.method={m.method!r} back-projects depth, which env.obs_mode="
+            f"{cfg.env.obs_mode!r} does not give: set env.obs_mode=rgb+depth+segmentation"
+        )
+    if uses_image(cfg) and cfg.env.obs_mode not in RGB_OBS_MODES:
+        raise ConfigError(
+            f"model.method={m.method!r} reads camera frames, which env.obs_mode="
+            f"{cfg.env.obs_mode!r} does not give: set env.obs_mode=rgb"
+        )
+    if m.map_token.aggregator not in ("pointnet", "point_transformer"):
+        raise ConfigError(
+            "model.map_token.aggregator must be 'pointnet' or 'point_transformer', got "
+            f"{m.map_token.aggregator!r}"
+        )
+    if m.point_cloud.frame not in ("world", "camera"):
+        raise ConfigError(
+            f"model.point_cloud.frame must be world or camera, got {m.point_cloud.frame!r}"
+        )
+    a = m.act
+    if m.method == "uplifted" and (a.d_model % a.num_heads or (a.d_model // a.num_heads) % 6):
+        raise ConfigError(
+            f"model.method=uplifted rotates each attention head by 3D RoPE: model.act.d_model / "
+            f"model.act.num_heads must be a multiple of 6, got {a.d_model} / {a.num_heads}"
+        )
+    if a.chunk_size < 1:
+        raise ConfigError(f"model.act.chunk_size must be >= 1, got {a.chunk_size}")
+    if cfg.data.batch_size < 1 or cfg.optim.total_steps < 1:
+        raise ConfigError("data.batch_size and optim.total_steps must be >= 1")
+    if cfg.logger.backend not in (None, "", "csv", "wandb", "tensorboard"):
+        raise ConfigError(
+            f"logger.backend must be csv, wandb, tensorboard or empty, got {cfg.logger.backend!r}"
+        )
+    if (cfg.eval.at_end or cfg.eval.interval_steps or cfg.eval.checkpoint) and (
+        not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1
+    ):
+        raise ConfigError("eval.seeds must be non-empty and eval.episodes_per_seed >= 1")
+    if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
+        raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
+    if train:
+        _check_demos(cfg)
+    if m.method == "map_bc":
+        if cfg.mapping.map_dir is None:
+            raise ConfigError("model.method=map_bc reads offline maps: set mapping.map_dir")
+        grid_config(cfg)
+        decoder = make_decoder(cfg)
+        splits = [cfg.env.split]
+        if evaluates(cfg):
+            splits += list(eval_splits(cfg).values())
+        _check_maps(cfg, decoder, splits)
+
+
+def evaluates(cfg: DictConfig) -> bool:
+    """Whether this run evaluates at all."""
+    return bool(cfg.eval.at_end or cfg.eval.interval_steps or cfg.eval.checkpoint)
+
+
+def check_resume(cfg: DictConfig, saved: Mapping[str, Any], path: Path) -> None:
+    """Raise :class:`ConfigError` if ``cfg`` differs from the checkpoint's config where it matters."""
+    now = OmegaConf.to_container(cfg, resolve=True)
+    diffs = []
+
+    def walk(a: Any, b: Any, prefix: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        elif a != b:
+            diffs.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
+
+    for group in RESUME_GROUPS:
+        if group == "optim":  # the step budget may grow
+            a = {k: v for k, v in saved["config"]["optim"].items() if k != "total_steps"}
+            b = {k: v for k, v in now["optim"].items() if k != "total_steps"}
+            walk(a, b, group)
+            continue
+        walk(saved["config"].get(group), now.get(group), group)
+    if diffs:
+        raise ConfigError(
+            f"checkpoint.resume=true: {str(path)!r} was written with another config: "
+            + "; ".join(diffs)
+        )
+
+
+def eval_only_config(cfg: DictConfig, saved_config: Mapping[str, Any], overrides: Sequence[str]):
+    """The checkpoint's config with the command line's ``eval.*``, ``logger.*``, ``seed`` on top.
+
+    Args:
+        cfg (DictConfig): this run's composed config (where the overridden values are read).
+        saved_config (Mapping): the config stored in the checkpoint.
+        overrides (Sequence[str]): the command line's overrides (``key=value``).
+    """
+    out = OmegaConf.create(dict(saved_config))
+    for item in overrides:
+        key = item.split("=", 1)[0].lstrip("+~")
+        if key.split(".")[0] in EVAL_ONLY_GROUPS and key.split(".")[0] != "hydra":
+            OmegaConf.update(out, key, OmegaConf.select(cfg, key), force_add=True)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Demonstrations
+# ------------------------------------------------------------------------------------------------
+
+
+def load_demos(cfg: DictConfig, device: torch.device | str = "cpu"):
+    """The training samples: per step the observation entries the method reads, the expert chunk
+    ``"action_chunk" [H, A]``, its padding ``"action_is_pad" [H]`` and the scene id.
+
+    Images stay uint8 and depth int16 (as recorded); the per-episode map is not copied into the
+    samples, the policy's map bank looks it up by ``("extra", "scene_id")``.
+
+    Returns:
+        tuple: the samples (a TensorDict ``[N]``), the episode metadata, the model dimensions
+        ``{"action": A, "proprio": P}`` and the policy camera (``None`` when no frame is read).
+    """
+    from sbp_rl.data import action_chunks, read_trajectories
+
+    h5_path, _, shapes = demo_meta(cfg)
+    camera = policy_camera(cfg, shapes) if (uses_image(cfg) or uses_depth(cfg)) else None
+    keys = required_obs(cfg, camera)
+    episodes = None
+    if cfg.data.num_episodes is not None:
+        meta = json.loads(h5_path.with_suffix(".json").read_text())
+        episodes = [int(ep["episode_id"]) for ep in meta["episodes"][: cfg.data.num_episodes]]
+    td, meta = read_trajectories(h5_path, episodes=episodes, obs_keys=[key_path(k) for k in keys])
+    chunk, is_pad = action_chunks(td, cfg.model.act.chunk_size)
+    samples = td.select(*keys)
+    samples.set("action_chunk", chunk)
+    samples.set("action_is_pad", is_pad)
+    ids = torch.tensor([int(ep.get("scene_id") or 0) for ep in meta], dtype=torch.int64)
+    samples.set(_keys.SCENE_ID, ids[td["episode"]])
+    proprio = sum(int(np.prod(shapes[key_path(k)])) for k in state_keys(cfg))
+    dims = {"action": int(chunk.shape[-1]), "proprio": proprio}
+    return samples.to(device), meta, dims, camera
+
+
+def make_replay_buffer(samples: TensorDictBase, batch_size: int, generator: torch.Generator):
+    """A TorchRL replay buffer over the samples (uniform minibatches drawn with ``generator``)."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler
+
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(samples.shape[0], device=samples.device),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        generator=generator,
+    )
+    rb.extend(samples)
+    return rb
+
+
+def step_seed(seed: int, rank: int, step: int) -> int:
+    """The seed of one optimisation step on one rank (independent streams; resumes exactly)."""
+    return int(np.random.SeedSequence([int(seed), int(rank), int(step)]).generate_state(1)[0])
+
+
+# ------------------------------------------------------------------------------------------------
+# Map bank: the offline maps of one split, indexed by scene id
+# ------------------------------------------------------------------------------------------------
+
+
+class MapBank(TensorDictModuleBase):
+    """Hold the finest-level vertices of every scene's offline map and look them up by scene id.
+
+    The maps are static per episode, so the samples carry only the scene id; this module writes
+    ``("map", "latent")`` ``[..., M, d]``, ``("map", "coords")`` ``[..., M, 3]`` and
+    ``("map", "mask")`` ``[..., M]`` of each row's scene. Only the observed, in-bounds vertices are
+    kept (padded to the largest scene). The bank is a set of non-persistent buffers: checkpoints
+    leave it out and :meth:`load` swaps in another split's maps (OOD evaluation).
+    """
+
+    in_keys = [_keys.SCENE_ID]
+    out_keys = [_keys.MAP_LATENT, _keys.MAP_COORDS, _keys.MAP_MASK]
+
+    def __init__(self) -> None:
+        super().__init__()
+        for name in ("latent", "coords", "mask", "rows"):
+            self.register_buffer(name, torch.zeros(0), persistent=False)
+
+    @torch.no_grad()
+    def load(self, cfg: DictConfig, split: str | None, decoder: nn.Module) -> MapBank:
+        """Fill the bank with the maps of ``split`` (files checked against ``decoder``)."""
+        from sbp_rl.mapping.map_file import load_map
+        from sbp_rl.modules.hash_grid import HashGridMap
+
+        grid = HashGridMap.from_config(grid_config(cfg), num_maps=1)
+        expect = map_expect(cfg, decoder)
+        coords = grid.vertex_coords(-1)
+        files = map_files(cfg, split)
+        latents, points = [], []
+        for path in files.values():
+            grid.reset_maps([0], load_map(path, expect=expect))
+            features, mask = grid.vertex_features(-1, [0])
+            latents.append(features[0, mask[0]])
+            points.append(coords[mask[0]])
+        size = max(1, *(len(p) for p in points))
+        device = self.latent.device
+        self.latent = torch.zeros(len(files), size, latents[0].shape[-1], device=device)
+        self.coords = torch.zeros(len(files), size, 3, device=device)
+        self.mask = torch.zeros(len(files), size, dtype=torch.bool, device=device)
+        for row, (lat, pts) in enumerate(zip(latents, points, strict=True)):
+            self.latent[row, : len(lat)] = lat
+            self.coords[row, : len(pts)] = pts
+            self.mask[row, : len(pts)] = True
+        ids = list(files)
+        self.rows = torch.full((max(ids) + 1,), -1, dtype=torch.long, device=device)
+        self.rows[torch.tensor(ids, device=device)] = torch.arange(len(ids), device=device)
+        return self
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        scene = tensordict.get(_keys.SCENE_ID, None)
+        if scene is None:
+            scene = torch.zeros(tensordict.shape, dtype=torch.long, device=self.rows.device)
+        row = self.rows[scene.long().clamp(0, len(self.rows) - 1)]
+        if (row < 0).any():
+            raise KeyError(f"MapBank: no map for scene ids {scene[row < 0].unique().tolist()}")
+        tensordict.set(_keys.MAP_LATENT, self.latent[row])
+        tensordict.set(_keys.MAP_COORDS, self.coords[row])
+        tensordict.set(_keys.MAP_MASK, self.mask[row])
+        return tensordict
+
+
+# ------------------------------------------------------------------------------------------------
+# Models
+# ------------------------------------------------------------------------------------------------
+
+
+class Concat(nn.Module):
+    """Concatenate ``[..., S_i]`` state entries along the last dimension, as float32."""
+
+    def forward(self, *xs: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x.float() for x in xs], dim=-1)
+
+
+def make_bc_policy(
+    cfg: DictConfig, dims: Mapping[str, int], camera: str | None, device: torch.device
+) -> tuple[nn.ModuleDict, TensorDictSequential]:
+    """The policy's named parts and the policy (parts in order, ending in the ACT head).
+
+    Tokens, by method (the ACT transformer and its hyperparameters are shared):
+
+    - Image-BC: image features, proprio, task embedding;
+    - Map-BC: those plus the map token (bank lookup -> frozen decoder -> aggregator -> pool);
+    - Point Cloud: those plus the egocentric point-cloud token;
+    - Uplifted: the image's patch tokens at their 3D positions (3D RoPE), proprio, task embedding.
+    """
+    from sbp_rl.modules.act import ACTPolicy
+    from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
+    from sbp_rl.modules.map_token import make_map_token_module
+    from sbp_rl.modules.point_cloud import PointCloudEncoder, make_point_cloud_module
+    from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
+    from sbp_rl.modules.uplift import (
+        UPLIFT_COORDS,
+        UPLIFT_MASK,
+        UPLIFT_TOKENS,
+        UpliftedPatchTokens,
+        make_uplift_module,
+    )
+
+    mc, method = cfg.model, cfg.model.method
+    parts = nn.ModuleDict()
+    keys: list[NestedKey] = []
+    token_dims: list[int] = []
+    seq: dict[str, Any] = {}
+    parts["proprio"] = TensorDictModule(Concat(), in_keys=state_keys(cfg), out_keys=[_keys.PROPRIO])
+    if uses_image(cfg):
+        cnn = SmallCNN(mc.image.out_dim, list(mc.image.channels), device=device)
+        parts["image"] = make_image_encoder_module(cnn, camera)
+        keys.append(_keys.IMAGE_FEATURES)
+        token_dims.append(cnn.get_out_dim())
+    if method == "uplifted":
+        up = mc.uplift
+        enc = UpliftedPatchTokens(
+            up.dim, list(mc.image.channels), up.far, up.min_valid_fraction, device=device
+        )
+        parts["uplift"] = make_uplift_module(enc, camera)
+        keys.append(UPLIFT_TOKENS)
+        token_dims.append(enc.get_out_dim())
+        seq = {
+            "sequence_keys": [UPLIFT_TOKENS],
+            "mask_keys": {UPLIFT_TOKENS: UPLIFT_MASK},
+            "position_keys": {UPLIFT_TOKENS: UPLIFT_COORDS},
+            "rope_wavelengths": (up.rope_min_wavelength, up.rope_max_wavelength),
+        }
+    keys.append(_keys.PROPRIO)
+    token_dims.append(int(dims["proprio"]))
+    if task_key(cfg) is not None:
+        emb = TaskEmbedding(mc.task_embedding.num_tasks, mc.task_embedding.dim, device=device)
+        parts["task"] = make_task_embedding_module(emb, in_key=task_key(cfg))
+        keys.append(_keys.TASK_EMBEDDING)
+        token_dims.append(emb.get_out_dim())
+    if method == "map_bc":
+        parts["map_bank"] = MapBank().to(device)
+        parts["map_token"] = make_map_token_module(_map_token_encoder(cfg, device))
+        keys.append(_keys.MAP_TOKEN)
+        token_dims.append(mc.map_token.dim)
+    if method == "point_cloud":
+        pc = mc.point_cloud
+        enc = PointCloudEncoder(
+            pc.dim,
+            list(pc.hidden_dims),
+            pc.point_dim,
+            pc.stride,
+            pc.use_rgb,
+            pc.frame,
+            pc.far,
+            device=device,
+        )
+        parts["point_cloud"] = make_point_cloud_module(enc, camera)
+        keys.append(("pointcloud", "embedding"))
+        token_dims.append(enc.get_out_dim())
+    a = mc.act
+    parts["act"] = ACTPolicy(
+        token_dims,
+        int(dims["action"]),
+        token_keys=keys,
+        chunk_size=a.chunk_size,
+        d_model=a.d_model,
+        num_heads=a.num_heads,
+        num_encoder_layers=a.num_encoder_layers,
+        num_decoder_layers=a.num_decoder_layers,
+        dim_feedforward=a.dim_feedforward,
+        dropout=a.dropout,
+        device=device,
+        **seq,
+    )
+    return parts, TensorDictSequential(*parts.values())
+
+
+def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
+    from sbp_rl.modules.aggregators import PointNetAggregator
+    from sbp_rl.modules.attention_pool import AttentionPool
+    from sbp_rl.modules.map_token import MapTokenEncoder
+    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+
+    token = cfg.model.map_token
+    decoder = make_decoder(cfg).to(device)
+    k = decoder.out_dim
+    if token.aggregator == "pointnet":
+        agg = PointNetAggregator(
+            k, token.pointnet.out_dim, list(token.pointnet.hidden_dims), device=device
+        )
+        width = token.pointnet.out_dim
+    else:
+        pt = token.point_transformer
+        agg = PointTransformerAggregator(
+            k, list(pt.dims), list(pt.num_samples), pt.num_neighbors, device=device
+        )
+        width = pt.dims[-1]
+    pool = AttentionPool(width, token.num_heads, out_dim=token.dim, device=device)
+    return MapTokenEncoder(decoder, agg, pool)
+
+
+def trainable(parts: nn.Module) -> list[nn.Parameter]:
+    """Parameters that BC trains (the frozen decoder is left out)."""
+    return [p for p in parts.parameters() if p.requires_grad]
+
+
+def load_map_bank(parts: nn.ModuleDict, cfg: DictConfig, split: str | None) -> None:
+    """Fill the Map-BC bank with the maps of ``split`` (no-op for the other methods)."""
+    if "map_bank" in parts:
+        parts["map_bank"].load(cfg, split, parts["map_token"].module.decoder)
+
+
+# ------------------------------------------------------------------------------------------------
+# Evaluation
+# ------------------------------------------------------------------------------------------------
+
+
+def make_eval_env(cfg: DictConfig, split: str | None):
+    """The ManiSkillEnv of ``env.*`` on ``split`` (the policy builds its own inputs)."""
+    from sbp_rl.envs import ManiSkillEnv
+
+    e = cfg.env
+    kwargs = dict(e.kwargs or {})
+    kwargs["reward_mode"] = e.reward_mode
+    kwargs["sensor_configs"] = {"width": e.camera_size, "height": e.camera_size}
+    if e.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = e.max_episode_steps
+    if split is not None:
+        kwargs["split"] = split
+    return ManiSkillEnv(
+        e.env_id,
+        num_envs=e.num_envs,
+        obs_mode=e.obs_mode,
+        control_mode=e.control_mode,
+        sim_backend=e.sim_backend,
+        **kwargs,
+    )
+
+
+def check_env(env, dims: Mapping[str, int], needed: Sequence[NestedKey]) -> None:
+    """Raise :class:`ConfigError` if the eval env does not give what the policy was trained on."""
+    action = env.action_spec_unbatched.shape[-1]
+    if action != dims["action"]:
+        raise ConfigError(
+            f"env: actions of size {action}, the policy predicts {dims['action']} (check "
+            "env.control_mode against the demonstrations')"
+        )
+    keys = list(env.observation_spec.keys(True, True))
+    missing = [k for k in needed if k not in keys]
+    if missing:
+        raise ConfigError(f"env.obs_mode={env.obs_mode!r} does not give {missing}")
+
+
+def evaluate(
+    policy,
+    env,
+    seeds: Sequence[int],
+    episodes_per_seed: int,
+    max_steps: int,
+    ensemble_m: float | None,
+) -> dict[str, float]:
+    """Success rate and episode reward of the deterministic policy (``policy=None``: random).
+
+    The policy predicts a chunk every step; the executed action is ACT's temporal ensemble of
+    every chunk that covers the step (``ensemble_m`` its temperature; ``None`` executes each
+    chunk's first action). The global RNG is restored afterwards.
+
+    Returns:
+        dict: ``success_once``, ``success_at_end``, ``reward`` (episode return),
+        ``episode_length``, ``episodes``.
+    """
+    from torchrl.envs.utils import step_mdp
+
+    from sbp_rl.modules.act import TemporalEnsemble
+
+    rewards, once, at_end, lengths = [], [], [], []
+    ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        for seed in seeds:
+            torch.manual_seed(seed)
+            env.set_seed(int(seed))
+            for _ in range(episodes_per_seed):
+                td = env.reset()
+                n = max(1, env.batch_size.numel())
+                ret, length = torch.zeros(n), torch.zeros(n)
+                ok_once = torch.zeros(n, dtype=torch.bool)
+                ok_end = torch.zeros(n, dtype=torch.bool)
+                finished = torch.zeros(n, dtype=torch.bool)
+                ensemble.reset()
+                for _ in range(max_steps):
+                    if policy is None:
+                        td.set("action", env.full_action_spec["action"].rand())
+                    else:
+                        chunk = policy(td.clone(False))["action_chunk"]
+                        flat = chunk.reshape(n, *chunk.shape[-2:])
+                        act = ensemble(flat) if ensemble_m is not None else flat[:, 0]
+                        td.set("action", act.reshape(*chunk.shape[:-2], -1))
+                    td = env.step(td)
+                    nxt = td["next"]
+                    active = ~finished
+                    ret += nxt["reward"].reshape(n).cpu() * active
+                    length += active
+                    success = nxt.get("success", torch.zeros(n, dtype=torch.bool))
+                    success = success.reshape(n).bool().cpu()
+                    ok_once |= success & active
+                    done = nxt["done"].reshape(n).cpu()
+                    ok_end = torch.where(done & active, success, ok_end)
+                    finished |= done
+                    if finished.all():
+                        break
+                    td = step_mdp(td)
+                rewards.append(ret)
+                once.append(ok_once)
+                at_end.append(ok_end)
+                lengths.append(length)
+    cat = lambda xs: torch.cat(xs).float()  # noqa: E731
+    return {
+        "success_once": cat(once).mean().item(),
+        "success_at_end": cat(at_end).mean().item(),
+        "reward": cat(rewards).mean().item(),
+        "episode_length": cat(lengths).mean().item(),
+        "episodes": int(cat(rewards).numel()),
+    }
+
+
+def eval_table(stats: Mapping[str, float]) -> str:
+    """A markdown table of ``eval/{name}[/random]/{metric}`` entries."""
+    rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in stats})
+    lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
+    for row in rows:
+        name, _, rnd = row.partition("/")
+        p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
+        lines.append(
+            f"| {row} | {stats[p + 'success_once']:.3f} | {stats[p + 'success_at_end']:.3f} "
+            f"| {stats[p + 'reward']:.3f} | {stats[p + 'episodes']} |"
+        )
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------
+# Run outputs and distribution
+# ------------------------------------------------------------------------------------------------
+
+
+def make_logger(cfg: DictConfig, state: Mapping[str, Any] | None = None):
+    """The TorchRL logger of ``logger.backend`` (``None`` when empty); ``state`` resumes one."""
+    from torchrl.record.loggers import generate_exp_name, get_logger
+
+    if not cfg.logger.backend:
+        return None
+    name = generate_exp_name("BC", f"{cfg.logger.exp_name}_{cfg.env.env_id}_{cfg.model.method}")
+    wandb_kwargs = {
+        "offline": cfg.logger.offline,
+        "project": cfg.logger.project,
+        "group": cfg.logger.group,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    return get_logger(
+        cfg.logger.backend,
+        logger_name="bc_logging",
+        experiment_name=name,
+        state_dict=state,
+        wandb_kwargs=wandb_kwargs,
+    )
+
+
+def init_distributed() -> tuple[int, int, torch.device | None]:
+    """Join the torchrun process group when ``WORLD_SIZE > 1``: ``(rank, world size, device)``.
+
+    The backend is NCCL on CUDA (one GPU per local rank) and gloo on CPU; ``device`` is that
+    rank's GPU, or ``None`` (let ``optim.device`` decide) when running alone.
+    """
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, None
+    cuda = torch.cuda.is_available()
+    dist.init_process_group("nccl" if cuda else "gloo")
+    device = None
+    if cuda:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+    return dist.get_rank(), world, device
+
+
+def parameter_digests(params: Sequence[torch.Tensor], world: int) -> list[float]:
+    """Every rank's sum of ``|p|`` over its parameters (all equal when the ranks are in sync)."""
+    total = torch.stack([p.detach().double().abs().sum() for p in params]).sum()
+    if world <= 1:
+        return [total.item()]
+    import torch.distributed as dist
+
+    gathered = [torch.zeros_like(total) for _ in range(world)]
+    dist.all_gather(gathered, total)
+    return [g.item() for g in gathered]

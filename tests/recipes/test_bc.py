@@ -1,0 +1,325 @@
+"""The BC recipe end to end through Hydra: Map-BC and the baselines, exact resume, eval-only, DDP.
+
+Demonstrations are recorded with ManiSkill's ``RecordEpisode`` around ``SequentialPickPlace-v1``
+(random actions, 32-pixel wrist camera, the sbp-rl fields ``scene_id`` / ``split`` / ``map_file``
+added to the JSON), and the maps are tiny one-level grids written with ``sbp_rl.mapping.map_file``.
+Recipe runs are subprocesses with tiny overrides (TorchRL's recipe smoke-test pattern).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+
+from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.mapping.map_file import save_map
+from sbp_rl.modules.hash_grid import HashGridMap
+
+pytestmark = pytest.mark.maniskill
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPE_DIR = ROOT / "recipes" / "bc"
+RECIPE = RECIPE_DIR / "bc.py"
+STEPS = 8
+"""Steps of each recorded episode."""
+
+GRID = [
+    "mapping.grid.bounds_min=[-0.4,-0.5,0.0]",
+    "mapping.grid.bounds_max=[0.4,0.5,0.4]",
+    "mapping.grid.resolutions=[0.2]",
+    "mapping.grid.features_per_level=4",
+    "mapping.decoder.hidden_dim=16",
+    "mapping.decoder.num_layers=2",
+    "mapping.scene_ids=[0,1]",
+]
+TINY = [
+    *GRID,
+    "env.camera_size=32",
+    f"env.max_episode_steps={STEPS}",
+    "model.image.out_dim=16",
+    "model.image.channels=[8,8]",
+    "model.task_embedding.dim=4",
+    "model.map_token.dim=8",
+    "model.map_token.point_transformer.dims=[8,16]",
+    "model.map_token.point_transformer.num_samples=[16,8]",
+    "model.map_token.num_heads=2",
+    "model.point_cloud.dim=8",
+    "model.point_cloud.hidden_dims=[16]",
+    "model.point_cloud.point_dim=16",
+    "model.uplift.dim=16",
+    "model.act.chunk_size=4",
+    "model.act.d_model=24",
+    "model.act.num_heads=2",
+    "model.act.num_encoder_layers=1",
+    "model.act.num_decoder_layers=1",
+    "model.act.dim_feedforward=32",
+    "data.batch_size=8",
+    "optim.total_steps=4",
+    "checkpoint.interval=2",
+    "checkpoint.keep=3",
+    "logger.log_interval=1",
+    "logger.progress_bar=false",
+    "eval.at_end=false",
+    "eval.seeds=[1]",
+    "eval.episodes_per_seed=1",
+    f"eval.max_steps={STEPS}",
+]
+"""Overrides that make a run take seconds: 4 steps of 8 samples, a one-layer ACT."""
+
+
+def load_utils():
+    spec = importlib.util.spec_from_file_location("bc_recipe_utils", RECIPE_DIR / "utils.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def tiny_cfg(demos, *overrides: str):
+    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
+        return compose("config", overrides=[*TINY, *demos.overrides, *overrides])
+
+
+class Demos:
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.h5 = root / "demos.h5"
+        self.maps = root / "maps"
+        self.overrides = [f"data.path={self.h5}", f"mapping.map_dir={self.maps}"]
+
+
+def _record(root: Path) -> None:
+    import gymnasium as gym
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    import sbp_rl.envs.tasks  # noqa: F401  (registers the task)
+
+    env = gym.make(
+        "SequentialPickPlace-v1",
+        obs_mode="rgb+depth+segmentation",
+        control_mode="pd_joint_pos",
+        sim_backend="cpu",
+        sensor_configs={"width": 32, "height": 32},
+        max_episode_steps=STEPS,
+        split="train",
+    )
+    env = RecordEpisode(env, str(root), trajectory_name="demos", save_video=False)
+    env.action_space.seed(0)
+    for scene in (0, 1):
+        env.reset(seed=scene, options={"scene_id": scene})
+        for _ in range(STEPS):
+            env.step(env.action_space.sample())
+    env.close()
+    meta = json.loads((root / "demos.json").read_text())
+    for ep in meta["episodes"]:  # the fields sbp-rl's demonstration collector adds
+        ep["scene_id"] = ep["reset_kwargs"]["options"]["scene_id"]
+        ep["split"] = "train"
+        ep["map_file"] = f"train/scene_{ep['scene_id']:03d}.pt"
+    (root / "demos.json").write_text(json.dumps(meta))
+
+
+def write_maps(utils, cfg, folder: Path, decoder=None) -> None:
+    grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
+    name, dim = utils.encoder_identity(cfg)
+    decoder = utils.make_decoder(cfg) if decoder is None else decoder
+    lo, size = torch.tensor([-0.4, -0.5, 0.0]), torch.tensor([0.8, 1.0, 0.4])
+    for split in ("train", "ood"):
+        for scene in (0, 1):
+            gen = torch.Generator().manual_seed(10 * scene + (split == "ood"))
+            grid.reset_maps([0])
+            grid.table.data.uniform_(-1, 1, generator=gen)
+            grid.mark_observed(torch.rand(4 + 6 * scene, 3, generator=gen) * size + lo)
+            path = folder / split / f"scene_{scene:03d}.pt"
+            save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Demos:
+    d = Demos(tmp_path_factory.mktemp("bc_demos"))
+    _record(d.root)
+    write_maps(load_utils(), tiny_cfg(d), d.maps)
+    return d
+
+
+def run_recipe(demos, run_dir: Path, *overrides: str, torchrun: bool = False):
+    launcher = [sys.executable]
+    if torchrun:
+        launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
+    proc = subprocess.run(
+        [*launcher, str(RECIPE), f"hydra.run.dir={run_dir}", *TINY, *demos.overrides, *overrides],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "HYDRA_FULL_ERROR": "1", "OMP_NUM_THREADS": "1"},
+        timeout=300,
+    )
+    if proc.returncode != 0:
+        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def csv_rows(run_dir: Path, metric: str) -> list[str]:
+    (exp,) = (run_dir / "bc_logging").iterdir()
+    return (exp / "scalars" / f"{metric}.csv").read_text().split()
+
+
+@pytest.fixture(scope="module")
+def map_bc_run(demos, tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("map_bc")
+    run_recipe(demos, run_dir)
+    return run_dir
+
+
+def test_map_bc_run_writes_config_logs_and_checkpoints(map_bc_run):
+    ckpts = sorted(p.name for p in (map_bc_run / "checkpoints").iterdir())
+    assert ckpts == ["checkpoint_000000002.pt", "checkpoint_000000004.pt"]
+    state = load_checkpoint(latest_checkpoint(map_bc_run / "checkpoints"))
+    assert state["step"] == 4 and state["final"] and state["config"]["model"]["method"] == "map_bc"
+    assert any(k.startswith("map_token.") for k in state["model"])
+    assert not any(k.startswith("map_bank.") for k in state["model"])  # maps come from map_dir
+    assert state["dims"] == {"action": 8, "proprio": 18} and state["camera"] == "hand_camera"
+    assert (map_bc_run / ".hydra" / "config.yaml").is_file()
+    assert [r.split(",")[0] for r in csv_rows(map_bc_run, "train/loss_act")] == ["1", "2", "3", "4"]
+    assert len(csv_rows(map_bc_run, "time/steps_per_s")) == 4
+
+
+def test_resume_continues_identically(demos, map_bc_run, tmp_path):
+    run_dir = tmp_path / "run"
+    run_recipe(demos, run_dir, "optim.total_steps=2")  # an interrupted run
+    assert load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))["step"] == 2
+    run_recipe(demos, run_dir, "checkpoint.resume=true")
+    resumed = load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))
+    reference = load_checkpoint(map_bc_run / "checkpoints" / "checkpoint_000000004.pt")
+    assert resumed["step"] == 4
+    for key, value in reference["model"].items():
+        torch.testing.assert_close(resumed["model"][key], value, rtol=0, atol=0, msg=key)
+    for key, value in reference["optimizer"]["state"].items():
+        torch.testing.assert_close(resumed["optimizer"]["state"][key], value, rtol=0, atol=0)
+    assert csv_rows(run_dir, "train/loss_act") == csv_rows(map_bc_run, "train/loss_act")
+
+
+def test_eval_only_writes_eval_json(demos, map_bc_run, tmp_path):
+    ckpts = map_bc_run / "checkpoints"
+    # A model override is ignored in eval-only mode (the checkpoint's config rebuilds the model).
+    run_recipe(
+        demos,
+        tmp_path,
+        f"eval.checkpoint={ckpts}",
+        "eval.random_baseline=true",
+        "model.act.d_model=48",
+    )
+    out = json.loads((tmp_path / "eval.json").read_text())
+    assert out["method"] == "Map-BC" and out["task"] == "SequentialPickPlace-v1"
+    assert out["train_steps"] == 4
+    assert out["checkpoint"] == str((ckpts / "checkpoint_000000004.pt").resolve())
+    for name in ("id", "ood", "id/random", "ood/random"):
+        assert out[f"eval/{name}/episodes"] == 1
+        assert 0.0 <= out[f"eval/{name}/success_once"] <= 1.0
+        assert 0.0 <= out[f"eval/{name}/success_at_end"] <= out[f"eval/{name}/success_once"]
+        assert isinstance(out[f"eval/{name}/reward"], float)
+    assert not (tmp_path / "checkpoints").exists()
+
+
+@pytest.mark.parametrize("method", ["map_bc", "image_bc", "point_cloud", "uplifted"])
+def test_methods_share_the_act_transformer_and_train(demos, method):
+    utils = load_utils()
+    cfg = tiny_cfg(demos, f"model.method={method}")
+    utils.check_config(cfg)
+    samples, meta, dims, camera = utils.load_demos(cfg)
+    assert camera == "hand_camera"
+    assert samples.shape[0] == 2 * STEPS and len(meta) == 2
+    assert samples["sensor_data", "hand_camera", "rgb"].dtype == torch.uint8
+    assert samples["action_chunk"].shape == (2 * STEPS, 4, 8)
+    parts, policy = utils.make_bc_policy(cfg, dims, "hand_camera", torch.device("cpu"))
+    utils.load_map_bank(parts, cfg, "train")
+    act = parts["act"]
+    assert len(act.encoder.layers) == 1 and act.chunk_size == 4
+    tokens = {
+        "map_bc": ["image_features", "proprio", "task_embedding", "map_token"],
+        "image_bc": ["image_features", "proprio", "task_embedding"],
+        "point_cloud": ["image_features", "proprio", "task_embedding", ("pointcloud", "embedding")],
+        "uplifted": [("uplift", "tokens"), "proprio", "task_embedding"],
+    }[method]
+    assert act.token_keys == tokens
+    assert (type(act.encoder).__name__ == "RoPETransformerEncoder") == (method == "uplifted")
+    from sbp_rl.modules.act import ACTLoss
+
+    loss = ACTLoss(policy, decay=cfg.loss.decay)(samples[:6])["loss_act"]
+    loss.backward()
+    grads = [p.grad for p in utils.trainable(parts)]
+    assert all(g is not None for g in grads) and loss.item() > 0
+
+
+def test_map_bank_looks_up_each_scene(demos):
+    utils = load_utils()
+    cfg = tiny_cfg(demos)
+    parts, _ = utils.make_bc_policy(cfg, {"action": 8, "proprio": 18}, "hand_camera", "cpu")
+    bank = parts["map_bank"]
+    for split in ("train", "ood"):
+        utils.load_map_bank(parts, cfg, split)
+        grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
+        from tensordict import TensorDict
+
+        from sbp_rl.mapping.map_file import load_map
+
+        out = bank(TensorDict({"extra": {"scene_id": torch.tensor([1, 0, 1])}}, [3]))
+        for row, scene in enumerate([1, 0, 1]):
+            grid.reset_maps([0], load_map(demos.maps / split / f"scene_{scene:03d}.pt"))
+            features, mask = grid.vertex_features(-1, [0])
+            n = int(mask.sum())
+            assert int(out["map", "mask"][row].sum()) == n
+            torch.testing.assert_close(out["map", "latent"][row, :n], features[0, mask[0]])
+            torch.testing.assert_close(out["map", "coords"][row, :n], grid.vertex_coords()[mask[0]])
+    with pytest.raises(KeyError, match="no map for scene ids"):
+        parts["map_bank"].rows[1] = -1
+        bank(TensorDict({"extra": {"scene_id": torch.tensor([1])}}, [1]))
+
+
+def test_config_errors_name_the_problem(demos, tmp_path):
+    utils = load_utils()
+
+    def fails(match, *overrides):
+        with pytest.raises(utils.ConfigError, match=match):
+            utils.check_config(tiny_cfg(demos, *overrides))
+
+    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
+        with pytest.raises(ConfigCompositionException, match="model.act.layers"):
+            compose("config", overrides=["model.act.layers=2"])
+    fails("model.method must be one of", "model.method=rnn")
+    fails("missing map file", "mapping.scene_ids=[0,1,7]")
+    fails("decoder_fingerprint", "mapping.decoder.seed=3")  # maps fitted with another decoder
+    fails("mapping.decoder.path: no decoder file", "mapping.decoder.path=/nonexistent/decoder.pt")
+    fails("data.path: no demonstration file", f"data.path={tmp_path / 'none.h5'}")
+    fails(
+        r"lacks observation entries \['extra/nothing'\]",
+        "model.state_keys=[agent/qpos,extra/nothing]",
+    )
+    fails("control_mode", "env.control_mode=pd_joint_delta_pos")
+    fails("camera_size=64", "env.camera_size=64")
+    fails("back-projects depth", "model.method=point_cloud", "env.obs_mode=rgb")
+    fails("multiple of 6", "model.method=uplifted", "model.act.d_model=16")
+    fails("mapping.map_dir", "mapping.map_dir=null")
+    meta = json.loads(demos.h5.with_suffix(".json").read_text())
+    meta["episodes"][1]["map_file"] = "train/other.pt"
+    (tmp_path / "demos.json").write_text(json.dumps(meta))
+    shutil.copy(demos.h5, tmp_path / "demos.h5")
+    fails("names map file 'train/other.pt'", f"data.path={tmp_path / 'demos.h5'}")
+
+
+def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):
+    proc = run_recipe(demos, tmp_path, "model.method=image_bc", torchrun=True)
+    state = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
+    assert state["world_size"] == 2 and state["final"] and state["step"] == 4
+    digests = state["param_digests"]
+    assert len(digests) == 2 and digests[0] == digests[1], proc.stderr[-2000:]
+    # the ranks drew different minibatches, so equal parameters mean the gradients were averaged
+    assert load_utils().step_seed(0, 0, 0) != load_utils().step_seed(0, 1, 0)
