@@ -197,7 +197,8 @@ def main(cfg: DictConfig) -> None:
     backend = cfg.collector.backend
     ray_async = backend == "ray" and not cfg.collector.ray.sync
     reseed_each_batch = cfg.collector.reseed_each_batch and not ray_async
-    with ray_session(cfg), contextlib.ExitStack() as cleanup:
+    runtime = ray_session(cfg) if remaining > 0 else contextlib.nullcontext()
+    with runtime, contextlib.ExitStack() as cleanup:
         if remaining > 0:
             collector = make_collector(cfg, actor, remaining, policy_device, device, text_encoder)
             cleanup.callback(collector.shutdown)
