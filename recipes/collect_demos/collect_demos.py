@@ -4,10 +4,11 @@ The task's expert (motion planning or a scripted controller, from :mod:`sbp_rl.e
 ManiSkill's own solutions) resets the env into each episode's seed and scene and acts through
 ``env.step``; ManiSkill's ``RecordEpisode`` records every observation and action. Only solved
 episodes are kept (by default). Each episode's JSON entry gets ``scene_id``, ``split`` and
-``map_file`` (its offline map, relative to ``mapping.map_dir``), and ``solved`` (the expert reached
-success within the task's step limit; ManiSkill's own ``success`` is the env's flag at the last step). The file is written under a
-temporary name and moved onto ``output.path`` at the end; an interrupted run leaves what it had
-collected in ``<output>.partial.h5``. Read the demos with :func:`sbp_rl.data.read_trajectories`.
+``map_file`` (its offline map, relative to ``mapping.map_dir``), and ``solved`` (the expert
+reached success within the task's step limit; ManiSkill's own ``success`` is the env's flag at
+the last step). The file is written under a temporary name and moved onto ``output.path`` at the
+end; an interrupted run (Ctrl-C, SIGTERM, an error) leaves what it had collected in
+``<output>.partial.h5`` / ``.json``. Read the demos with :func:`sbp_rl.data.read_trajectories`.
 
     python recipes/collect_demos/collect_demos.py
     python recipes/collect_demos/collect_demos.py episodes.num_episodes=100 env.camera_size=128
@@ -16,6 +17,8 @@ collected in ``<output>.partial.h5``. Read the demos with :func:`sbp_rl.data.rea
 from __future__ import annotations
 
 import logging
+import signal
+import sys
 import time
 
 import hydra
@@ -31,6 +34,8 @@ log = logging.getLogger(__name__)
 def main(cfg: DictConfig) -> None:
     start = time.perf_counter()
     plan = check_config(cfg)  # every config problem surfaces here, before any env is built
+    # SIGTERM (a scheduler's preemption) unwinds like Ctrl-C, so the collected episodes are saved
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     solve = plan.expert.load()

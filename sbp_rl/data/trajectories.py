@@ -6,8 +6,8 @@ dict observation modes, one array in ``obs_mode="state"``), ``actions`` ``[T, A]
 ``truncated`` ``[T]``, ``success`` / ``fail`` ``[T]`` (when the task defines them), ``rewards``
 ``[T]`` and ``env_states``. The JSON file beside it holds ``env_info`` (env id, kwargs, episode
 limit) and one entry per episode (``episode_id``, ``episode_seed``, ``reset_kwargs``,
-``control_mode``, ``elapsed_steps``, ``success``, ...; sbp-rl's collector adds ``scene_id``,
-``split`` and ``map_file``).
+``control_mode``, ``elapsed_steps``, ``success``, ...; sbp-rl's ``recipes/collect_demos`` adds
+``scene_id``, ``split``, ``map_file`` and ``solved``).
 
 :func:`read_trajectories` turns a file into one flat TensorDict of transitions with the observation
 keys of :class:`sbp_rl.envs.ManiSkillEnv`; :func:`action_chunks` gives the ACT-style action-chunk
@@ -162,7 +162,8 @@ def read_trajectories(
     Returns:
         (TensorDict, list[dict]): the transitions, and each read episode's JSON entry (``episode_id``,
         ``episode_seed``, ``reset_kwargs``, ``control_mode``, ``elapsed_steps``, ``success``, and the
-        ``scene_id`` / ``split`` / ``map_file`` fields of sbp-rl's collector) in ``"episode"`` order.
+        ``scene_id`` / ``split`` / ``map_file`` / ``solved`` fields of ``recipes/collect_demos``)
+        in ``"episode"`` order.
 
     Raises:
         FileNotFoundError: the ``.h5`` or the ``.json`` file is missing.
