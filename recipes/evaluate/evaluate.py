@@ -1,0 +1,93 @@
+"""Paper-style tables from finished runs: Table I (BC methods) and Table II (RL methods).
+
+For every run (a run dir, its eval.json, a checkpoint or a checkpoint folder), read its eval.json,
+or, with ``reevaluate=true`` or when it has none, evaluate its newest checkpoint with the recipe's
+eval-only mode in a subprocess (``python recipes/<ppo|bc>/<ppo|bc>.py eval.checkpoint=...``). Runs
+that share a method and a task (seeds) give mean ± std. Prints the markdown tables and writes
+``tables.md``, ``results.json`` and a bar chart (SR and ER per method per task, ID vs OOD) into the
+run dir.
+
+    python recipes/evaluate/evaluate.py 'runs=[runs/stage1,runs/stage2]'
+    python recipes/evaluate/evaluate.py 'glob=runs/*' reevaluate=true
+"""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(config_path="", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from pathlib import Path
+
+    from hydra.utils import get_original_cwd
+    from omegaconf import OmegaConf
+    from utils import (
+        EvaluateError,
+        aggregate,
+        expand_runs,
+        format_tables,
+        locate,
+        plot_bars,
+        read_eval_json,
+        reevaluate,
+        results_payload,
+        run_config,
+        write_json,
+        write_text,
+    )
+
+    base = Path(get_original_cwd())
+    out = Path.cwd()
+    runs = OmegaConf.to_container(cfg.runs, resolve=True) if cfg.runs is not None else None
+    if runs is not None and not isinstance(runs, list):
+        raise EvaluateError(
+            f"runs must be a list of paths or {{path, method?, task?}}, got {runs!r}"
+        )
+    tasks = list(cfg.tasks) if cfg.tasks is not None else None
+    overrides = [str(o) for o in cfg.eval_overrides]
+
+    # Every path and every existing eval.json is checked before any evaluation runs.
+    located = [locate(spec) for spec in expand_runs(runs, cfg.glob, base)]
+    again = [bool(cfg.reevaluate) or loc.eval_json is None for loc in located]
+    for loc, redo in zip(located, again, strict=True):
+        if redo:
+            if loc.checkpoint is None:
+                raise EvaluateError(
+                    f"{loc.spec.label}: {str(loc.spec.path)!r} has neither an eval.json nor a "
+                    "checkpoint to evaluate"
+                )
+        else:
+            read_eval_json(
+                loc.eval_json, method=loc.spec.method, task=loc.spec.task, config=run_config(loc)
+            )
+
+    results = []
+    for i, (loc, redo) in enumerate(zip(located, again, strict=True)):
+        source = loc.eval_json
+        if redo:
+            name = loc.run_dir.name if loc.run_dir is not None else loc.checkpoint.stem
+            target = out / "reevaluated" / f"{i:02d}_{name}"
+            print(f"evaluating {loc.checkpoint} -> {target}", flush=True)
+            source = reevaluate(loc, target, overrides, cfg.python, cwd=base)
+        results.append(
+            read_eval_json(
+                source, method=loc.spec.method, task=loc.spec.task, config=run_config(loc)
+            )
+        )
+
+    cells = aggregate(results, cfg.metrics.sr)
+    tables = format_tables(cells, tasks, cfg.decimals)
+    write_text(out / cfg.output.tables, tables)
+    write_json(out / cfg.output.results, results_payload(results, cells, again))
+    plot_bars(cells, out / cfg.output.figure, tasks, cfg.output.dpi)
+    print(tables)
+    print(
+        f"tables: {out / cfg.output.tables}\nresults: {out / cfg.output.results}\n"
+        f"figure: {out / cfg.output.figure}"
+    )
+
+
+if __name__ == "__main__":
+    main()
