@@ -185,7 +185,13 @@ def _check_demos(cfg: DictConfig) -> None:
                 f"{height}x{width}: evaluate with the camera the policy was trained on"
             )
     if cfg.model.method == "map_bc":
+        held = set(scene_ids(cfg, cfg.env.split))
         for ep in meta["episodes"]:
+            if int(ep.get("scene_id") or 0) not in held:
+                raise ConfigError(
+                    f"data.path: episode {ep['episode_id']} is of scene {ep.get('scene_id')}, "
+                    f"which mapping.scene_ids={list(cfg.mapping.scene_ids)} leaves out of the map bank"
+                )
             expected = expected_map_file(cfg, ep.get("split"), ep.get("scene_id"))
             if ep.get("split", cfg.env.split) != cfg.env.split:
                 raise ConfigError(
@@ -213,12 +219,13 @@ def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
     return splits
 
 
-def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
-    """Scene ids that need a map in ``split``: ``mapping.scene_ids``, else all of the task's."""
+def task_scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
+    """The scene ids an env of ``split`` can draw (``env.kwargs.scene_id`` fixes one)."""
     from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
 
-    if cfg.mapping.scene_ids is not None:
-        return [int(i) for i in cfg.mapping.scene_ids]
+    fixed = OmegaConf.select(cfg, "env.kwargs.scene_id", default=None)
+    if fixed is not None:
+        return [int(fixed)]
     name = split if split is not None else "train"
     try:
         if cfg.env.env_id == "SequentialPickPlace-v1":
@@ -228,6 +235,13 @@ def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
     except KeyError as err:
         raise ConfigError(f"{cfg.env.env_id} has no scene split {name!r}") from err
     return [0]
+
+
+def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
+    """Scene ids held in the map bank of ``split``: ``mapping.scene_ids``, else the env's."""
+    if cfg.mapping.scene_ids is not None:
+        return [int(i) for i in cfg.mapping.scene_ids]
+    return task_scene_ids(cfg, split)
 
 
 def map_files(cfg: DictConfig, split: str | None) -> dict[int, Path]:
@@ -391,6 +405,16 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
         splits = [cfg.env.split]
         if evaluates(cfg):
             splits += list(eval_splits(cfg).values())
+            for split in eval_splits(cfg).values():
+                left_out = sorted(set(task_scene_ids(cfg, split)) - set(scene_ids(cfg, split)))
+                if left_out:
+                    shown = left_out[:5] + (["..."] if len(left_out) > 5 else [])
+                    raise ConfigError(
+                        f"mapping.scene_ids={list(cfg.mapping.scene_ids)} leaves scenes {shown} of "
+                        f"split {split or 'train'!r} without a map, but the evaluation env draws "
+                        "them: set mapping.scene_ids=null, or fix one scene with "
+                        "+env.kwargs.scene_id=<id>"
+                    )
         _check_maps(cfg, decoder, splits)
 
 
@@ -503,32 +527,39 @@ def step_seed(seed: int, rank: int, step: int) -> int:
 # ------------------------------------------------------------------------------------------------
 
 
-class MapBank(TensorDictModuleBase):
-    """Hold the finest-level vertices of every scene's offline map and look them up by scene id.
+class MapBankToken(TensorDictModuleBase):
+    """The map token of each sample's scene, from a bank of the offline maps of one split.
 
-    The maps are static per episode, so the samples carry only the scene id; this module writes
-    ``("map", "latent")`` ``[..., M, d]``, ``("map", "coords")`` ``[..., M, 3]`` and
-    ``("map", "mask")`` ``[..., M]`` of each row's scene. Only the observed, in-bounds vertices are
-    kept (padded to the largest scene). The bank is a set of non-persistent buffers: checkpoints
-    leave it out and :meth:`load` swaps in another split's maps (OOD evaluation).
+    The maps are static per episode, so the samples carry only ``("extra", "scene_id")``; this
+    module holds the finest-level vertices of every scene's map (only the observed, in-bounds
+    vertices, padded to the largest scene) and runs the map-token encoder (frozen decoder,
+    aggregator, attention pool) once per distinct scene of a batch, then gathers the tokens to
+    the samples: the same tokens as encoding each sample's map, at the cost of the scenes.
+    The bank is a set of non-persistent buffers: checkpoints leave it out (the maps come from
+    ``mapping.map_dir``) and :meth:`load` swaps in another split's maps (OOD evaluation).
+    A sample without a scene id reads scene 0 (a task without scenes has one map).
+
+    Args:
+        encoder (MapTokenEncoder): the map-token encoder.
     """
 
     in_keys = [_keys.SCENE_ID]
-    out_keys = [_keys.MAP_LATENT, _keys.MAP_COORDS, _keys.MAP_MASK]
+    out_keys = [_keys.MAP_TOKEN]
 
-    def __init__(self) -> None:
+    def __init__(self, encoder: nn.Module) -> None:
         super().__init__()
+        self.encoder = encoder
         for name in ("latent", "coords", "mask", "rows"):
             self.register_buffer(name, torch.zeros(0), persistent=False)
 
     @torch.no_grad()
-    def load(self, cfg: DictConfig, split: str | None, decoder: nn.Module) -> MapBank:
-        """Fill the bank with the maps of ``split`` (files checked against ``decoder``)."""
+    def load(self, cfg: DictConfig, split: str | None) -> MapBankToken:
+        """Fill the bank with the maps of ``split`` (files checked against the decoder)."""
         from sbp_rl.mapping.map_file import load_map
         from sbp_rl.modules.hash_grid import HashGridMap
 
         grid = HashGridMap.from_config(grid_config(cfg), num_maps=1)
-        expect = map_expect(cfg, decoder)
+        expect = map_expect(cfg, self.encoder.decoder)
         coords = grid.vertex_coords(-1)
         files = map_files(cfg, split)
         latents, points = [], []
@@ -551,16 +582,23 @@ class MapBank(TensorDictModuleBase):
         self.rows[torch.tensor(ids, device=device)] = torch.arange(len(ids), device=device)
         return self
 
+    def lookup(self, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Latents ``[..., M, d]``, coords ``[..., M, 3]`` and mask ``[..., M]`` of scene ids."""
+        ids = scene.long().to(self.rows.device)
+        known = (ids >= 0) & (ids < len(self.rows))
+        row = self.rows[ids.clamp(0, len(self.rows) - 1)]
+        if not (known & (row >= 0)).all():
+            bad = ids[~(known & (row >= 0))].unique().tolist()
+            raise KeyError(f"MapBankToken: no map for scene ids {bad} (see mapping.scene_ids)")
+        return self.latent[row], self.coords[row], self.mask[row]
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         scene = tensordict.get(_keys.SCENE_ID, None)
         if scene is None:
             scene = torch.zeros(tensordict.shape, dtype=torch.long, device=self.rows.device)
-        row = self.rows[scene.long().clamp(0, len(self.rows) - 1)]
-        if (row < 0).any():
-            raise KeyError(f"MapBank: no map for scene ids {scene[row < 0].unique().tolist()}")
-        tensordict.set(_keys.MAP_LATENT, self.latent[row])
-        tensordict.set(_keys.MAP_COORDS, self.coords[row])
-        tensordict.set(_keys.MAP_MASK, self.mask[row])
+        unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
+        tokens = self.encoder(*self.lookup(unique))  # [U, D]: one encoding per distinct scene
+        tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
         return tensordict
 
 
@@ -584,13 +622,13 @@ def make_bc_policy(
     Tokens, by method (the ACT transformer and its hyperparameters are shared):
 
     - Image-BC: image features, proprio, task embedding;
-    - Map-BC: those plus the map token (bank lookup -> frozen decoder -> aggregator -> pool);
+    - Map-BC: those plus the map token (bank lookup by scene id -> frozen decoder ->
+      aggregator -> attention pool, :class:`MapBankToken`);
     - Point Cloud: those plus the egocentric point-cloud token;
     - Uplifted: the image's patch tokens at their 3D positions (3D RoPE), proprio, task embedding.
     """
     from sbp_rl.modules.act import ACTPolicy
     from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
-    from sbp_rl.modules.map_token import make_map_token_module
     from sbp_rl.modules.point_cloud import PointCloudEncoder, make_point_cloud_module
     from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
     from sbp_rl.modules.uplift import (
@@ -634,8 +672,7 @@ def make_bc_policy(
         keys.append(_keys.TASK_EMBEDDING)
         token_dims.append(emb.get_out_dim())
     if method == "map_bc":
-        parts["map_bank"] = MapBank().to(device)
-        parts["map_token"] = make_map_token_module(_map_token_encoder(cfg, device))
+        parts["map_token"] = MapBankToken(_map_token_encoder(cfg, device)).to(device)
         keys.append(_keys.MAP_TOKEN)
         token_dims.append(mc.map_token.dim)
     if method == "point_cloud":
@@ -702,8 +739,8 @@ def trainable(parts: nn.Module) -> list[nn.Parameter]:
 
 def load_map_bank(parts: nn.ModuleDict, cfg: DictConfig, split: str | None) -> None:
     """Fill the Map-BC bank with the maps of ``split`` (no-op for the other methods)."""
-    if "map_bank" in parts:
-        parts["map_bank"].load(cfg, split, parts["map_token"].module.decoder)
+    if "map_token" in parts:
+        parts["map_token"].load(cfg, split)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -757,9 +794,10 @@ def evaluate(
 ) -> dict[str, float]:
     """Success rate and episode reward of the deterministic policy (``policy=None``: random).
 
-    The policy predicts a chunk every step; the executed action is ACT's temporal ensemble of
-    every chunk that covers the step (``ensemble_m`` its temperature; ``None`` executes each
-    chunk's first action). The global RNG is restored afterwards.
+    The policy predicts a chunk every step (on its parameters' device; the env may simulate
+    elsewhere); the executed action is ACT's temporal ensemble of every chunk that covers the step
+    (``ensemble_m`` its temperature; ``None`` executes each chunk's first action). The global RNG
+    is restored afterwards.
 
     Returns:
         dict: ``success_once``, ``success_at_end``, ``reward`` (episode return),
@@ -771,6 +809,7 @@ def evaluate(
 
     rewards, once, at_end, lengths = [], [], [], []
     ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)
+    device = next(iter(policy.parameters())).device if policy is not None else None
     with torch.random.fork_rng(devices=[]), torch.no_grad():
         for seed in seeds:
             torch.manual_seed(seed)
@@ -787,10 +826,10 @@ def evaluate(
                     if policy is None:
                         td.set("action", env.full_action_spec["action"].rand())
                     else:
-                        chunk = policy(td.clone(False))["action_chunk"]
+                        chunk = policy(td.clone(False).to(device))["action_chunk"]
                         flat = chunk.reshape(n, *chunk.shape[-2:])
                         act = ensemble(flat) if ensemble_m is not None else flat[:, 0]
-                        td.set("action", act.reshape(*chunk.shape[:-2], -1))
+                        td.set("action", act.reshape(*chunk.shape[:-2], -1).to(env.device))
                     td = env.step(td)
                     nxt = td["next"]
                     active = ~finished

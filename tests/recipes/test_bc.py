@@ -40,7 +40,6 @@ GRID = [
     "mapping.grid.features_per_level=4",
     "mapping.decoder.hidden_dim=16",
     "mapping.decoder.num_layers=2",
-    "mapping.scene_ids=[0,1]",
 ]
 TINY = [
     *GRID,
@@ -128,16 +127,17 @@ def _record(root: Path) -> None:
 
 
 def write_maps(utils, cfg, folder: Path, decoder=None) -> None:
+    """A small map per scene of both splits, a few observed vertices each (more in odd scenes)."""
     grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
     name, dim = utils.encoder_identity(cfg)
     decoder = utils.make_decoder(cfg) if decoder is None else decoder
     lo, size = torch.tensor([-0.4, -0.5, 0.0]), torch.tensor([0.8, 1.0, 0.4])
-    for split in ("train", "ood"):
-        for scene in (0, 1):
-            gen = torch.Generator().manual_seed(10 * scene + (split == "ood"))
+    for split, count in (("train", 100), ("ood", 20)):
+        for scene in range(count):
+            gen = torch.Generator().manual_seed(1000 * (split == "ood") + scene)
             grid.reset_maps([0])
             grid.table.data.uniform_(-1, 1, generator=gen)
-            grid.mark_observed(torch.rand(4 + 6 * scene, 3, generator=gen) * size + lo)
+            grid.mark_observed(torch.rand(4 + 6 * (scene % 2), 3, generator=gen) * size + lo)
             path = folder / split / f"scene_{scene:03d}.pt"
             save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)
 
@@ -185,7 +185,7 @@ def test_map_bc_run_writes_config_logs_and_checkpoints(map_bc_run):
     state = load_checkpoint(latest_checkpoint(map_bc_run / "checkpoints"))
     assert state["step"] == 4 and state["final"] and state["config"]["model"]["method"] == "map_bc"
     assert any(k.startswith("map_token.") for k in state["model"])
-    assert not any(k.startswith("map_bank.") for k in state["model"])  # maps come from map_dir
+    assert "map_token.latent" not in state["model"]  # the maps come from map_dir, not checkpoints
     assert state["dims"] == {"action": 8, "proprio": 18} and state["camera"] == "hand_camera"
     assert (map_bc_run / ".hydra" / "config.yaml").is_file()
     assert [r.split(",")[0] for r in csv_rows(map_bc_run, "train/loss_act")] == ["1", "2", "3", "4"]
@@ -259,29 +259,33 @@ def test_methods_share_the_act_transformer_and_train(demos, method):
     assert all(g is not None for g in grads) and loss.item() > 0
 
 
-def test_map_bank_looks_up_each_scene(demos):
+def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
+    from tensordict import TensorDict
+
+    from sbp_rl.mapping.map_file import load_map
+
     utils = load_utils()
     cfg = tiny_cfg(demos)
     parts, _ = utils.make_bc_policy(cfg, {"action": 8, "proprio": 18}, "hand_camera", "cpu")
-    bank = parts["map_bank"]
+    bank = parts["map_token"]
+    grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
+    scenes = torch.tensor([1, 0, 1])
     for split in ("train", "ood"):
         utils.load_map_bank(parts, cfg, split)
-        grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
-        from tensordict import TensorDict
-
-        from sbp_rl.mapping.map_file import load_map
-
-        out = bank(TensorDict({"extra": {"scene_id": torch.tensor([1, 0, 1])}}, [3]))
-        for row, scene in enumerate([1, 0, 1]):
+        latent, coords, mask = bank.lookup(scenes)
+        for row, scene in enumerate(scenes.tolist()):
             grid.reset_maps([0], load_map(demos.maps / split / f"scene_{scene:03d}.pt"))
-            features, mask = grid.vertex_features(-1, [0])
-            n = int(mask.sum())
-            assert int(out["map", "mask"][row].sum()) == n
-            torch.testing.assert_close(out["map", "latent"][row, :n], features[0, mask[0]])
-            torch.testing.assert_close(out["map", "coords"][row, :n], grid.vertex_coords()[mask[0]])
-    with pytest.raises(KeyError, match="no map for scene ids"):
-        parts["map_bank"].rows[1] = -1
-        bank(TensorDict({"extra": {"scene_id": torch.tensor([1])}}, [1]))
+            features, valid = grid.vertex_features(-1, [0])
+            n = int(valid.sum())
+            assert int(mask[row].sum()) == n and not mask[row, n:].any()
+            torch.testing.assert_close(latent[row, :n], features[0, valid[0]])
+            torch.testing.assert_close(coords[row, :n], grid.vertex_coords()[valid[0]])
+        tokens = bank(TensorDict({"extra": {"scene_id": scenes}}, [3]))["map_token"]
+        torch.testing.assert_close(tokens, bank.encoder(latent, coords, mask))  # per sample
+        torch.testing.assert_close(tokens[0], tokens[2])
+        assert not torch.allclose(tokens[0], tokens[1])
+    with pytest.raises(KeyError, match=r"no map for scene ids \[500\]"):
+        bank.lookup(torch.tensor([0, 500]))
 
 
 def test_config_errors_name_the_problem(demos, tmp_path):
@@ -295,7 +299,10 @@ def test_config_errors_name_the_problem(demos, tmp_path):
         with pytest.raises(ConfigCompositionException, match="model.act.layers"):
             compose("config", overrides=["model.act.layers=2"])
     fails("model.method must be one of", "model.method=rnn")
-    fails("missing map file", "mapping.scene_ids=[0,1,7]")
+    fails(r"missing map file .*scene_107\.pt", "mapping.scene_ids=[0,1,107]")
+    leaves = r"leaves scenes \[2, 3, 4, 5, 6, '...'\] of split 'train'"
+    fails(leaves, "mapping.scene_ids=[0,1]", "eval.at_end=true")
+    fails("episode 1 is of scene 1", "mapping.scene_ids=[0]")
     fails("decoder_fingerprint", "mapping.decoder.seed=3")  # maps fitted with another decoder
     fails("mapping.decoder.path: no decoder file", "mapping.decoder.path=/nonexistent/decoder.pt")
     fails("data.path: no demonstration file", f"data.path={tmp_path / 'none.h5'}")
@@ -323,3 +330,23 @@ def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):
     assert len(digests) == 2 and digests[0] == digests[1], proc.stderr[-2000:]
     # the ranks drew different minibatches, so equal parameters mean the gradients were averaged
     assert load_utils().step_seed(0, 0, 0) != load_utils().step_seed(0, 1, 0)
+
+
+def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos):
+    utils = load_utils()
+    saved = tiny_cfg(demos, "model.method=uplifted", "eval.seeds=[1]")
+    now = tiny_cfg(demos, "eval.seeds=[7,8]", "seed=3", "logger.backend=", "model.act.d_model=48")
+    overrides = ["eval.seeds=[7,8]", "seed=3", "logger.backend=", "model.act.d_model=48"]
+    cfg = utils.eval_only_config(now, utils.OmegaConf.to_container(saved), overrides)
+    assert list(cfg.eval.seeds) == [7, 8] and cfg.seed == 3 and not cfg.logger.backend
+    assert cfg.model.act.d_model == 24 and cfg.model.method == "uplifted"
+
+
+def test_wandb_logger_runs_offline(demos, tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    utils = load_utils()
+    monkeypatch.chdir(tmp_path)
+    logger = utils.make_logger(tiny_cfg(demos, "logger.backend=wandb", "logger.offline=true"))
+    logger.log_metrics({"train/loss_act": 1.0}, step=1)
+    logger.experiment.finish()
+    assert any(tmp_path.rglob("offline-run-*"))
