@@ -10,8 +10,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -179,3 +181,43 @@ def test_config_errors_name_the_problem(tmp_path):
         tiny_cfg(f"output.path={tmp_path / 'new.h5'}", "episodes.scene_ids=null", "env.split=ood")
     )
     assert plan.scene_ids == tuple(range(20))
+
+
+def test_sigterm_keeps_the_finished_episodes(tmp_path):
+    output = tmp_path / "demos" / "cut.h5"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(RECIPE),
+            f"hydra.run.dir={tmp_path / 'run'}",
+            "env.env_id=PickCube-v1",
+            "env.split=null",
+            "env.obs_mode=state",
+            "episodes.num_episodes=10000",
+            "episodes.only_successful=false",
+            "logger.progress_bar=false",
+            f"output.path={output}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        # RecordEpisode rewrites its (temporary) JSON after every saved episode
+        while not list(output.parent.glob(".cut.*.tmp.json")) and proc.poll() is None:
+            assert time.monotonic() < deadline, "no episode was saved"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]
+    assert sorted(p.name for p in output.parent.iterdir()) == ["cut.partial.h5", "cut.partial.json"]
+    td, meta = read_trajectories(output.with_suffix(".partial.h5"))
+    header = json.loads(output.with_suffix(".partial.json").read_text())["collect_demos"]
+    assert not header["complete"] and header["kept"] == len(meta) >= 1
+    assert [m["episode_seed"] for m in meta] == list(range(len(meta)))
+    assert len(td) == sum(m["elapsed_steps"] for m in meta)
