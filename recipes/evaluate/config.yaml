@@ -1,6 +1,6 @@
 # Paper-style result tables from finished runs of recipes/ppo and recipes/bc.
 #   python recipes/evaluate/evaluate.py 'runs=[runs/stage1,runs/stage2]'
-#   python recipes/evaluate/evaluate.py 'glob=runs/*' reevaluate=true 'eval_overrides=[eval.random_baseline=true]'
+#   python recipes/evaluate/evaluate.py 'glob=runs/*' reevaluate=true "eval_overrides=['eval.random_baseline=true']"
 #   python recipes/evaluate/evaluate.py 'runs=[{path: runs/a/checkpoints, method: Map-RL (online)}]'
 # Writes tables.md, results.json and a bar chart into its run dir, and prints the tables.
 
@@ -11,7 +11,7 @@ glob: null                     # glob pattern of run dirs added to runs (e.g. ru
 reevaluate: false              # run the recipe's eval-only mode even when the run has an eval.json (a run
                                # without one is always re-evaluated from its newest checkpoint)
 eval_overrides: []             # extra Hydra overrides of the eval-only calls (eval.*, logger.*, seed only),
-                               # e.g. [eval.random_baseline=true, "eval.seeds=[1,2,3]"]
+                               # each quoted on the command line: "eval_overrides=['eval.seeds=[1,2]']"
 python: null                   # interpreter of the eval-only subprocesses; null: the one running this
 
 metrics:

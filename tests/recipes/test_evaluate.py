@@ -302,7 +302,8 @@ def test_run_without_eval_json_is_evaluated_by_its_recipe(tmp_path):
     proc = run_evaluate(
         out,
         f"runs=[{train}]",
-        "eval_overrides=[eval.seeds=[7],eval.episodes_per_seed=1,eval.ood_split=null,eval.random_baseline=true]",
+        "eval_overrides=['eval.seeds=[7]','eval.episodes_per_seed=1','eval.ood_split=null',"
+        "'eval.random_baseline=true']",
     )
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]
     (run,) = json.loads((out / "results.json").read_text())["runs"]
