@@ -200,10 +200,10 @@ def read_trajectories(
     ids = list(by_id) if episodes is None else [int(e) for e in episodes]
     wanted = None if obs_keys is None else [_as_key(k) for k in obs_keys]
 
-    parts: list[dict[Any, torch.Tensor]] = []
     entries: list[dict] = []
     with h5py.File(h5_path, "r") as f:
-        for index, ep_id in enumerate(ids):
+        trajs = []
+        for ep_id in ids:
             name = f"traj_{ep_id}"
             if ep_id not in by_id or name not in f:
                 where = "JSON" if ep_id not in by_id else "h5 file"
@@ -211,40 +211,71 @@ def read_trajectories(
                     f"episode {ep_id} is not in the {where} of {h5_path} "
                     f"(its episode ids: {sorted(by_id)})"
                 )
-            traj = f[name]
-            parts.append(_read_episode(traj, index, wanted, next_obs, f"{h5_path} ({name})"))
+            trajs.append((f[name], f"{h5_path} ({name})"))
             entries.append(by_id[ep_id])
-
-    if not parts:
-        return TensorDict({}, batch_size=[0]), entries
-    data = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        if not trajs:
+            return TensorDict({}, batch_size=[0]), entries
+        columns = [_read_columns(traj, index, where) for index, (traj, where) in enumerate(trajs)]
+        for (_, where), c in zip(trajs, columns, strict=True):
+            if c.keys() != columns[0].keys():
+                odd = sorted("/".join(k) for k in c.keys() ^ columns[0].keys())
+                raise ValueError(f"{where} differs from the first episode read in {odd}")
+        data = {k: torch.cat([c[k] for c in columns]) for k in columns[0]}
+        data.update(_read_obs(trajs, [len(c[("step",)]) for c in columns], wanted, next_obs))
     return TensorDict(_nest(data), batch_size=[len(data[("step",)])]), entries
 
 
-def _read_episode(
-    traj: Any,
-    index: int,
+def _read_obs(
+    trajs: list[tuple[Any, str]],
+    lengths: list[int],
     wanted: list[tuple[str, ...]] | None,
     next_obs: bool,
-    where: str,
-) -> dict[Any, torch.Tensor]:
+) -> dict[tuple[str, ...], torch.Tensor]:
+    """The observations of every episode, read straight into one array per key (no second copy)."""
+    first, where = trajs[0]
+    leaves = _episode_obs(first)
+    keys = _select(sorted(leaves), wanted, where)
+    total = sum(lengths)
+    out: dict[tuple[str, ...], np.ndarray] = {}
+    for key in keys:
+        shape, dtype = leaves[key].shape[1:], leaves[key].dtype
+        out[key] = np.empty((total, *shape), dtype=dtype)
+        if next_obs:
+            out[("next", *key)] = np.empty((total, *shape), dtype=dtype)
+    offset = 0
+    for (traj, where), steps in zip(trajs, lengths, strict=True):
+        leaves = _episode_obs(traj)
+        for key in keys:
+            name = "obs/" + "/".join(key)
+            if key not in leaves:
+                raise KeyError(f"{where} has no {name} (the first episode read has it)")
+            ds = leaves[key]
+            if ds.shape[0] != steps + 1:
+                raise ValueError(
+                    f"{where}: {name} has {ds.shape[0]} entries; ManiSkill writes "
+                    f"T + 1 = {steps + 1} observations for {steps} actions"
+                )
+            if ds.shape[1:] != out[key].shape[1:] or ds.dtype != out[key].dtype:
+                raise ValueError(
+                    f"{where}: {name} is {ds.dtype} {ds.shape[1:]}, the first episode read has "
+                    f"{out[key].dtype} {out[key].shape[1:]}"
+                )
+            rows = np.s_[offset : offset + steps]
+            if steps:
+                ds.read_direct(out[key], np.s_[:steps], rows)
+                if next_obs:
+                    ds.read_direct(out[("next", *key)], np.s_[1 : steps + 1], rows)
+        offset += steps
+    return {k: torch.from_numpy(v) for k, v in out.items()}
+
+
+def _read_columns(traj: Any, index: int, where: str) -> dict[tuple[str, ...], torch.Tensor]:
+    """Everything of one episode but its observations: actions, indices, done flags, reward, success."""
     if "actions" not in traj:
         raise ValueError(f"{where} has no 'actions' dataset")
     actions = np.asarray(traj["actions"][()])
     steps = actions.shape[0]
-    leaves = _episode_obs(traj)
-    out: dict[Any, torch.Tensor] = {}
-    for key in _select(sorted(leaves), wanted, where):
-        values = np.asarray(leaves[key][()])
-        if values.shape[0] != steps + 1:
-            raise ValueError(
-                f"{where}: obs/{'/'.join(key)} has {values.shape[0]} entries; ManiSkill writes "
-                f"T + 1 = {steps + 1} observations for {steps} actions"
-            )
-        tensor = torch.from_numpy(values)
-        out[key] = tensor[:-1]
-        if next_obs:
-            out[("next", *key)] = tensor[1:]
+    out: dict[tuple[str, ...], torch.Tensor] = {}
     out[("action",)] = torch.from_numpy(actions.astype(np.float32, copy=False))
     out[("episode",)] = torch.full((steps,), index, dtype=torch.int64)
     out[("step",)] = torch.arange(steps, dtype=torch.int64)

@@ -190,6 +190,30 @@ def test_missing_files_and_bad_lengths(tmp_path):
         read_trajectories(h5)
 
 
+def test_episodes_must_agree(tmp_path):
+    h5, js = _tiny_file(tmp_path)
+    with h5py.File(h5, "a") as f:
+        for i, (key, dtype, success) in enumerate(
+            [("qvel", np.float32, False), ("qpos", np.float64, False), ("qpos", np.float32, True)]
+        ):
+            g = f.create_group(f"traj_{i + 1}")
+            g[f"obs/agent/{key}"] = np.zeros((2, 2), dtype)
+            g["actions"] = np.ones((1, 1), np.float32)
+            if success:
+                g["success"] = np.ones(1, bool)
+    js.write_text(json.dumps({"episodes": [{"episode_id": i} for i in range(4)]}))
+    with pytest.raises(KeyError, match="traj_1\\) has no obs/agent/qpos"):
+        read_trajectories(h5, episodes=[0, 1])
+    with pytest.raises(ValueError, match="traj_2\\): obs/agent/qpos is float64"):
+        read_trajectories(h5, episodes=[0, 2])
+    with pytest.raises(
+        ValueError, match="traj_3\\) differs from the first .* \\['next/success'\\]"
+    ):
+        read_trajectories(h5, episodes=[0, 3])
+    td, meta = read_trajectories(h5, episodes=[1, 0], obs_keys=[])
+    assert td["episode"].tolist() == [0, 1, 1] and [m["episode_id"] for m in meta] == [1, 0]
+
+
 def test_action_chunks_split_episodes_and_step_gaps():
     td = TensorDict(
         {
