@@ -136,7 +136,7 @@ eval:
   random_baseline: false       # also evaluate a uniform random policy with the same seeds
   checkpoint: null             # evaluate only: a checkpoint file, or a folder (its newest); env and model
                                # come from the config saved in it, and only eval.*, logger.*, seed and
-                               # hydra.* overrides apply; writes eval.json and eval_config.yaml in the run dir
+                               # hydra.* overrides apply; writes eval.json, and that config to .hydra/config.yaml
 
 logger:
   backend: csv                 # csv, wandb, tensorboard, or empty for none

@@ -75,9 +75,12 @@ def main(cfg: DictConfig) -> None:
         cfg = eval_only_config(
             cfg, evaluated["config"], HydraConfig.get().overrides.task, eval_from
         )
-        text = OmegaConf.to_yaml(cfg)
-        atomic_write("eval_config.yaml", lambda tmp: Path(tmp).write_text(text))
-        torchrl_logger.info(f"evaluating {eval_from} (config: eval_config.yaml)")
+        # The run dir's resolved config is the one evaluated (the command line: overrides.yaml).
+        subdir = HydraConfig.get().output_subdir
+        if subdir is not None:
+            text = OmegaConf.to_yaml(cfg)
+            atomic_write(Path(subdir) / "config.yaml", lambda tmp: Path(tmp).write_text(text))
+        torchrl_logger.info(f"evaluating {eval_from}")
 
     # Checks first: a bad config fails here, before any env, model or worker exists.
     check_config(cfg)

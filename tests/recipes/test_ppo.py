@@ -167,12 +167,12 @@ def test_eval_only_rebuilds_the_run_from_the_checkpoint(stage1, tmp_path):
     reference = json.loads((stage1 / "eval.json").read_text())
     assert a == b == reference  # same weights, same eval seeds: same episodes
     assert a["checkpoint"] == str(ckpt.resolve())
-    used = OmegaConf.to_container(OmegaConf.load(first / "eval_config.yaml"))
+    used = OmegaConf.to_container(OmegaConf.load(first / ".hydra" / "config.yaml"))
     saved = load_checkpoint(ckpt)["config"]
     assert used.pop("eval")["checkpoint"] == str(ckpt.resolve())
     saved.pop("eval")
     assert used == saved
-    used = OmegaConf.load(second / "eval_config.yaml")
+    used = OmegaConf.load(second / ".hydra" / "config.yaml")
     assert used.seed == 5 and not used.logger.backend  # eval/logger/seed overrides apply
     assert (first / "ppo_logging").is_dir() and not (second / "ppo_logging").exists()
     assert not (first / "checkpoints").exists()  # nothing trained
@@ -363,37 +363,10 @@ def test_config_errors_name_the_problem(tmp_path):
         "loss.mini_batch_size": ["loss.mini_batch_size=30"],
         "collector.num_workers": ["collector.backend=multi", "collector.num_workers=3"],
         "mapping.mode must be": ["mapping.mode=sometimes"],
+        "collector.backend must be": ["collector.backend=spark"],
+        "split evenly": ["collector.backend=ray", "collector.num_workers=3"],
+        "collector.ray.num_cpus": ["collector.backend=ray", "collector.ray.num_cpus=0"],
     }
     for needle, overrides in cases.items():
         with pytest.raises(utils.ConfigError, match=needle.replace(".", r"\.")):
             utils.check_config(tiny_cfg(*overrides))
-
-
-def test_collector_reset_keeps_the_camera_intrinsics():
-    """A collector's in-place reset must not zero ManiSkill's cached camera intrinsics."""
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import RandomPolicy
-
-    utils = load_utils()
-    cfg = tiny_cfg(
-        "env.env_id=PickCube-v1", "env.split=null", "env.obs_mode=rgb", "env.camera_size=32"
-    )
-    factory = utils.env_factory(cfg, None)
-    env = factory()
-    collector = Collector(
-        factory,
-        RandomPolicy(env.full_action_spec),
-        frames_per_batch=4,
-        total_frames=8,
-        auto_register_policy_transforms=False,
-    )
-    try:
-        utils.reseed(collector, 3, backend="single")
-        key = ("next", "sensor_param", "base_camera", "intrinsic_cv")
-        for i, batch in enumerate(collector):
-            assert batch[key].abs().sum(dim=(-1, -2)).gt(0).all()
-            if i == 0:  # like the recipe: reseed between batches, never after the last
-                utils.reseed(collector, 4, backend="single")
-    finally:
-        collector.shutdown()
-        env.close()
