@@ -178,7 +178,7 @@ def test_eval_only_rebuilds_the_run_from_the_checkpoint(stage1, tmp_path):
     assert not (first / "checkpoints").exists()  # nothing trained
 
 
-def test_eval_only_refuses_other_overrides(stage1, tmp_path):
+def test_eval_only_config_and_errors(stage1, tmp_path):
     utils = load_utils()
     ckpt = latest_checkpoint(stage1 / "checkpoints")
     saved = load_checkpoint(ckpt)["config"]
@@ -189,6 +189,10 @@ def test_eval_only_refuses_other_overrides(stage1, tmp_path):
     assert out.eval.episodes_per_seed == 3 and out.eval.seeds == [7]
     with pytest.raises(utils.ConfigError, match=r"env\.env_id=PickCube-v1"):
         utils.eval_only_config(cfg, saved, ["env.env_id=PickCube-v1", "seed=1"], ckpt)
+    # a stage-2 checkpoint evaluates without its stage-1 checkpoint (the weights are all in it)
+    stage2 = ["curriculum.stage=2", "mapping.mode=online", f"eval.checkpoint={ckpt}"]
+    utils.check_config(tiny_cfg(*stage2, f"curriculum.init_from={tmp_path / 'gone.pt'}"))
+    assert utils.method_name(tiny_cfg(*stage2)) == "Map-RL (online)"
     (tmp_path / "empty").mkdir()
     with pytest.raises(utils.ConfigError, match="eval.checkpoint: no checkpoint file"):
         utils.load_eval_checkpoint(tmp_path / "empty")
@@ -237,6 +241,8 @@ def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
     observed = float(csv_rows(run_dir, "train/map_observed")[0].split(",")[1])
     assert observed > 0.0  # the priors mark vertices as observed
     result = json.loads((run_dir / "eval.json").read_text())
+    assert result["method"] == "Map-RL (online)"
+    assert result["checkpoint"] == str(latest_checkpoint(run_dir / "checkpoints").resolve())
     for split in ("id", "ood"):
         for name in ("success_once", "success_at_end", "reward"):
             assert f"eval/{split}/{name}" in result
