@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -279,19 +280,23 @@ def test_ray_backend_two_workers(tmp_path):
         "collector.ray.object_store_memory=100000000",
         "optim.lr=0.01",  # large steps: stale weights on the workers would show at once
     ]
-    proc = run_recipe(tmp_path, *overrides, env=small)
+    try:
+        proc = run_recipe(tmp_path, *overrides, env=small)
+        for _ in range(50):  # the cluster's processes may take a moment to exit
+            if not processes_using(ray_tmp):
+                break
+            time.sleep(0.2)
+        leftover = processes_using(ray_tmp)
+        started = any(ray_tmp.iterdir())
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert leftover == [] and started  # the local cluster was there, and is gone
     state = final_state(tmp_path)
     assert state["iteration"] == 2 and state["collected_frames"] == 80 and state["final"]
     assert [r.split(",")[0] for r in csv_rows(tmp_path, "train/loss_objective")] == ["40", "80"]
     ratios = [float(r.split(",")[1]) for r in csv_rows(tmp_path, "train/behaviour_log_ratio")]
     assert len(ratios) == 2 and max(ratios) < 1e-4, ratios
     assert "Traceback" not in proc.stderr
-    for _ in range(50):  # the cluster's processes may take a moment to exit
-        if not processes_using(ray_tmp):
-            break
-        time.sleep(0.2)
-    assert processes_using(ray_tmp) == []  # the local cluster is gone
-    assert any(ray_tmp.iterdir())  # it was there
 
 
 def test_stage1_weights_load_into_stage2(stage1, tmp_path):
