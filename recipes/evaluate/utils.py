@@ -423,8 +423,8 @@ def aggregate(results: Sequence[Result], sr_metric: str = "success_once") -> lis
     """Group runs into cells: SR (``sr_metric``) and ER (``reward``) per method, task and split.
 
     Runs that share a method and a task (seeds) pool their values. A random-policy row is added per
-    table and task from the ``random/`` baselines; identical baselines (the same eval seeds in
-    several runs) count once.
+    table and task from the ``random/`` baselines; baselines equal to 3 decimals (the same eval
+    seeds in several runs, up to simulation noise) count once.
     """
     if sr_metric not in METRICS:
         raise EvaluateError(f"metrics.sr must be one of {METRICS}, got {sr_metric!r}")
@@ -437,7 +437,12 @@ def aggregate(results: Sequence[Result], sr_metric: str = "success_once") -> lis
                 if prefix + sr_metric not in r.metrics:
                     continue
                 if row == RANDOM:
-                    key = (table, r.task, split, *(r.metrics[prefix + m] for m in METRICS))
+                    key = (
+                        table,
+                        r.task,
+                        split,
+                        *(round(r.metrics[prefix + m], 3) for m in METRICS),
+                    )
                     if key in seen_random:
                         continue
                     seen_random.add(key)

@@ -106,8 +106,8 @@ def test_layout_rows_columns_and_missing_cells(tmp_path):
 
 def test_seeds_pool_into_mean_and_std(tmp_path):
     runs = [
-        make_run(tmp_path / f"s{i}", "Map-RL (online)", TASK_A, metrics(sr, er, random=(0.0, 1.0)))
-        for i, (sr, er) in enumerate([(0.5, 4.0), (0.7, 6.0), (0.6, 5.0)])
+        make_run(tmp_path / f"s{i}", "Map-RL (online)", TASK_A, metrics(sr, er, random=(0.0, rnd)))
+        for i, (sr, er, rnd) in enumerate([(0.5, 4.0, 1.0), (0.7, 6.0, 1.00001), (0.6, 5.0, 1.0)])
     ]
     cells = U.aggregate(results_of(*runs))
     sr = next(c for c in cells if (c.method, c.split, c.metric) == ("Map-RL (online)", "id", "sr"))
@@ -116,9 +116,14 @@ def test_seeds_pool_into_mean_and_std(tmp_path):
     torch.testing.assert_close(sr.std, 0.1)
     rl = table_rows(U.format_tables(cells), "Table II: reinforcement learning")
     assert rl["Map-RL (online)"] == ["60.0 ± 10.0", "60.0 ± 10.0", "5.00 ± 1.00", "5.00 ± 1.00"]
-    # three identical random baselines (same eval seeds) are one measurement, not three
+    # three equal random baselines (same eval seeds, simulation noise) are one measurement
     assert rl["Random policy"] == ["0.0", "0.0", "1.00", "1.00"]
     assert rl["Image-RL"] == ["-"] * 4
+    other = make_run(tmp_path / "s3", "Image-RL", TASK_A, metrics(0.0, 1.0, random=(0.0, 3.0)))
+    rl = table_rows(
+        U.format_tables(U.aggregate(results_of(*runs, other))), "Table II: reinforcement learning"
+    )
+    assert rl["Random policy"] == ["0.0 ± 0.0", "0.0 ± 0.0", "2.00 ± 1.41", "2.00 ± 1.41"]
 
 
 def test_success_at_end_as_sr(tmp_path):
