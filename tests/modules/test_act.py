@@ -193,9 +193,10 @@ def test_sequence_tokens_with_masks_and_rope():
     out = policy(moved)["action_chunk"]
     torch.testing.assert_close(out[0], ref[0])
     assert not torch.allclose(out[1], ref[1])
-    # extra leading dims are batch dims
+    # extra leading dims are batch dims, and an unbatched sample [N, E] works too (one env)
     stacked = td.unsqueeze(0).expand(2, 3).clone()
     torch.testing.assert_close(policy(stacked)["action_chunk"][1], ref)
+    torch.testing.assert_close(policy(td[1].clone())["action_chunk"], ref[1])
 
 
 def test_rope_policy_of_positioned_tokens_only_is_translation_invariant():
@@ -230,7 +231,9 @@ def test_sequence_without_rope_and_errors():
     junk["patches"][0, 4:] = 1e4
     torch.testing.assert_close(policy(junk)["action_chunk"], ref)
     with pytest.raises(ValueError, match=r"'patches' must have last dimension 5 \(\[..., N, E\]\)"):
-        policy.predict(torch.randn(3, 5), torch.randn(3, 4))
+        policy.predict(torch.randn(5), torch.randn(4))
+    with pytest.raises(ValueError, match="leading dimensions"):
+        policy.predict(torch.randn(3, 5), torch.randn(3, 4))  # 3 tokens of one sample, 3 samples
     with pytest.raises(ValueError, match="multiple of 6"):
         ACTPolicy(
             [5],
