@@ -30,7 +30,7 @@ maps:                          # recipes/build_maps, once per split (the OOD map
   decoder:
     hidden_dim: 32             # decoder width: the policy decodes every vertex each step, keep it small
     num_layers: 2              # decoder linear layers
-  overrides: []                # more build_maps overrides, e.g. [fit.batch_size=2048]
+  overrides: []                # more build_maps overrides, e.g. ['fit.batch_size=2048']
 
 ppo:                           # recipes/ppo: stage 1 (zero map token), then stage 2 (Map-RL, offline maps)
   max_episode_steps: 50        # episode length (the task's own is 400): short episodes, many resets
@@ -50,10 +50,13 @@ ppo:                           # recipes/ppo: stage 1 (zero map token), then sta
   stage1:
     frames: 30000              # frames of stage 1 (no map: cheap, most of the learning)
     ppo_epochs: 4              # passes over each batch
+    overrides: []              # more ppo overrides for stage 1 only
   stage2:
     frames: 4000               # frames of stage 2 (every frame decodes the map: costly on CPU)
     ppo_epochs: 4              # passes over each batch
-  overrides: []                # more ppo overrides for both stages, e.g. [loss.entropy_coeff=0.01]
+    overrides: []              # more ppo overrides for stage 2 only, e.g. ['mapping.mode=online']
+  overrides: []                # more ppo overrides for both stages, e.g. ['loss.entropy_coeff=0.01']
+                               # (they come after the quickstart's own, so they win)
 
 eval:                          # the evaluation that ends each PPO stage
   seeds: [1000, 1001, 1002, 1003, 1004]  # env seeds

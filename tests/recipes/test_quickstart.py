@@ -81,6 +81,16 @@ def test_every_scene_variant(tmp_path):
     assert not any("scene_id" in o for o in stage1.command)
 
 
+def test_user_overrides_come_last_and_per_stage(tmp_path):
+    cfg = config(
+        "ppo.overrides=['collector.backend=single']", "ppo.stage2.overrides=['mapping.mode=online']"
+    )
+    stage1, stage2 = Q.ppo_stages(cfg, tmp_path, "python", None)
+    assert stage1.command[-1] == "collector.backend=single"
+    assert "mapping.mode=online" not in stage1.command
+    assert stage2.command[-2:] == ("collector.backend=single", "mapping.mode=online")
+
+
 def test_map_layout_is_found_or_named(tmp_path):
     scenes = {"train": [0], "ood": [0]}
     with pytest.raises(Q.StageError, match="no map files for scenes"):
