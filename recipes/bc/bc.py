@@ -164,7 +164,7 @@ def main(cfg: DictConfig) -> None:
     if eval_only:
         stats = run_eval()
         if logger is not None:
-            logger.log_metrics(stats, step=step)
+            logger.log_metrics({**stats, **timeit.todict(prefix="time")}, step=step)
         write_eval_json(stats, ckpt)
         for env in eval_envs.values():
             env.close()

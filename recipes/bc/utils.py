@@ -537,7 +537,9 @@ class MapBankToken(TensorDictModuleBase):
     the samples: the same tokens as encoding each sample's map, at the cost of the scenes.
     The bank is a set of non-persistent buffers: checkpoints leave it out (the maps come from
     ``mapping.map_dir``) and :meth:`load` swaps in another split's maps (OOD evaluation).
-    A sample without a scene id reads scene 0 (a task without scenes has one map).
+    A sample without a scene id reads scene 0 (a task without scenes has one map). In eval mode
+    without gradients (rollouts) each scene's token is computed once and kept until the next
+    :meth:`load` or ``train()``/``eval()`` call.
 
     Args:
         encoder (MapTokenEncoder): the map-token encoder.
@@ -551,10 +553,17 @@ class MapBankToken(TensorDictModuleBase):
         self.encoder = encoder
         for name in ("latent", "coords", "mask", "rows"):
             self.register_buffer(name, torch.zeros(0), persistent=False)
+        self._tokens: dict[int, torch.Tensor] = {}
+
+    def train(self, mode: bool = True) -> MapBankToken:
+        """Set the mode and forget the cached evaluation tokens (the weights may change)."""
+        self._tokens.clear()
+        return super().train(mode)
 
     @torch.no_grad()
     def load(self, cfg: DictConfig, split: str | None) -> MapBankToken:
         """Fill the bank with the maps of ``split`` (files checked against the decoder)."""
+        self._tokens.clear()
         from sbp_rl.mapping.map_file import load_map
         from sbp_rl.modules.hash_grid import HashGridMap
 
@@ -597,7 +606,15 @@ class MapBankToken(TensorDictModuleBase):
         if scene is None:
             scene = torch.zeros(tensordict.shape, dtype=torch.long, device=self.rows.device)
         unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
-        tokens = self.encoder(*self.lookup(unique))  # [U, D]: one encoding per distinct scene
+        if self.training or torch.is_grad_enabled():
+            tokens = self.encoder(*self.lookup(unique))  # [U, D]: one encoding per distinct scene
+        else:
+            ids = unique.tolist()
+            missing = [i for i in ids if i not in self._tokens]
+            if missing:
+                new = self.encoder(*self.lookup(torch.tensor(missing, device=unique.device)))
+                self._tokens.update(zip(missing, new, strict=True))
+            tokens = torch.stack([self._tokens[i] for i in ids])
         tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
         return tensordict
 

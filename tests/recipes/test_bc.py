@@ -284,6 +284,14 @@ def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
         torch.testing.assert_close(tokens, bank.encoder(latent, coords, mask))  # per sample
         torch.testing.assert_close(tokens[0], tokens[2])
         assert not torch.allclose(tokens[0], tokens[1])
+        bank.eval()  # rollouts: each scene's token is computed once, until the weights may change
+        with torch.no_grad():
+            for _ in range(2):
+                cached = bank(TensorDict({"extra": {"scene_id": scenes}}, [3]))["map_token"]
+                torch.testing.assert_close(cached, tokens)
+        assert sorted(bank._tokens) == [0, 1]
+        bank.train()
+        assert not bank._tokens
     with pytest.raises(KeyError, match=r"no map for scene ids \[500\]"):
         bank.lookup(torch.tensor([0, 500]))
 
