@@ -378,6 +378,7 @@ def main(cfg: DictConfig) -> None:
     python = cfg.python or sys.executable
     base = Path(get_original_cwd())
     timings: dict[str, float] = {}
+    skipped: list[str] = []
     upstream = ""
 
     def execute(stage: Stage, index: int, total: int) -> None:
@@ -386,8 +387,9 @@ def main(cfg: DictConfig) -> None:
         log = out / f"{stage.name}.log"
         head = f"[{index}/{total}] {stage.name}: {stage.what}"
         if is_done(stage, key):
-            print(f"{head}: done already, skipped", flush=True)
-            timings[stage.name] = 0.0
+            timings[stage.name] = float((read_marker(stage) or {}).get("seconds") or 0.0)
+            skipped.append(stage.name)
+            print(f"{head}: done already ({timings[stage.name]:.0f} s), skipped", flush=True)
         else:
             print(f"{head} (log: {log})", flush=True)
             timings[stage.name] = run_stage(stage, key, log, cwd=base)
@@ -406,11 +408,20 @@ def main(cfg: DictConfig) -> None:
     execute(report, total, total)
 
     figures = summarize(stages[-1].outputs[0])
-    summary = {"timings_s": timings, "total_s": sum(timings.values()), "map_rl": figures}
+    summary = {
+        "timings_s": timings,
+        "total_s": sum(timings.values()),
+        "skipped": skipped,
+        "map_rl": figures,
+    }
     atomic_write(out / "quickstart.json", lambda tmp: Path(tmp).write_text(json.dumps(summary)))
     print()
     print((report.run_dir / "tables.md").read_text())
-    print("time per stage: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
+    print(
+        "time per stage: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
+        + (f" (skipped this time: {', '.join(skipped)})" if skipped else "")
+    )
     er = {k: v for k, v in figures.items() if k.startswith("ER")}
     print("Map-RL vs random policy: " + ", ".join(f"{k} {v:.2f}" for k, v in er.items()))
     print(
