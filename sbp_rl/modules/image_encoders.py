@@ -40,6 +40,28 @@ def _to_float_nchw(images: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tens
     return x, lead
 
 
+def _stride2_convs(
+    channels: Sequence[int],
+    *,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+) -> list[nn.Module]:
+    """3x3 stride-2 convolutions from RGB to ``channels[i]`` channels, each followed by ReLU.
+
+    Each halves the image side, rounding up: an ``H x W`` image gives
+    ``ceil(H / 2^L) x ceil(W / 2^L)`` cells after ``L = len(channels)`` layers.
+    """
+    if not channels:
+        raise ValueError("channels must name at least one convolution.")
+    layers: list[nn.Module] = []
+    width = 3
+    for ch in channels:
+        layers += [nn.Conv2d(width, ch, 3, stride=2, padding=1, device=device, dtype=dtype)]
+        layers.append(nn.ReLU())
+        width = ch
+    return layers
+
+
 class SmallCNN(nn.Module):
     """A small trainable CNN: stride-2 3x3 convolutions, average pooling to a grid, a linear layer.
 
@@ -72,19 +94,13 @@ class SmallCNN(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        if not channels:
-            raise ValueError("channels must name at least one convolution.")
         factory = {"device": device, "dtype": dtype}
         self.out_dim = out_dim
-        layers: list[nn.Module] = []
-        width = 3
-        for ch in channels:
-            layers += [nn.Conv2d(width, ch, 3, stride=2, padding=1, **factory), nn.ReLU()]
-            width = ch
+        layers = _stride2_convs(channels, **factory)
         layers += [nn.AdaptiveAvgPool2d(pool_size), nn.Flatten()]
         self.convs = nn.Sequential(*layers)
         self.head = nn.Sequential(
-            nn.Linear(width * pool_size * pool_size, out_dim, **factory),
+            nn.Linear(channels[-1] * pool_size * pool_size, out_dim, **factory),
             nn.LayerNorm(out_dim, **factory),
         )
 
@@ -127,12 +143,14 @@ class DINOv2ImageEncoder(nn.Module):
 
     Keyword Args:
         device (torch.device, optional): device of the backbone. Defaults to ``None``.
+        dtype (torch.dtype, optional): dtype of the backbone and of the normalisation constants.
+            Defaults to ``None`` (the default dtype).
 
     Raises:
         ImportError: if timm (the ``vision`` extra) is not installed.
 
     Examples:
-        >>> try:  # without the 'vision' extra, the error says what to install
+        >>> try:  # weights come only from a local file, checked before timm is imported
         ...     encoder = DINOv2ImageEncoder.from_pretrained("/nonexistent/dinov2_vits14.pth")
         ... except FileNotFoundError as err:
         ...     print(err)
@@ -146,6 +164,7 @@ class DINOv2ImageEncoder(nn.Module):
         pool: str = "cls",
         *,
         device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         if pool not in ("cls", "mean"):
@@ -157,18 +176,18 @@ class DINOv2ImageEncoder(nn.Module):
         self.model_name = model_name
         self.image_size = image_size
         self.pool = pool
+        factory = {"device": device, "dtype": dtype}
         self.register_buffer(
-            "mean", torch.tensor(_IMAGENET_MEAN, device=device).view(1, 3, 1, 1), persistent=False
+            "mean", torch.tensor(_IMAGENET_MEAN, **factory).view(1, 3, 1, 1), persistent=False
         )
         self.register_buffer(
-            "std", torch.tensor(_IMAGENET_STD, device=device).view(1, 3, 1, 1), persistent=False
+            "std", torch.tensor(_IMAGENET_STD, **factory).view(1, 3, 1, 1), persistent=False
         )
-        self.backbone = self._create_backbone(None, device)
+        self.backbone = self._create_backbone(None)
         self.out_dim = int(self.backbone.num_features)
 
-    def _create_backbone(
-        self, weights_file: str | None, device: torch.device | str | None
-    ) -> nn.Module:
+    def _create_backbone(self, weights_file: str | None) -> nn.Module:
+        """The timm ViT, frozen, on the device and dtype of the normalisation buffers."""
         timm = _import_timm()
         kwargs = {"num_classes": 0, "img_size": self.image_size}
         if weights_file is None:
@@ -182,7 +201,7 @@ class DINOv2ImageEncoder(nn.Module):
             )
         backbone.requires_grad_(False)
         backbone.eval()
-        return backbone.to(device) if device is not None else backbone
+        return backbone.to(device=self.mean.device, dtype=self.mean.dtype)
 
     @staticmethod
     def _check_path(path: str | os.PathLike) -> str:
@@ -203,6 +222,7 @@ class DINOv2ImageEncoder(nn.Module):
         pool: str = "cls",
         *,
         device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
     ) -> DINOv2ImageEncoder:
         """Build the encoder and load its weights from the local checkpoint ``path``.
 
@@ -214,14 +234,14 @@ class DINOv2ImageEncoder(nn.Module):
             ImportError: if timm (the ``vision`` extra) is not installed.
         """
         path = cls._check_path(path)
-        encoder = cls(model_name, image_size, pool, device=device)
+        encoder = cls(model_name, image_size, pool, device=device, dtype=dtype)
         encoder.load_weights(path)
         return encoder
 
     def load_weights(self, path: str | os.PathLike) -> None:
         """Load the backbone's weights from the local checkpoint ``path`` (see :meth:`from_pretrained`)."""
         path = self._check_path(path)
-        self.backbone = self._create_backbone(path, self.mean.device)
+        self.backbone = self._create_backbone(path)
 
     def get_out_dim(self) -> int:
         """Size of the features (384 for ViT-S/14)."""

@@ -18,7 +18,7 @@ from torch import nn
 
 from sbp_rl._keys import DEPTH, EXTRINSIC_CV, INTRINSIC_CV, RGB, SENSOR_PARAM, camera_key
 from sbp_rl.geometry import backproject_patches
-from sbp_rl.modules.image_encoders import _to_float_nchw
+from sbp_rl.modules.image_encoders import _stride2_convs, _to_float_nchw
 
 __all__ = ["UpliftedPatchTokens", "make_uplift_module"]
 
@@ -30,9 +30,10 @@ UPLIFT_MASK = ("uplift", "mask")
 class UpliftedPatchTokens(nn.Module):
     """One token per cell of a CNN feature map, with the 3D position of the cell's patch.
 
-    The CNN is a stack of stride-2 3x3 convolutions (each followed by ReLU), so an ``H x W``
-    image gives an ``ceil(H / 2^L) x ceil(W / 2^L)`` grid; a linear layer and LayerNorm map each
-    cell to ``out_dim``.
+    The CNN is :class:`~sbp_rl.modules.image_encoders.SmallCNN`'s stack of stride-2 3x3
+    convolutions (each followed by ReLU) without its pooling, so an ``H x W`` image gives a
+    ``ceil(H / 2^L) x ceil(W / 2^L)`` grid for ``L = len(channels)``; a linear layer and LayerNorm
+    map each cell to ``out_dim``.
 
     Args:
         out_dim (int): token size. Defaults to ``128``.
@@ -69,20 +70,13 @@ class UpliftedPatchTokens(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        if not channels:
-            raise ValueError("channels must name at least one convolution.")
         factory = {"device": device, "dtype": dtype}
         self.out_dim = out_dim
         self.far = far
         self.min_valid_fraction = min_valid_fraction
-        layers: list[nn.Module] = []
-        width = 3
-        for ch in channels:
-            layers += [nn.Conv2d(width, ch, 3, stride=2, padding=1, **factory), nn.ReLU()]
-            width = ch
-        self.convs = nn.Sequential(*layers)
+        self.convs = nn.Sequential(*_stride2_convs(channels, **factory))
         self.head = nn.Sequential(
-            nn.Linear(width, out_dim, **factory), nn.LayerNorm(out_dim, **factory)
+            nn.Linear(channels[-1], out_dim, **factory), nn.LayerNorm(out_dim, **factory)
         )
 
     def get_out_dim(self) -> int:

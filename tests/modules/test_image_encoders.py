@@ -78,3 +78,59 @@ def test_dinov2_random_weights_forward_is_frozen():
     assert not any(p.requires_grad for p in enc.parameters())
     out = enc(_images(2, size=40))
     assert out.shape == (2, enc.get_out_dim()) and not out.requires_grad
+
+
+class _FakeViT(torch.nn.Module):
+    """A tiny stand-in for a timm ViT: a 14-px patch embedding after a class token."""
+
+    num_features = 8
+    num_prefix_tokens = 1
+
+    def __init__(self):
+        super().__init__()
+        self.patch = torch.nn.Conv2d(3, 8, 14, stride=14)
+        self.cls = torch.nn.Parameter(torch.randn(1, 1, 8))
+        self.inputs = []
+
+    def forward_features(self, x):
+        self.inputs.append(x)
+        patches = self.patch(x).flatten(2).transpose(1, 2)
+        return torch.cat([self.cls.expand(x.shape[0], -1, -1), patches], dim=1)
+
+
+@pytest.fixture
+def fake_timm(monkeypatch):
+    calls = []
+
+    def create_model(name, pretrained=False, **kwargs):
+        calls.append((name, pretrained, kwargs))
+        return _FakeViT()
+
+    monkeypatch.setitem(sys.modules, "timm", type(sys)("timm"))
+    monkeypatch.setattr(sys.modules["timm"], "create_model", create_model, raising=False)
+    return calls
+
+
+def test_dinov2_resizes_normalises_pools_and_loads_local_weights(fake_timm, tmp_path):
+    enc = DINOv2ImageEncoder(image_size=28, pool="mean", dtype=torch.float64)
+    assert fake_timm[0] == ("vit_small_patch14_dinov2", False, {"num_classes": 0, "img_size": 28})
+    assert enc.mean.dtype == enc.backbone.cls.dtype == torch.float64
+    images = _images(2, 3, size=20)
+    out = enc(images)
+    assert out.shape == (2, 3, 8) and out.dtype == torch.float64 and not out.requires_grad
+    x = enc.backbone.inputs[-1]
+    assert x.shape == (6, 3, 28, 28)
+    mean = torch.tensor([0.485, 0.456, 0.406], dtype=torch.float64)
+    std = torch.tensor([0.229, 0.224, 0.225], dtype=torch.float64)
+    # a constant image stays constant through the resize, then gets ImageNet-normalised
+    enc(torch.full((1, 20, 20, 3), 255, dtype=torch.uint8))
+    torch.testing.assert_close(enc.backbone.inputs[-1][0, :, 0, 0], (1.0 - mean) / std)
+    tokens = enc.backbone.forward_features(x)
+    torch.testing.assert_close(out.reshape(6, 8), tokens[:, 1:].mean(1))
+    weights = tmp_path / "dinov2.pth"
+    weights.write_bytes(b"")
+    cls_enc = DINOv2ImageEncoder.from_pretrained(weights, image_size=28)
+    name, pretrained, kwargs = fake_timm[-1]
+    assert pretrained and kwargs["pretrained_cfg_overlay"] == {"file": str(weights)}
+    cls_out = cls_enc(images)
+    torch.testing.assert_close(cls_out[0, 0], cls_enc.backbone.cls[0, 0].detach())

@@ -56,3 +56,5 @@ def test_module_and_errors():
     assert out["uplift", "tokens"].shape == (3, 64, 8) and out["uplift", "mask"].shape == (3, 64)
     with pytest.raises(ValueError, match="share"):
         UpliftedPatchTokens(8, (4,))(rgb[:, :8], depth, k, pose)
+    with pytest.raises(ValueError, match="at least one convolution"):
+        UpliftedPatchTokens(8, ())
