@@ -342,7 +342,9 @@ def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> flo
     stage.run_dir.mkdir(parents=True, exist_ok=True)
     _write_marker(stage, key, done=False)
     start = time.perf_counter()
-    with open(log, "w") as f:
+    with open(log, "a") as f:  # a resumed stage keeps the output of its interrupted run
+        f.write(f"==== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(stage.command)}\n")
+        f.flush()
         proc = subprocess.run(
             list(stage.command), stdout=f, stderr=subprocess.STDOUT, cwd=cwd, check=False
         )
