@@ -66,7 +66,7 @@ class RoPE3D(nn.Module):
             )
         self.head_dim = head_dim
         n = head_dim // 6
-        exponents = torch.linspace(0.0, 1.0, n, dtype=torch.float64) if n > 1 else torch.zeros(1)
+        exponents = torch.linspace(0.0, 1.0, n, dtype=torch.float64)  # [0.0] when n == 1
         wavelengths = max_wavelength * (min_wavelength / max_wavelength) ** exponents
         frequencies = (2 * math.pi / wavelengths).to(dtype or torch.get_default_dtype())
         self.register_buffer("frequencies", frequencies.to(device), persistent=False)
@@ -84,7 +84,9 @@ class RoPE3D(nn.Module):
                 unrotated (no position). Defaults to rotating every token.
 
         Returns:
-            torch.Tensor: the rotated channels, shaped like ``x``.
+            torch.Tensor: the rotated channels, shaped like ``x`` (and of its dtype; the angles
+            are computed in at least float32, as reduced precision would wreck the fast
+            frequencies' phases).
         """
         if x.shape[-1] != self.head_dim:
             raise ValueError(
@@ -92,14 +94,19 @@ class RoPE3D(nn.Module):
             )
         if positions.shape[-1] != 3:
             raise ValueError(f"RoPE3D: positions must be [..., T, 3], got {list(positions.shape)}.")
-        freqs = self.frequencies.to(device=x.device, dtype=x.dtype)
-        angles = (positions.to(x.dtype).unsqueeze(-1) * freqs).flatten(-2)  # [..., T, head_dim/2]
+        if rotate is not None and rotate.dtype != torch.bool:
+            raise ValueError(f"RoPE3D: rotate must be a bool tensor, got {rotate.dtype}.")
+        compute = torch.promote_types(x.dtype, torch.float32)
+        freqs = self.frequencies.to(device=x.device, dtype=compute)
+        # [..., T, 3, head_dim/6] -> [..., T, head_dim/2]: x's angles, then y's, then z's.
+        angles = (positions.to(compute).unsqueeze(-1) * freqs).flatten(-2)
         if rotate is not None:
-            angles = angles * rotate.unsqueeze(-1).to(angles.dtype)
+            angles = angles * rotate.unsqueeze(-1).to(compute)
         cos, sin = torch.cos(angles), torch.sin(angles)
-        pairs = x.unflatten(-1, (-1, 2))
+        pairs = x.to(compute).unflatten(-1, (-1, 2))  # channel pairs (2i, 2i + 1)
         a, b = pairs[..., 0], pairs[..., 1]
-        return torch.stack((a * cos - b * sin, a * sin + b * cos), dim=-1).flatten(-2)
+        out = torch.stack((a * cos - b * sin, a * sin + b * cos), dim=-1).flatten(-2)
+        return out.to(x.dtype)
 
 
 class RoPETransformerEncoderLayer(nn.Module):
@@ -144,8 +151,11 @@ class RoPETransformerEncoderLayer(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        if d_model % nhead:
-            raise ValueError(f"d_model={d_model} must be a multiple of nhead={nhead}.")
+        if d_model % nhead or (d_model // nhead) % 6:
+            raise ValueError(
+                f"RoPETransformerEncoderLayer: d_model / nhead must be a whole multiple of 6 (3D "
+                f"RoPE splits each head over x, y and z), got d_model={d_model}, nhead={nhead}."
+            )
         factory = {"device": device, "dtype": dtype}
         self.nhead = nhead
         self.dropout_p = float(dropout)
@@ -160,6 +170,35 @@ class RoPETransformerEncoderLayer(nn.Module):
         self.dropout1 = nn.Dropout(dropout)
         self.dropout2 = nn.Dropout(dropout)
 
+    def _check_inputs(
+        self,
+        x: torch.Tensor,
+        positions: torch.Tensor | None,
+        rotate: torch.Tensor | None,
+        key_padding_mask: torch.Tensor | None,
+    ) -> None:
+        name = type(self).__name__
+        width = self.norm1.normalized_shape[0]
+        if x.ndim != 3 or x.shape[-1] != width:
+            raise ValueError(f"{name}: x must have shape [B, T, {width}], got {list(x.shape)}.")
+        lead = list(x.shape[:2])
+        for arg, value, shape, is_mask in (
+            ("positions", positions, [*lead, 3], False),
+            ("rotate", rotate, lead, True),
+            ("key_padding_mask", key_padding_mask, lead, True),
+        ):
+            if value is None:
+                continue
+            right_dtype = value.dtype == torch.bool if is_mask else value.is_floating_point()
+            if list(value.shape) != shape or not right_dtype:
+                kind = "bool" if is_mask else "floating-point"
+                raise ValueError(
+                    f"{name}: {arg} must be a {kind} tensor of shape {shape}, got "
+                    f"{value.dtype} of shape {list(value.shape)}."
+                )
+        if rotate is not None and positions is None:
+            raise ValueError(f"{name}: rotate needs positions.")
+
     def attention(
         self,
         x: torch.Tensor,
@@ -167,7 +206,10 @@ class RoPETransformerEncoderLayer(nn.Module):
         rotate: torch.Tensor | None = None,
         key_padding_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Multi-head self-attention over ``x [B, T, E]`` with RoPE on queries and keys."""
+        """Multi-head self-attention over ``x [B, T, E]`` with RoPE on queries and keys.
+
+        Arguments as in :meth:`forward` (unchecked here).
+        """
         batch, tokens, width = x.shape
         q, k, v = F.linear(x, self.self_attn.in_proj_weight, self.self_attn.in_proj_bias).chunk(
             3, dim=-1
@@ -202,13 +244,20 @@ class RoPETransformerEncoderLayer(nn.Module):
                 Defaults to all.
             key_padding_mask (torch.Tensor, optional): ``[B, T]`` bool, ``True`` for tokens
                 nobody attends to (as in PyTorch). Defaults to none.
+
+        Returns:
+            torch.Tensor: ``[B, T, E]`` encoded tokens.
         """
+        self._check_inputs(x, positions, rotate, key_padding_mask)
         x = x + self.dropout1(self.attention(self.norm1(x), positions, rotate, key_padding_mask))
         return x + self.dropout2(self.linear2(self.dropout(F.relu(self.linear1(self.norm2(x))))))
 
 
 class RoPETransformerEncoder(nn.Module):
     """A stack of :class:`RoPETransformerEncoderLayer` with a final LayerNorm.
+
+    Like ``nn.TransformerEncoder(layer, num_layers, norm=nn.LayerNorm(d_model))`` over pre-norm
+    layers, with 3D RoPE in every layer's self-attention.
 
     Args:
         num_layers (int): number of layers.
@@ -222,6 +271,9 @@ class RoPETransformerEncoder(nn.Module):
     Keyword Args:
         device (torch.device, optional): device of the parameters. Defaults to ``None``.
         dtype (torch.dtype, optional): dtype of the parameters. Defaults to ``None``.
+
+    .. seealso:: :class:`RoPETransformerEncoderLayer` for what each layer computes and the
+        constraint on ``d_model / nhead``.
 
     Examples:
         >>> import torch

@@ -80,10 +80,59 @@ def test_encoder_is_translation_invariant_and_ignores_padded_tokens():
     assert not torch.allclose(enc(x, pos * 2.0, key_padding_mask=pad), out)
 
 
+def test_frequencies_span_the_wavelengths():
+    # head_dim 6: one pair per axis, at the longest wavelength (a quarter turn per metre at 4 m)
+    rope = RoPE3D(6, max_wavelength=4.0, dtype=torch.float64)
+    x = torch.tensor([[1.0, 0.0, 1.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+    out = rope(x, torch.tensor([[1.0, 2.0, -1.0]], dtype=torch.float64))
+    want = torch.tensor([[0.0, 1.0, -1.0, 0.0, 0.0, -1.0]], dtype=torch.float64)
+    torch.testing.assert_close(out, want)
+    wide = RoPE3D(24, min_wavelength=0.1, max_wavelength=10.0, dtype=torch.float64)
+    wavelengths = 2 * torch.pi / wide.frequencies
+    torch.testing.assert_close(wavelengths, torch.logspace(1, -1, 4, dtype=torch.float64))
+
+
+def test_reduced_precision_inputs_keep_accurate_phases():
+    rope = RoPE3D(12)
+    x, pos = torch.randn(5, 12), torch.rand(5, 3) * 3.0
+    for dtype in (torch.float16, torch.bfloat16):
+        out = rope(x.to(dtype), pos.to(dtype))
+        assert out.dtype == dtype
+        want = rope(x.to(dtype).float(), pos.to(dtype).float()).to(dtype)
+        torch.testing.assert_close(out, want, rtol=0, atol=0)
+
+
+def test_layer_with_positions_but_nothing_rotated_equals_pytorch_layer():
+    torch.manual_seed(0)
+    ref = nn.TransformerEncoderLayer(12, 2, 24, dropout=0.0, batch_first=True, norm_first=True)
+    layer = RoPETransformerEncoderLayer(12, 2, 24, dropout=0.0)
+    layer.load_state_dict(ref.state_dict())
+    x, pos = torch.randn(2, 5, 12), torch.randn(2, 5, 3)
+    none = torch.zeros(2, 5, dtype=torch.bool)
+    torch.testing.assert_close(layer(x, pos, none), ref(x))
+    assert not torch.allclose(layer(x, pos), ref(x))
+
+
 def test_errors():
     with pytest.raises(ValueError, match="multiple of 6"):
         RoPE3D(8)
     with pytest.raises(ValueError, match="last dimension 12"):
         RoPE3D(12)(torch.zeros(2, 6), torch.zeros(2, 3))
-    with pytest.raises(ValueError, match="multiple of 6"):
+    with pytest.raises(ValueError, match="rotate must be a bool"):
+        RoPE3D(6)(torch.zeros(2, 6), torch.zeros(2, 3), torch.ones(2))
+    with pytest.raises(ValueError, match="d_model / nhead must be a whole multiple of 6"):
         RoPETransformerEncoderLayer(16, 2)
+    layer = RoPETransformerEncoderLayer(12, 2, 24)
+    x = torch.zeros(2, 5, 12)
+    with pytest.raises(ValueError, match=r"x must have shape \[B, T, 12\]"):
+        layer(torch.zeros(5, 12))
+    with pytest.raises(
+        ValueError, match=r"positions must be a floating-point tensor of shape \[2, 5, 3\]"
+    ):
+        layer(x, torch.zeros(2, 4, 3))
+    with pytest.raises(
+        ValueError, match=r"key_padding_mask must be a bool tensor of shape \[2, 5\]"
+    ):
+        layer(x, key_padding_mask=torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="rotate needs positions"):
+        layer(x, rotate=torch.ones(2, 5, dtype=torch.bool))
