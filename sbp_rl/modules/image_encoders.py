@@ -25,19 +25,22 @@ _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def _to_unit_float(colours: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """uint8 colours to ``dtype`` in ``[0, 1]``; floating-point ones are taken as already there."""
+    if colours.dtype == torch.uint8:
+        return colours.to(dtype) / 255.0
+    if colours.is_floating_point():
+        return colours.to(dtype)
+    raise ValueError(f"images must be uint8 or floating point, got {colours.dtype}.")
+
+
 def _to_float_nchw(images: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Size]:
     """``[..., H, W, 3]`` (uint8 or float in [0, 1]) to float ``[N, 3, H, W]`` and the leading shape."""
     if images.ndim < 3 or images.shape[-1] != 3:
         raise ValueError(f"images must have shape [..., H, W, 3], got {list(images.shape)}.")
     lead = images.shape[:-3]
     x = images.reshape(-1, *images.shape[-3:]).permute(0, 3, 1, 2)
-    if images.dtype == torch.uint8:
-        x = x.to(dtype) / 255.0
-    elif images.is_floating_point():
-        x = x.to(dtype)
-    else:
-        raise ValueError(f"images must be uint8 or floating point, got {images.dtype}.")
-    return x, lead
+    return _to_unit_float(x, dtype), lead
 
 
 def _stride2_convs(

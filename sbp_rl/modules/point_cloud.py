@@ -19,6 +19,7 @@ from sbp_rl._keys import DEPTH, EXTRINSIC_CV, INTRINSIC_CV, RGB, SENSOR_PARAM, c
 from sbp_rl.geometry import backproject
 from sbp_rl.modules.aggregators import PointNetAggregator
 from sbp_rl.modules.encoding import SinusoidalEncoding
+from sbp_rl.modules.image_encoders import _to_unit_float
 
 __all__ = ["PointCloudEncoder", "make_point_cloud_module"]
 
@@ -128,21 +129,24 @@ class PointCloudEncoder(nn.Module):
             depth (torch.Tensor): ``[..., H, W, 1]`` depth (integer: millimetres, as ManiSkill).
             intrinsic_cv (torch.Tensor): ``[..., 3, 3]`` intrinsics.
             extrinsic_cv (torch.Tensor): ``[..., 3, 4]`` world -> camera pose (OpenCV).
-            rgb (torch.Tensor, optional): ``[..., H, W, 3]`` uint8 colours; needed with
-                ``use_rgb``.
+            rgb (torch.Tensor, optional): ``[..., H, W, 3]`` colours (uint8, or float in
+                ``[0, 1]``); needed with ``use_rgb``.
+
+        Returns:
+            torch.Tensor: ``[..., out_dim]``, zero for a frame without a valid point.
         """
         points, valid = self.point_cloud(depth, intrinsic_cv, extrinsic_cv)
         dtype = self.head[0].weight.dtype
         points = points.to(dtype)
         if self.use_rgb:
-            if rgb is None or rgb.shape[:-1] != depth.shape[:-1]:
+            if rgb is None or rgb.shape[:-1] != depth.shape[:-1] or rgb.shape[-1] != 3:
                 raise ValueError(
                     f"PointCloudEncoder(use_rgb=True) needs rgb [..., H, W, 3] like depth "
                     f"{list(depth.shape)}, got {None if rgb is None else list(rgb.shape)}."
                 )
             colours = rgb[..., :: self.stride, :: self.stride, :].flatten(-3, -2)
-            features = colours.to(dtype) / (255.0 if rgb.dtype == torch.uint8 else 1.0)
-        else:
+            features = _to_unit_float(colours, dtype)
+        else:  # position only: the aggregator's feature input is a constant 1
             features = torch.ones(*points.shape[:-1], 1, dtype=dtype, device=points.device)
         per_point = self.points(points, features, valid).features
         pooled = per_point.masked_fill(~valid.unsqueeze(-1), float("-inf")).amax(dim=-2)

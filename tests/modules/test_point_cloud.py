@@ -46,6 +46,12 @@ def test_invalid_pixels_do_not_change_the_token_and_an_empty_frame_gives_zero():
     assert enc(depth, k, pose, rgb)[1].abs().sum() == 0
 
 
+def test_float_colours_in_unit_range_equal_uint8():
+    enc = _encoder()
+    depth, k, pose, rgb = _frame()
+    torch.testing.assert_close(enc(depth, k, pose, rgb.double() / 255), enc(depth, k, pose, rgb))
+
+
 def test_world_frame_follows_the_camera_pose_camera_frame_does_not():
     depth, k, pose, rgb = _frame()
     moved = pose.clone()
@@ -80,5 +86,10 @@ def test_module_keys_and_errors():
     assert module(td)["pointcloud", "embedding"].shape == (3, 16)
     with pytest.raises(ValueError, match="needs rgb"):
         _encoder()(depth, k, pose)
+    rgb = torch.zeros(3, H, W, 4, dtype=torch.uint8)
+    with pytest.raises(ValueError, match="needs rgb"):
+        _encoder()(depth, k, pose, rgb)
+    with pytest.raises(ValueError, match="uint8 or floating point"):
+        _encoder()(depth, k, pose, rgb[..., :3].int())
     with pytest.raises(ValueError, match="frame"):
         PointCloudEncoder(frame="robot")
