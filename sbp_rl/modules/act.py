@@ -31,8 +31,25 @@ from sbp_rl.modules.rope3d import RoPETransformerEncoder
 __all__ = ["ACTLoss", "ACTPolicy", "TemporalEnsemble", "chunk_step_weights"]
 
 
-def chunk_step_weights(chunk_size: int, decay: float, *, device=None, dtype=None) -> torch.Tensor:
+def chunk_step_weights(
+    chunk_size: int,
+    decay: float,
+    *,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+) -> torch.Tensor:
     """Weights ``exp(-decay * i)`` of the future steps ``i = 0 .. chunk_size - 1``.
+
+    Args:
+        chunk_size (int): number of steps ``H``.
+        decay (float): ``decay`` in ``exp(-decay * i)``; ``0`` weighs every step alike.
+
+    Keyword Args:
+        device (torch.device, optional): device of the result. Defaults to ``None``.
+        dtype (torch.dtype, optional): dtype of the result. Defaults to the default dtype.
+
+    Returns:
+        torch.Tensor: ``[chunk_size]`` weights, the first one ``1``.
 
     Examples:
         >>> chunk_step_weights(4, 0.5)
@@ -383,7 +400,13 @@ class ACTLoss(LossModule):
         super().set_keys(**kwargs)
         self._in_keys = None
 
-    def step_weights(self, chunk_size: int, *, device=None, dtype=None) -> torch.Tensor:
+    def step_weights(
+        self,
+        chunk_size: int,
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> torch.Tensor:
         """The weights ``exp(-decay * i)`` of the ``chunk_size`` future steps."""
         return chunk_step_weights(chunk_size, self.decay, device=device, dtype=dtype)
 

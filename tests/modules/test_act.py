@@ -138,24 +138,25 @@ def test_temporal_ensemble_matches_brute_force(m):
     torch.testing.assert_close(ens(chunks[0]), chunks[0][:, 0])
 
 
-def _seq_policy(rope=True, **kw):
+def _seq_policy(rope=True, with_proprio=True, **kw):
+    """Patch tokens (a masked sequence, positioned with ``rope``), then optionally proprio."""
     torch.manual_seed(0)
-    return ACTPolicy(
-        [5, 4],
-        A,
-        token_keys=["patches", "proprio"],
-        sequence_keys=["patches"],
-        mask_keys={"patches": "valid"},
-        position_keys={"patches": "xyz"} if rope else None,
-        chunk_size=4,
-        d_model=24,
-        num_heads=2,
-        num_encoder_layers=2,
-        num_decoder_layers=1,
-        dim_feedforward=32,
-        dropout=0.0,
+    kw = {
+        "sequence_keys": ["patches"],
+        "mask_keys": {"patches": "valid"},
+        "position_keys": {"patches": "xyz"} if rope else None,
+        "chunk_size": 4,
+        "d_model": 24,
+        "num_heads": 2,
+        "num_encoder_layers": 2,
+        "num_decoder_layers": 1,
+        "dim_feedforward": 32,
+        "dropout": 0.0,
         **kw,
-    )
+    }
+    if with_proprio:
+        return ACTPolicy([5, 4], A, token_keys=["patches", "proprio"], **kw)
+    return ACTPolicy([5], A, token_keys=["patches"], **kw)
 
 
 def _seq_data(batch=3, n=6):
@@ -200,21 +201,8 @@ def test_sequence_tokens_with_masks_and_rope():
 
 
 def test_rope_policy_of_positioned_tokens_only_is_translation_invariant():
-    torch.manual_seed(0)
-    policy = ACTPolicy(
-        [5],
-        A,
-        token_keys=["patches"],
-        sequence_keys=["patches"],
-        position_keys={"patches": "xyz"},
-        chunk_size=4,
-        d_model=12,
-        num_heads=2,
-        num_encoder_layers=2,
-        num_decoder_layers=1,
-        dim_feedforward=16,
-        dropout=0.0,
-        dtype=torch.float64,
+    policy = _seq_policy(
+        with_proprio=False, mask_keys=None, d_model=12, dim_feedforward=16, dtype=torch.float64
     )
     td = _seq_data().exclude("valid").apply(lambda x: x.double() if x.is_floating_point() else x)
     ref = policy(td.clone())["action_chunk"]
