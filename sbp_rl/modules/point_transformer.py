@@ -32,10 +32,27 @@ __all__ = [
 _DEFAULT_CHUNK_ELEMENTS = 1 << 24
 
 
+def _check_points(name: str, arg: str, coords: torch.Tensor, mask: torch.Tensor | None) -> None:
+    """Raise a ``ValueError`` unless ``coords`` is ``[B, M, 3]`` and ``mask`` (if given) ``[B, M]`` bool."""
+    if coords.ndim != 3 or coords.shape[-1] != 3:
+        raise ValueError(f"{name}: {arg} must have shape [B, M, 3], got {list(coords.shape)}.")
+    if mask is not None and (mask.dtype != torch.bool or mask.shape != coords.shape[:2]):
+        raise ValueError(
+            f"{name}: the mask of {arg} must be a bool tensor of shape {list(coords.shape[:2])}, "
+            f"got {mask.dtype} of shape {list(mask.shape)}."
+        )
+
+
+def _distance_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Distances are compared in at least float32 (float64 inputs keep float64)."""
+    return torch.promote_types(dtype, torch.float32)
+
+
 def gather_points(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """Gather rows of ``x [B, N, C]`` with ``index [B, *S]`` into ``[B, *S, C]``.
 
     Examples:
+        >>> import torch
         >>> x = torch.arange(6.0).reshape(1, 3, 2)
         >>> gather_points(x, torch.tensor([[[2, 0]]])).tolist()
         [[[[4.0, 5.0], [0.0, 1.0]]]]
@@ -67,16 +84,18 @@ def farthest_point_sample(
         their validity mask ``[B, S]`` (bool).
 
     Examples:
+        >>> import torch
         >>> coords = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0.1, 0, 0], [5, 0, 0]]])
         >>> mask = torch.tensor([[True, True, True, False]])
         >>> idx, valid = farthest_point_sample(coords, mask, 2)
         >>> sorted(idx[0].tolist()), valid.tolist()
         ([0, 1], [[True, True]])
     """
+    _check_points("farthest_point_sample", "coords", coords, mask)
     batch = coords.shape[0]
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}.")
-    coords = coords.float()
+    coords = coords.to(_distance_dtype(coords.dtype))
     maskf = mask.to(coords.dtype).unsqueeze(-1)
     num_valid = mask.sum(-1)
     centroid = (coords * maskf).sum(1, keepdim=True) / num_valid.clamp(min=1).view(-1, 1, 1)
@@ -129,6 +148,7 @@ def knn_query(
         radius, or fewer than ``k`` valid points) hold arbitrary indices.
 
     Examples:
+        >>> import torch
         >>> pts = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0.5, 0, 0]]])
         >>> m = torch.tensor([[True, True, True, False]])
         >>> idx, valid = knn_query(pts[:, :1], pts, m, k=2)
@@ -137,10 +157,20 @@ def knn_query(
         >>> knn_query(pts[:, :1], pts, m, k=2, radius=0.5)[1].tolist()
         [[[True, False]]]
     """
+    _check_points("knn_query", "query", query, None)
+    _check_points("knn_query", "points", points, points_mask)
+    if query.shape[0] != points.shape[0]:
+        raise ValueError(
+            f"knn_query: query {list(query.shape)} and points {list(points.shape)} must share "
+            "the batch size B."
+        )
+    if k < 1:
+        raise ValueError(f"knn_query: k must be >= 1, got {k}.")
     batch, num_queries, _ = query.shape
     num_points = points.shape[1]
     k = min(k, num_points)
-    query, points = query.float(), points.float()
+    dtype = _distance_dtype(torch.promote_types(query.dtype, points.dtype))
+    query, points = query.to(dtype), points.to(dtype)
     rows = max(1, chunk_elements // max(1, batch * num_points))
     padded = ~points_mask.unsqueeze(1)
     indices, dists = [], []
@@ -179,6 +209,7 @@ class PointTransformerBlock(nn.Module):
         dtype (torch.dtype, optional): dtype of the parameters. Defaults to ``None``.
 
     Examples:
+        >>> import torch
         >>> block = PointTransformerBlock(8)
         >>> x, pos = torch.randn(2, 5, 8), torch.randn(2, 5, 3)
         >>> idx = torch.arange(5).expand(2, 5, 5)
@@ -247,6 +278,7 @@ class TransitionDown(nn.Module):
         dtype (torch.dtype, optional): dtype of the parameters. Defaults to ``None``.
 
     Examples:
+        >>> import torch
         >>> down = TransitionDown(8, 16, num_samples=4, num_neighbors=3)
         >>> out = down(torch.randn(2, 10, 3), torch.randn(2, 10, 8), torch.ones(2, 10, dtype=torch.bool))
         >>> out.coords.shape, out.features.shape, out.mask.shape

@@ -151,3 +151,29 @@ def test_transition_down_projection_order_is_exact():
     out_few, out_many = few(coords, feats, mask), many(coords, feats, mask)
     # The 3 FPS centres are the first 3 of the 30: same neighbourhoods, same features.
     torch.testing.assert_close(out_few.features, out_many.features[:, :3])
+
+
+def test_float64_points_keep_their_precision():
+    # 1e-10 apart: equal in float32, ordered in float64
+    pts = torch.tensor([[[-(1.0 + 1e-10), 0, 0], [1.0, 0, 0], [0.0, 0, 0]]], dtype=torch.float64)
+    mask = torch.tensor([[True, True, False]])
+    idx, _ = knn_query(pts[:, 2:], pts, mask, k=1)
+    assert idx.tolist() == [[[1]]]
+    idx, _ = farthest_point_sample(pts.flip(1), torch.ones(1, 3, dtype=torch.bool), 1)
+    assert idx.tolist() == [[2]]  # farthest from the centroid (-1e-10 / 3, 0, 0)
+
+
+def test_sampling_and_knn_errors_name_the_argument():
+    coords, mask = torch.zeros(2, 5, 3), torch.ones(2, 5, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"coords must have shape \[B, M, 3\]"):
+        farthest_point_sample(torch.zeros(5, 3), mask, 2)
+    with pytest.raises(ValueError, match="the mask of coords must be a bool"):
+        farthest_point_sample(coords, mask.float(), 2)
+    with pytest.raises(ValueError, match=r"query must have shape \[B, M, 3\]"):
+        knn_query(torch.zeros(2, 4, 2), coords, mask, 2)
+    with pytest.raises(ValueError, match="the mask of points"):
+        knn_query(coords, coords, mask[:, :4], 2)
+    with pytest.raises(ValueError, match="share the batch size"):
+        knn_query(coords[:1], coords, mask, 2)
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        knn_query(coords, coords, mask, 0)
