@@ -31,6 +31,10 @@ IMAGE_FEATURES = "image_features"
 TASK_EMBEDDING = "task_embedding"
 PROPRIO = "proprio"
 EMBEDDING = "embedding"
+POINTCLOUD_EMBEDDING = ("pointcloud", "embedding")  # the Point Cloud baseline's token
+UPLIFT_TOKENS = ("uplift", "tokens")  # the Uplifted baseline: image-patch tokens [N, E]
+UPLIFT_COORDS = ("uplift", "coords")  # their 3D points [N, 3]
+UPLIFT_MASK = ("uplift", "mask")  # which of them have valid depth [N]
 
 
 def camera_key(camera: str, name: str, group: str = SENSOR_DATA) -> tuple[str, str, str]:

@@ -15,15 +15,21 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import DEPTH, EXTRINSIC_CV, INTRINSIC_CV, RGB, SENSOR_PARAM, camera_key
+from sbp_rl._keys import (
+    DEPTH,
+    EXTRINSIC_CV,
+    INTRINSIC_CV,
+    POINTCLOUD_EMBEDDING,
+    RGB,
+    SENSOR_PARAM,
+    camera_key,
+)
 from sbp_rl.geometry import backproject
 from sbp_rl.modules.aggregators import PointNetAggregator
 from sbp_rl.modules.encoding import SinusoidalEncoding
 from sbp_rl.modules.image_encoders import _to_unit_float
 
 __all__ = ["PointCloudEncoder", "make_point_cloud_module"]
-
-POINTCLOUD_EMBEDDING = ("pointcloud", "embedding")
 
 
 class PointCloudEncoder(nn.Module):

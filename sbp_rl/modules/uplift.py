@@ -16,15 +16,21 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import DEPTH, EXTRINSIC_CV, INTRINSIC_CV, RGB, SENSOR_PARAM, camera_key
+from sbp_rl._keys import (
+    DEPTH,
+    EXTRINSIC_CV,
+    INTRINSIC_CV,
+    RGB,
+    SENSOR_PARAM,
+    UPLIFT_COORDS,
+    UPLIFT_MASK,
+    UPLIFT_TOKENS,
+    camera_key,
+)
 from sbp_rl.geometry import backproject_patches
 from sbp_rl.modules.image_encoders import _stride2_convs, _to_float_nchw
 
 __all__ = ["UpliftedPatchTokens", "make_uplift_module"]
-
-UPLIFT_TOKENS = ("uplift", "tokens")
-UPLIFT_COORDS = ("uplift", "coords")
-UPLIFT_MASK = ("uplift", "mask")
 
 
 class UpliftedPatchTokens(nn.Module):
