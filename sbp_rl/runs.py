@@ -1,0 +1,312 @@
+"""Plumbing shared by the Hydra recipes: config errors, paths, checkpoints, resume checks, seeds,
+loggers and the evaluation table.
+
+Everything here reads a composed Hydra config (an ``omegaconf.DictConfig``) or plain values; none
+of it builds an env or a model.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.utils import NestedKey
+
+from sbp_rl._io import atomic_write
+from sbp_rl.checkpoint import latest_checkpoint
+
+__all__ = [
+    "ConfigError",
+    "check_resume",
+    "config_differences",
+    "derived_seed",
+    "eval_table",
+    "make_logger",
+    "nested_key",
+    "resolve_checkpoint",
+    "resolve_device",
+    "resolve_path",
+    "write_json",
+]
+
+
+class ConfigError(ValueError):
+    """A recipe's config cannot work; the message names the key and what to change.
+
+    Examples:
+        >>> try:
+        ...     raise ConfigError("optim.lr must be > 0, got -1")
+        ... except ValueError as err:
+        ...     print(err)
+        optim.lr must be > 0, got -1
+    """
+
+
+def nested_key(name: str) -> NestedKey:
+    """A config's ``/``-separated entry name as a TensorDict key.
+
+    Args:
+        name (str): ``"agent/qpos"`` or ``"observation"``.
+
+    Returns:
+        ``("agent", "qpos")``; a single name stays a string.
+
+    Raises:
+        ConfigError: for an empty name.
+
+    Examples:
+        >>> nested_key("agent/qpos"), nested_key("observation")
+        (('agent', 'qpos'), 'observation')
+    """
+    parts = tuple(p for p in str(name).split("/") if p)
+    if not parts:
+        raise ConfigError(f"empty observation key {name!r}")
+    return parts[0] if len(parts) == 1 else parts
+
+
+def resolve_path(path: str | os.PathLike) -> Path:
+    """A config path: absolute as it is, else relative to the folder the recipe was launched from.
+
+    Inside a Hydra job (``hydra.job.chdir: true``) that is the original working directory, not the
+    run dir; outside one, the current directory. ``~`` expands to the home folder.
+
+    Examples:
+        >>> resolve_path("/data/maps")
+        PosixPath('/data/maps')
+        >>> resolve_path("maps") == Path.cwd() / "maps"
+        True
+    """
+    from hydra.utils import to_absolute_path
+
+    return Path(to_absolute_path(str(Path(path).expanduser())))
+
+
+def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
+    """A checkpoint file, or the newest checkpoint of a folder (:mod:`sbp_rl.checkpoint` names).
+
+    Args:
+        path (str or PathLike): a file or a folder, resolved by :func:`resolve_path`.
+        what (str): the config key that gave ``path``, named in the error.
+
+    Raises:
+        ConfigError: no such file, or a folder without checkpoints.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> try:
+        ...     resolve_checkpoint(folder, "eval.checkpoint")
+        ... except ConfigError as err:
+        ...     print(str(err).split(" in folder")[0])
+        eval.checkpoint: no checkpoint file
+    """
+    path = resolve_path(path)
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is None:
+            raise ConfigError(f"{what}: no checkpoint file in folder {str(path)!r}")
+        return latest
+    if not path.is_file():
+        raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
+    return path
+
+
+def config_differences(
+    saved: Mapping[str, Any],
+    now: Mapping[str, Any],
+    groups: Sequence[str],
+    ignore: Sequence[str] = (),
+) -> list[str]:
+    """Every leaf of the config ``groups`` that differs between two plain config dicts.
+
+    Args:
+        saved (Mapping): the config a checkpoint was written with.
+        now (Mapping): this run's config.
+        groups (sequence of str): the top-level groups compared.
+        ignore (sequence of str): dotted keys left out (e.g. ``"optim.total_steps"``). Defaults
+            to none.
+
+    Returns:
+        ``"key: checkpoint <old>, now <new>"`` per difference, in key order.
+
+    Examples:
+        >>> old = {"optim": {"lr": 0.1, "total_steps": 10}, "seed": 1}
+        >>> new = {"optim": {"lr": 0.2, "total_steps": 20}, "seed": 1}
+        >>> config_differences(old, new, ["seed", "optim"], ignore=["optim.total_steps"])
+        ['optim.lr: checkpoint 0.1, now 0.2']
+    """
+    skipped = set(ignore)
+    diffs: list[str] = []
+
+    def walk(a: Any, b: Any, prefix: str) -> None:
+        if prefix in skipped:
+            return
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        elif a != b:
+            diffs.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
+
+    for group in groups:
+        walk(saved.get(group), now.get(group), group)
+    return diffs
+
+
+def check_resume(
+    cfg: DictConfig,
+    saved: Mapping[str, Any],
+    path: str | os.PathLike,
+    groups: Sequence[str],
+    ignore: Sequence[str] = (),
+) -> None:
+    """Refuse to resume from a checkpoint written with another config where it matters.
+
+    Args:
+        cfg (DictConfig): this run's config.
+        saved (Mapping): the checkpoint's state; its ``"config"`` entry is compared.
+        path (str or PathLike): the checkpoint file (named in the error).
+        groups (sequence of str): the config groups that must not change.
+        ignore (sequence of str): dotted keys that may change (see :func:`config_differences`).
+
+    Raises:
+        ConfigError: listing every difference.
+
+    Examples:
+        >>> cfg = OmegaConf.create({"seed": 2})
+        >>> try:
+        ...     check_resume(cfg, {"config": {"seed": 1}}, "ckpt.pt", ["seed"])
+        ... except ConfigError as err:
+        ...     print(err)
+        checkpoint.resume=true: 'ckpt.pt' was written with another config: seed: checkpoint 1, now 2
+    """
+    now = OmegaConf.to_container(cfg, resolve=True)
+    diffs = config_differences(saved["config"], now, groups, ignore)
+    if diffs:
+        raise ConfigError(
+            f"checkpoint.resume=true: {str(path)!r} was written with another config: "
+            + "; ".join(diffs)
+        )
+
+
+def derived_seed(*entropy: int) -> int:
+    """A seed drawn from ``entropy`` (e.g. ``(seed, iteration)`` or ``(seed, rank, step)``).
+
+    Different tuples give independent streams, and the same tuple gives the same seed on every
+    machine, so a run that resumes at batch ``i`` draws what the uninterrupted run drew.
+
+    Examples:
+        >>> derived_seed(0, 1) == derived_seed(0, 1) != derived_seed(0, 2)
+        True
+        >>> 0 <= derived_seed(7, 0, 3) < 2**32
+        True
+    """
+    return int(np.random.SeedSequence([int(e) for e in entropy]).generate_state(1)[0])
+
+
+def resolve_device(device: str | None) -> torch.device:
+    """A config's device entry: empty means ``cuda`` when available, else ``cpu``.
+
+    Examples:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+        >>> resolve_device(None).type in ("cpu", "cuda")
+        True
+    """
+    if not device:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def make_logger(
+    cfg: DictConfig,
+    prefix: str,
+    run_name: str,
+    logger_name: str,
+    state: Mapping[str, Any] | None = None,
+):
+    """The TorchRL logger of ``logger.backend``, or ``None`` when it is empty.
+
+    Args:
+        cfg (DictConfig): the run's config; reads ``logger.backend``, and for W&B
+            ``logger.offline``, ``project`` and ``group`` (the resolved config goes with the run).
+        prefix (str): the experiment name's prefix (``"PPO"``, ``"BC"``).
+        run_name (str): the rest of the experiment name (a unique suffix is added).
+        logger_name (str): the logger's folder in the run dir (``"ppo_logging"``).
+        state (Mapping, optional): a logger's ``state_dict()``, to resume it. Defaults to ``None``.
+
+    Examples:
+        >>> cfg = OmegaConf.create({"logger": {"backend": ""}})
+        >>> print(make_logger(cfg, "PPO", "run", "ppo_logging"))
+        None
+    """
+    from torchrl.record.loggers import generate_exp_name, get_logger
+
+    if not cfg.logger.backend:
+        return None
+    wandb_kwargs = {
+        "offline": OmegaConf.select(cfg, "logger.offline"),
+        "project": OmegaConf.select(cfg, "logger.project"),
+        "group": OmegaConf.select(cfg, "logger.group"),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    return get_logger(
+        cfg.logger.backend,
+        logger_name=logger_name,
+        experiment_name=generate_exp_name(prefix, run_name),
+        state_dict=state,
+        wandb_kwargs=wandb_kwargs,
+    )
+
+
+def eval_table(metrics: Mapping[str, float]) -> str:
+    """An evaluation as a markdown table: one row per split (and per split's random baseline).
+
+    Args:
+        metrics (Mapping): ``eval/{name}/{metric}`` and ``eval/{name}/random/{metric}`` entries,
+            with metrics ``success_once``, ``success_at_end``, ``reward`` and ``episodes``
+            (others are ignored).
+
+    Examples:
+        >>> m = {"eval/id/success_once": 0.5, "eval/id/success_at_end": 0.25,
+        ...      "eval/id/reward": 3.0, "eval/id/episodes": 4}
+        >>> print(eval_table(m))
+        | scenes | SR (once) | SR (at end) | ER | episodes |
+        |---|---|---|---|---|
+        | id | 0.500 | 0.250 | 3.000 | 4 |
+    """
+    rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in metrics})
+    lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
+    for row in rows:
+        name, _, rnd = row.partition("/")
+        p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
+        lines.append(
+            f"| {row} | {metrics[p + 'success_once']:.3f} | {metrics[p + 'success_at_end']:.3f} "
+            f"| {metrics[p + 'reward']:.3f} | {metrics[p + 'episodes']} |"
+        )
+    return "\n".join(lines)
+
+
+def write_json(path: str | os.PathLike, data: Any) -> Path:
+    """Write ``data`` as indented JSON (and a final newline), atomically; parents are created.
+
+    Examples:
+        >>> import tempfile
+        >>> out = write_json(Path(tempfile.mkdtemp()) / "run" / "summary.json", {"episodes": 2})
+        >>> print(out.read_text(), end="")
+        {
+          "episodes": 2
+        }
+    """
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+
+    return atomic_write(path, write)

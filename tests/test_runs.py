@@ -1,0 +1,137 @@
+"""sbp_rl.runs: config errors, paths, checkpoints, resume checks, seeds, loggers, tables."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from sbp_rl.checkpoint import checkpoint_path, save_checkpoint
+from sbp_rl.runs import (
+    ConfigError,
+    check_resume,
+    config_differences,
+    derived_seed,
+    eval_table,
+    make_logger,
+    nested_key,
+    resolve_checkpoint,
+    resolve_device,
+    resolve_path,
+    write_json,
+)
+
+
+def test_nested_key():
+    assert nested_key("agent/qpos") == ("agent", "qpos")
+    assert nested_key("/extra//scene_id/") == ("extra", "scene_id")
+    assert nested_key("observation") == "observation"
+    with pytest.raises(ConfigError, match="empty observation key"):
+        nested_key("//")
+
+
+def test_resolve_path_is_relative_to_the_launch_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert resolve_path("maps/a.pt") == tmp_path / "maps" / "a.pt"
+    assert resolve_path(tmp_path / "x") == tmp_path / "x"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert resolve_path("~/maps") == tmp_path / "home" / "maps"
+
+
+def test_resolve_checkpoint_takes_a_file_or_a_folders_newest(tmp_path):
+    for step in (2, 10):
+        save_checkpoint(checkpoint_path(tmp_path / "ckpts", step), {"step": step})
+    newest = checkpoint_path(tmp_path / "ckpts", 10)
+    assert resolve_checkpoint(tmp_path / "ckpts", "eval.checkpoint") == newest
+    oldest = checkpoint_path(tmp_path / "ckpts", 2)
+    assert resolve_checkpoint(oldest, "eval.checkpoint") == oldest
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="curriculum.init_from: no checkpoint file in folder"):
+        resolve_checkpoint(tmp_path / "empty", "curriculum.init_from")
+    with pytest.raises(ConfigError, match="eval.checkpoint: no checkpoint at"):
+        resolve_checkpoint(tmp_path / "gone.pt", "eval.checkpoint")
+
+
+def test_config_differences_and_check_resume():
+    saved = {"seed": 1, "optim": {"lr": 0.1, "total_steps": 4}, "model": {"a": {"b": 1}}, "x": 1}
+    now = {"seed": 1, "optim": {"lr": 0.1, "total_steps": 8}, "model": {"a": {"b": 2, "c": 3}}}
+    groups = ["seed", "optim", "model"]
+    assert config_differences(saved, now, groups) == [
+        "optim.total_steps: checkpoint 4, now 8",
+        "model.a.b: checkpoint 1, now 2",
+        "model.a.c: checkpoint None, now 3",
+    ]
+    assert config_differences(saved, now, ["seed", "optim"], ignore=["optim.total_steps"]) == []
+    cfg = OmegaConf.create(now)
+    check_resume(cfg, {"config": saved}, "c.pt", ["seed", "optim"], ignore=["optim.total_steps"])
+    with pytest.raises(ConfigError, match=r"'c\.pt' was written with another config: model\.a\.b"):
+        check_resume(cfg, {"config": saved}, "c.pt", groups, ignore=["optim.total_steps"])
+
+
+def test_derived_seed_streams():
+    seeds = {derived_seed(0, i) for i in range(100)}
+    assert len(seeds) == 100 and all(0 <= s < 2**32 for s in seeds)
+    assert derived_seed(0, 0, 0) != derived_seed(0, 1, 0)  # ranks draw different minibatches
+    assert derived_seed(3, 5) == derived_seed(3, 5)
+    assert derived_seed(0, 1) != derived_seed(1, 0)
+
+
+def test_resolve_device():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("") == resolve_device(None)
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert resolve_device(None).type == expected
+
+
+def logger_cfg(backend):
+    return OmegaConf.create(
+        {"logger": {"backend": backend, "offline": True, "project": "p", "group": None}}
+    )
+
+
+def test_make_logger_csv_and_none(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert make_logger(logger_cfg(""), "PPO", "run", "ppo_logging") is None
+    logger = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging")
+    logger.log_scalar("train/loss", 1.5, step=3)
+    (exp,) = (tmp_path / "ppo_logging").iterdir()
+    assert exp.name.startswith("PPO_run_")
+    assert (exp / "scalars" / "train/loss.csv").read_text().split() == ["3,1.5"]
+
+
+def test_make_logger_wandb_runs_offline(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.chdir(tmp_path)
+    logger = make_logger(logger_cfg("wandb"), "BC", "run", "bc_logging")
+    logger.log_metrics({"train/loss_act": 1.0}, step=1)
+    logger.experiment.finish()
+    assert any(tmp_path.rglob("offline-run-*"))
+
+
+def test_eval_table_rows_per_split_and_baseline():
+    metrics = {}
+    for name, value in (("eval/id/", 1.0), ("eval/ood/", 0.0), ("eval/id/random/", 0.5)):
+        metrics |= {
+            name + "success_once": value,
+            name + "success_at_end": value,
+            name + "reward": 2 * value,
+            name + "episodes": 3,
+            name + "episode_length": 9.0,
+        }
+    lines = eval_table(metrics).splitlines()
+    assert lines[2:] == [
+        "| id | 1.000 | 1.000 | 2.000 | 3 |",
+        "| id/random | 0.500 | 0.500 | 1.000 | 3 |",
+        "| ood | 0.000 | 0.000 | 0.000 | 3 |",
+    ]
+
+
+def test_write_json_is_atomic_and_indented(tmp_path):
+    path = write_json(tmp_path / "a" / "summary.json", {"x": [1, 2]})
+    assert json.loads(path.read_text()) == {"x": [1, 2]}
+    assert path.read_text().endswith("}\n")
+    write_json(path, {"x": 3})
+    assert json.loads(path.read_text()) == {"x": 3}
+    assert [p.name for p in path.parent.iterdir()] == ["summary.json"]  # no temporary left
