@@ -1,0 +1,109 @@
+"""sbp_rl.mapping.config: the ``mapping`` group of the policy recipes -> grid, decoder, map files."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from sbp_rl.mapping.config import (
+    check_map_files,
+    encoder_identity,
+    grid_config,
+    make_decoder,
+    map_expect,
+    map_file_name,
+    map_path,
+)
+from sbp_rl.mapping.decoder_file import save_decoder
+from sbp_rl.mapping.map_file import save_map
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.runs import ConfigError
+
+
+def mapping(tmp_path, **decoder):
+    return OmegaConf.create(
+        {
+            "map_dir": str(tmp_path / "maps"),
+            "map_file": "{split}/scene_{scene_id:03d}.pt",
+            "grid": {
+                "bounds_min": [-0.4, -0.5, 0.0],
+                "bounds_max": [0.4, 0.5, 0.4],
+                "resolutions": [0.2, 0.1],
+                "features_per_level": 4,
+                "hashed": False,
+                "table_size": None,
+            },
+            "encoder": {"type": "oracle"},
+            "decoder": {"path": None, "seed": 0, "hidden_dim": 16, "num_layers": 2, **decoder},
+        }
+    )
+
+
+def test_grid_config_and_errors(tmp_path):
+    m = mapping(tmp_path)
+    grid = grid_config(m)
+    assert grid.resolutions == (0.2, 0.1) and grid.features_per_level == 4 and not grid.hashed
+    assert grid_config(OmegaConf.to_container(m)) == grid  # a plain dict works too
+    m.grid.bounds_min = [0.0, 0.0]
+    with pytest.raises(ConfigError, match="mapping.grid: bounds_min must be 3 finite numbers"):
+        grid_config(m)
+
+
+def test_encoder_identity_only_oracle(tmp_path):
+    name, dim = encoder_identity(mapping(tmp_path))
+    assert name.startswith("oracle-semantic/") and dim > 0
+    m = mapping(tmp_path)
+    m.encoder.type = "dinov2"
+    with pytest.raises(ConfigError, match="mapping.encoder.type must be 'oracle'.*'dinov2'"):
+        encoder_identity(m)
+
+
+def test_make_decoder_seeded_frozen_and_from_file(tmp_path):
+    m = mapping(tmp_path)
+    state = torch.random.get_rng_state()
+    a, b = make_decoder(m), make_decoder(m)
+    assert torch.equal(torch.random.get_rng_state(), state)  # the global RNG is left alone
+    assert a.fingerprint() == b.fingerprint() and not a.training
+    assert not any(p.requires_grad for p in a.parameters())
+    assert (a.in_dim, a.out_dim) == (8, encoder_identity(m)[1])
+    assert make_decoder(mapping(tmp_path, seed=1)).fingerprint() != a.fingerprint()
+
+    name, dim = encoder_identity(m)
+    other = LatentDecoder(8, dim, hidden_dim=12)
+    save_decoder(tmp_path / "dec.pt", other, encoder_name=name)
+    loaded = make_decoder(mapping(tmp_path, path=str(tmp_path / "dec.pt")))
+    assert loaded.fingerprint() == other.fingerprint() and not loaded.training
+    save_decoder(tmp_path / "foreign.pt", other, encoder_name="dinov2_vits14")
+    with pytest.raises(ConfigError, match="mapping.decoder.path: .*encoder_name"):
+        make_decoder(mapping(tmp_path, path=str(tmp_path / "foreign.pt")))
+    with pytest.raises(ConfigError, match="mapping.decoder.path: no decoder file"):
+        make_decoder(mapping(tmp_path, path=str(tmp_path / "none.pt")))
+
+
+def test_map_file_names(tmp_path):
+    m = mapping(tmp_path)
+    assert map_file_name(m, "ood", 7) == "ood/scene_007.pt"
+    assert map_file_name(m, None, None) == "train/scene_000.pt"
+    assert map_path(m, "train", 12) == tmp_path / "maps" / "train" / "scene_012.pt"
+
+
+def test_check_map_files(tmp_path):
+    m = mapping(tmp_path)
+    decoder = make_decoder(m)
+    name, dim = encoder_identity(m)
+    grid = HashGridMap.from_config(grid_config(m), num_maps=1)
+    grid.mark_observed(torch.tensor([[0.0, 0.0, 0.1]]))
+    paths = [map_path(m, "train", i) for i in range(5)]
+    for path in paths[:2]:
+        save_map(path, grid, encoder_name=name, embed_dim=dim, decoder=decoder)
+    expect = map_expect(m, decoder)
+    check_map_files(m, paths[:2], "train", expect)
+    with pytest.raises(ConfigError, match=r"scene_002\.pt.*scene_004\.pt'? \(3 of 5 scenes"):
+        check_map_files(m, paths, "train", expect)
+    with pytest.raises(ConfigError, match=r"and 1 more \(4 of 4 scenes of split 'ood'"):
+        check_map_files(m, [map_path(m, "ood", i) for i in range(4)], "ood", expect)
+    other = make_decoder(mapping(tmp_path, seed=5))
+    with pytest.raises(ConfigError, match="decoder_fingerprint"):
+        check_map_files(m, paths[:2], "train", map_expect(m, other))
