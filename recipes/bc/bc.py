@@ -35,25 +35,20 @@ def main(cfg: DictConfig) -> None:
     from torchrl._utils import timeit
     from utils import (
         METHODS,
-        ConfigError,
+        RESUME_GROUPS,
         check_config,
         check_env,
-        check_resume,
         eval_only_config,
         eval_splits,
-        eval_table,
         evaluate,
         init_distributed,
         load_demos,
         load_map_bank,
         make_bc_policy,
         make_eval_env,
-        make_logger,
         make_replay_buffer,
         parameter_digests,
         required_obs,
-        resolve_checkpoint,
-        step_seed,
         trainable,
     )
 
@@ -67,6 +62,15 @@ def main(cfg: DictConfig) -> None:
         set_rng_state,
     )
     from sbp_rl.modules.act import ACTLoss
+    from sbp_rl.runs import (
+        ConfigError,
+        check_resume,
+        derived_seed,
+        eval_table,
+        make_logger,
+        resolve_checkpoint,
+        resolve_device,
+    )
 
     # Checks first: a bad config fails here, before the data, a model or an env exists.
     eval_only = cfg.eval.checkpoint is not None
@@ -83,7 +87,7 @@ def main(cfg: DictConfig) -> None:
         resume_from = latest_checkpoint(cfg.checkpoint.dir) if cfg.checkpoint.resume else None
         saved = load_checkpoint(resume_from) if resume_from is not None else None
         if saved is not None:
-            check_resume(cfg, saved, resume_from)
+            check_resume(cfg, saved, resume_from, RESUME_GROUPS, ignore=["optim.total_steps"])
         elif cfg.checkpoint.resume:
             torchrl_logger.info(f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, afresh")
 
@@ -92,12 +96,7 @@ def main(cfg: DictConfig) -> None:
     torch.manual_seed(cfg.seed)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
-    if rank_device is not None:
-        device = rank_device
-    elif cfg.optim.device:
-        device = torch.device(cfg.optim.device)
-    else:
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = rank_device if rank_device is not None else resolve_device(cfg.optim.device)
 
     # Data (training) or the checkpoint's model dimensions (eval only)
     if eval_only:
@@ -123,7 +122,8 @@ def main(cfg: DictConfig) -> None:
             torchrl_logger.info(f"resumed from {resume_from} at step {step}")
         else:
             step = saved["step"]
-    logger = make_logger(cfg, logger_state) if lead else None
+    run_name = f"{cfg.logger.exp_name}_{cfg.env.env_id}_{cfg.model.method}"
+    logger = make_logger(cfg, "BC", run_name, "bc_logging", logger_state) if lead else None
 
     # Evaluation (first rank only): envs built on first use, the OOD map bank swapped in.
     eval_envs: dict = {}
@@ -205,7 +205,7 @@ def main(cfg: DictConfig) -> None:
     start, run_steps = time.perf_counter(), 0
     while step < total:
         # Each step's minibatch and dropout depend only on (seed, rank, step): resumes exactly.
-        seed = step_seed(cfg.seed, rank, step)
+        seed = derived_seed(cfg.seed, rank, step)
         generator.manual_seed(seed)
         torch.manual_seed(seed)
         with timeit("sampling"):

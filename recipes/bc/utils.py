@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
@@ -22,7 +21,16 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from sbp_rl import _keys
-from sbp_rl.checkpoint import latest_checkpoint
+from sbp_rl.envs.tasks.scene_splits import task_scene_ids as _task_scene_ids
+from sbp_rl.mapping.config import (
+    check_map_files,
+    grid_config,
+    make_decoder,
+    map_expect,
+    map_file_name,
+    map_path,
+)
+from sbp_rl.runs import ConfigError, nested_key, resolve_path
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before the data, a model or an env exists
@@ -44,34 +52,9 @@ EVAL_ONLY_GROUPS = ("eval", "logger", "seed", "hydra")
 """Command-line overrides that apply on top of a checkpoint's config in eval-only mode."""
 
 
-class ConfigError(ValueError):
-    """The recipe's config cannot work; the message names the key and what to change."""
-
-
-def nested_key(name: str) -> NestedKey:
-    """``"agent/qpos"`` -> ``("agent", "qpos")``; ``"observation"`` stays a string."""
-    parts = tuple(p for p in str(name).split("/") if p)
-    if not parts:
-        raise ConfigError(f"empty observation key {name!r}")
-    return parts[0] if len(parts) == 1 else parts
-
-
 def key_path(key: NestedKey) -> str:
     """``("agent", "qpos")`` -> ``"agent/qpos"`` (how the demo file names it)."""
     return key if isinstance(key, str) else "/".join(key)
-
-
-def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
-    """A checkpoint file, or the latest checkpoint of a folder; ``what`` names the config key."""
-    path = Path(to_absolute_path(str(path)))
-    if path.is_dir():
-        latest = latest_checkpoint(path)
-        if latest is None:
-            raise ConfigError(f"{what}: no checkpoint file in folder {str(path)!r}")
-        return latest
-    if not path.is_file():
-        raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
-    return path
 
 
 def uses_image(cfg: DictConfig) -> bool:
@@ -105,7 +88,7 @@ def demo_meta(cfg: DictConfig) -> tuple[Path, dict, dict[str, tuple[int, ...]]]:
         raise ConfigError(
             "data.path: set the demonstration file (.h5 of ManiSkill's RecordEpisode)"
         )
-    h5_path, json_path = trajectory_paths(Path(to_absolute_path(str(cfg.data.path))))
+    h5_path, json_path = trajectory_paths(resolve_path(str(cfg.data.path)))
     for path in (h5_path, json_path):
         if not path.is_file():
             raise ConfigError(f"data.path: no demonstration file {str(path)!r}")
@@ -192,7 +175,7 @@ def _check_demos(cfg: DictConfig) -> None:
                     f"data.path: episode {ep['episode_id']} is of scene {ep.get('scene_id')}, "
                     f"which mapping.scene_ids={list(cfg.mapping.scene_ids)} leaves out of the map bank"
                 )
-            expected = expected_map_file(cfg, ep.get("split"), ep.get("scene_id"))
+            expected = map_file_name(cfg.mapping, ep.get("split"), ep.get("scene_id"))
             if ep.get("split", cfg.env.split) != cfg.env.split:
                 raise ConfigError(
                     f"data.path: episode {ep['episode_id']} is of split {ep.get('split')!r}, "
@@ -205,12 +188,6 @@ def _check_demos(cfg: DictConfig) -> None:
                 )
 
 
-def expected_map_file(cfg: DictConfig, split: str | None, scene_id: int | None) -> str:
-    """The map file (relative to ``mapping.map_dir``) of one scene, from ``mapping.map_file``."""
-    split_name = split if split is not None else "train"
-    return cfg.mapping.map_file.format(split=split_name, scene_id=int(scene_id or 0))
-
-
 def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
     """Evaluation name -> task split: ``id`` is the training split, ``ood`` the novel one."""
     splits: dict[str, str | None] = {"id": cfg.env.split}
@@ -221,20 +198,15 @@ def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
 
 def task_scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
     """The scene ids an env of ``split`` can draw (``env.kwargs.scene_id`` fixes one)."""
-    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
-
     fixed = OmegaConf.select(cfg, "env.kwargs.scene_id", default=None)
     if fixed is not None:
         return [int(fixed)]
     name = split if split is not None else "train"
     try:
-        if cfg.env.env_id == "SequentialPickPlace-v1":
-            return list(range(TABLETOP_NUM_SCENES[name]))
-        if cfg.env.env_id == "OutOfViewPick-v1":
-            return [int(i) for i in ROOM_SPLITS[name]]
-    except KeyError as err:
+        ids = _task_scene_ids(cfg.env.env_id, name)
+    except ValueError as err:
         raise ConfigError(f"{cfg.env.env_id} has no scene split {name!r}") from err
-    return [0]
+    return [0] if ids is None else list(ids)
 
 
 def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
@@ -246,104 +218,13 @@ def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
 
 def map_files(cfg: DictConfig, split: str | None) -> dict[int, Path]:
     """``{scene_id: map file}`` of ``split``."""
-    folder = Path(to_absolute_path(str(cfg.mapping.map_dir)))
-    return {i: folder / expected_map_file(cfg, split, i) for i in scene_ids(cfg, split)}
-
-
-def grid_config(cfg: DictConfig):
-    """The :class:`~sbp_rl.modules.hash_grid.GridConfig` of ``mapping.grid``."""
-    from sbp_rl.modules.hash_grid import GridConfig
-
-    g = cfg.mapping.grid
-    try:
-        return GridConfig.from_dict(
-            {
-                "bounds_min": list(g.bounds_min),
-                "bounds_max": list(g.bounds_max),
-                "resolutions": list(g.resolutions),
-                "features_per_level": g.features_per_level,
-                "hashed": g.hashed,
-                "table_size": g.table_size,
-            }
-        )
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"mapping.grid: {err}") from err
-
-
-def encoder_identity(cfg: DictConfig) -> tuple[str, int]:
-    """Name and embedding size of the patch encoder the maps were fitted for (nothing loaded)."""
-    from sbp_rl.modules.text import TextEncoder
-
-    if cfg.mapping.encoder.type != "oracle":
-        raise ConfigError(
-            f"mapping.encoder.type must be 'oracle', got {cfg.mapping.encoder.type!r}"
-        )
-    text = TextEncoder()
-    return f"oracle-semantic/{text.name}", text.embed_dim
-
-
-def make_decoder(cfg: DictConfig) -> nn.Module:
-    """The frozen decoder of ``mapping.decoder``: a decoder file, else seeded random weights."""
-    from sbp_rl.mapping.decoder_file import DecoderFileError, load_decoder
-    from sbp_rl.modules.decoder import LatentDecoder
-
-    grid = grid_config(cfg)
-    name, embed_dim = encoder_identity(cfg)
-    d = cfg.mapping.decoder
-    latent_dim = grid.features_per_level * len(grid.resolutions)
-    if d.path is None:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(d.seed)
-            decoder = LatentDecoder(latent_dim, embed_dim, d.hidden_dim, d.num_layers)
-    else:
-        path = Path(to_absolute_path(str(d.path)))
-        expect = {"in_dim": latent_dim, "out_dim": embed_dim, "encoder_name": name}
-        try:
-            decoder = load_decoder(path, expect=expect)
-        except FileNotFoundError as err:
-            raise ConfigError(f"mapping.decoder.path: no decoder file at {str(path)!r}") from err
-        except DecoderFileError as err:
-            raise ConfigError(
-                f"mapping.decoder.path: {err} (expected from mapping.grid and mapping.encoder)"
-            ) from err
-    decoder.requires_grad_(False)
-    return decoder.eval()
-
-
-def map_expect(cfg: DictConfig, decoder: nn.Module) -> dict[str, Any]:
-    """What every map file must match: the grid, the encoder and the decoder's fingerprint."""
-    name, embed_dim = encoder_identity(cfg)
-    return {
-        **grid_config(cfg).to_dict(),
-        "encoder_name": name,
-        "embed_dim": embed_dim,
-        "decoder_fingerprint": decoder.fingerprint(),
-    }
+    return {i: map_path(cfg.mapping, split, i) for i in scene_ids(cfg, split)}
 
 
 def _check_maps(cfg: DictConfig, decoder: nn.Module, splits: Sequence[str | None]) -> None:
-    from sbp_rl.mapping.map_file import MapFileError, load_map
-
-    expect = map_expect(cfg, decoder)
+    expect = map_expect(cfg.mapping, decoder)
     for split in dict.fromkeys(splits):
-        paths = list(map_files(cfg, split).values())
-        missing = [p for p in paths if not p.is_file()]
-        if missing:
-            shown = ", ".join(repr(str(p)) for p in missing[:3])
-            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
-            raise ConfigError(
-                f"mapping.map_dir: missing map file {shown}{more} ({len(missing)} of {len(paths)} "
-                f"scenes of split {split or 'train'!r}; files follow mapping.map_file="
-                f"{cfg.mapping.map_file!r})"
-            )
-        for path in paths:
-            try:
-                load_map(path, expect=expect)
-            except MapFileError as err:
-                raise ConfigError(
-                    f"mapping.map_dir: {err} (the grid comes from mapping.grid, the decoder from "
-                    "mapping.decoder, the encoder from mapping.encoder)"
-                ) from err
+        check_map_files(cfg.mapping, map_files(cfg, split).values(), split, expect)
 
 
 def check_config(cfg: DictConfig, *, train: bool = True) -> None:
@@ -400,8 +281,8 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
     if m.method == "map_bc":
         if cfg.mapping.map_dir is None:
             raise ConfigError("model.method=map_bc reads offline maps: set mapping.map_dir")
-        grid_config(cfg)
-        decoder = make_decoder(cfg)
+        grid_config(cfg.mapping)
+        decoder = make_decoder(cfg.mapping)
         splits = [cfg.env.split]
         if evaluates(cfg):
             splits += list(eval_splits(cfg).values())
@@ -421,32 +302,6 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
 def evaluates(cfg: DictConfig) -> bool:
     """Whether this run evaluates at all."""
     return bool(cfg.eval.at_end or cfg.eval.interval_steps or cfg.eval.checkpoint)
-
-
-def check_resume(cfg: DictConfig, saved: Mapping[str, Any], path: Path) -> None:
-    """Raise :class:`ConfigError` if ``cfg`` differs from the checkpoint's config where it matters."""
-    now = OmegaConf.to_container(cfg, resolve=True)
-    diffs = []
-
-    def walk(a: Any, b: Any, prefix: str) -> None:
-        if isinstance(a, dict) and isinstance(b, dict):
-            for k in sorted(set(a) | set(b)):
-                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
-        elif a != b:
-            diffs.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
-
-    for group in RESUME_GROUPS:
-        if group == "optim":  # the step budget may grow
-            a = {k: v for k, v in saved["config"]["optim"].items() if k != "total_steps"}
-            b = {k: v for k, v in now["optim"].items() if k != "total_steps"}
-            walk(a, b, group)
-            continue
-        walk(saved["config"].get(group), now.get(group), group)
-    if diffs:
-        raise ConfigError(
-            f"checkpoint.resume=true: {str(path)!r} was written with another config: "
-            + "; ".join(diffs)
-        )
 
 
 def eval_only_config(cfg: DictConfig, saved_config: Mapping[str, Any], overrides: Sequence[str]):
@@ -517,11 +372,6 @@ def make_replay_buffer(samples: TensorDictBase, batch_size: int, generator: torc
     return rb
 
 
-def step_seed(seed: int, rank: int, step: int) -> int:
-    """The seed of one optimisation step on one rank (independent streams; resumes exactly)."""
-    return int(np.random.SeedSequence([int(seed), int(rank), int(step)]).generate_state(1)[0])
-
-
 # ------------------------------------------------------------------------------------------------
 # Map bank: the offline maps of one split, indexed by scene id
 # ------------------------------------------------------------------------------------------------
@@ -567,8 +417,8 @@ class MapBankToken(TensorDictModuleBase):
         from sbp_rl.mapping.map_file import load_map
         from sbp_rl.modules.hash_grid import HashGridMap
 
-        grid = HashGridMap.from_config(grid_config(cfg), num_maps=1)
-        expect = map_expect(cfg, self.encoder.decoder)
+        grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
+        expect = map_expect(cfg.mapping, self.encoder.decoder)
         coords = grid.vertex_coords(-1)
         files = map_files(cfg, split)
         latents, points = [], []
@@ -732,7 +582,7 @@ def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
     from sbp_rl.modules.point_transformer import PointTransformerAggregator
 
     token = cfg.model.map_token
-    decoder = make_decoder(cfg).to(device)
+    decoder = make_decoder(cfg.mapping).to(device)
     k = decoder.out_dim
     if token.aggregator == "pointnet":
         agg = PointNetAggregator(
@@ -875,45 +725,9 @@ def evaluate(
     }
 
 
-def eval_table(stats: Mapping[str, float]) -> str:
-    """A markdown table of ``eval/{name}[/random]/{metric}`` entries."""
-    rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in stats})
-    lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
-    for row in rows:
-        name, _, rnd = row.partition("/")
-        p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
-        lines.append(
-            f"| {row} | {stats[p + 'success_once']:.3f} | {stats[p + 'success_at_end']:.3f} "
-            f"| {stats[p + 'reward']:.3f} | {stats[p + 'episodes']} |"
-        )
-    return "\n".join(lines)
-
-
 # ------------------------------------------------------------------------------------------------
 # Run outputs and distribution
 # ------------------------------------------------------------------------------------------------
-
-
-def make_logger(cfg: DictConfig, state: Mapping[str, Any] | None = None):
-    """The TorchRL logger of ``logger.backend`` (``None`` when empty); ``state`` resumes one."""
-    from torchrl.record.loggers import generate_exp_name, get_logger
-
-    if not cfg.logger.backend:
-        return None
-    name = generate_exp_name("BC", f"{cfg.logger.exp_name}_{cfg.env.env_id}_{cfg.model.method}")
-    wandb_kwargs = {
-        "offline": cfg.logger.offline,
-        "project": cfg.logger.project,
-        "group": cfg.logger.group,
-        "config": OmegaConf.to_container(cfg, resolve=True),
-    }
-    return get_logger(
-        cfg.logger.backend,
-        logger_name="bc_logging",
-        experiment_name=name,
-        state_dict=state,
-        wandb_kwargs=wandb_kwargs,
-    )
 
 
 def init_distributed() -> tuple[int, int, torch.device | None]:

@@ -34,25 +34,21 @@ def main(cfg: DictConfig) -> None:
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
     from utils import (
-        batch_seed,
+        RESUME_GROUPS,
         behaviour_log_ratio,
         check_config,
-        check_resume,
         env_factory,
         episode_stats,
         eval_only_config,
         eval_splits,
-        eval_table,
         evaluate,
         load_eval_checkpoint,
         load_stage1,
         make_collector,
-        make_logger,
         make_ppo_models,
         random_policy,
         ray_session,
         reseed,
-        resolve_checkpoint,
         shared_text_encoder,
         trainable,
         write_eval_json,
@@ -66,6 +62,14 @@ def main(cfg: DictConfig) -> None:
         rng_state,
         save_checkpoint,
         set_rng_state,
+    )
+    from sbp_rl.runs import (
+        check_resume,
+        derived_seed,
+        eval_table,
+        make_logger,
+        resolve_checkpoint,
+        resolve_device,
     )
 
     # Evaluation only: the run is the checkpoint's own config, with eval/logger/seed overrides.
@@ -88,7 +92,7 @@ def main(cfg: DictConfig) -> None:
     resume_from = latest_checkpoint(cfg.checkpoint.dir) if resume else None
     saved = load_checkpoint(resume_from) if resume_from is not None else None
     if saved is not None:
-        check_resume(cfg, saved, resume_from)
+        check_resume(cfg, saved, resume_from, RESUME_GROUPS)
     elif resume:
         torchrl_logger.info(
             f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, starting afresh"
@@ -97,10 +101,7 @@ def main(cfg: DictConfig) -> None:
     torch.manual_seed(cfg.seed)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
-    if cfg.optim.device:
-        device = torch.device(cfg.optim.device)
-    else:
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = resolve_device(cfg.optim.device)
     policy_device = torch.device(cfg.collector.device) if cfg.collector.device else None
 
     # Envs of the main process: evaluation on each split ("id" also gives the specs).
@@ -151,7 +152,8 @@ def main(cfg: DictConfig) -> None:
     if evaluated is not None:
         parts.load_state_dict(evaluated["model"])
         collected_frames = evaluated["collected_frames"]
-    logger = make_logger(cfg, logger_state)
+    run_name = f"{cfg.logger.exp_name}_{cfg.env.env_id}_stage{cfg.curriculum.stage}"
+    logger = make_logger(cfg, "PPO", run_name, "ppo_logging", logger_state)
 
     total_frames = cfg.collector.total_frames
     frames_per_batch = cfg.collector.frames_per_batch
@@ -206,7 +208,7 @@ def main(cfg: DictConfig) -> None:
             collector = make_collector(cfg, actor, remaining, policy_device, device, text_encoder)
             cleanup.callback(collector.shutdown)
             if cfg.collector.reseed_each_batch:
-                reseed(collector, batch_seed(cfg.seed, iteration), backend)
+                reseed(collector, derived_seed(cfg.seed, iteration), backend)
             pbar = tqdm.tqdm(
                 total=total_frames, initial=collected_frames, disable=not cfg.logger.progress_bar
             )
@@ -301,7 +303,7 @@ def main(cfg: DictConfig) -> None:
                 if last or iteration % cfg.checkpoint.interval == 0:
                     save(final=last)
                 if not last and reseed_each_batch:
-                    reseed(collector, batch_seed(cfg.seed, iteration), backend)
+                    reseed(collector, derived_seed(cfg.seed, iteration), backend)
             pbar.close()
             torchrl_logger.info(
                 f"{run_frames} frames in {time.perf_counter() - start:.1f} s "

@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
@@ -38,7 +37,16 @@ from torchrl.envs import (
 )
 
 from sbp_rl import _keys
-from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.checkpoint import load_checkpoint
+from sbp_rl.envs.tasks.scene_splits import task_scene_ids
+from sbp_rl.mapping.config import (
+    check_map_files,
+    grid_config,
+    make_decoder,
+    map_expect,
+    map_file_name,
+)
+from sbp_rl.runs import ConfigError, nested_key, resolve_checkpoint, resolve_path
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before an env, a model or a worker exists
@@ -51,32 +59,13 @@ RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim
 """Config groups that must not change when a run resumes (the total frame count may)."""
 
 
-class ConfigError(ValueError):
-    """The recipe's config cannot work; the message names the key and what to change."""
-
-
-def nested_key(name: str) -> NestedKey:
-    """``"agent/qpos"`` -> ``("agent", "qpos")``; ``"observation"`` stays a string."""
-    parts = tuple(p for p in str(name).split("/") if p)
-    if not parts:
-        raise ConfigError(f"empty observation key {name!r}")
-    return parts[0] if len(parts) == 1 else parts
-
-
 def _scene_ids_of_task(env_id: str, split: str) -> list[int] | None:
     """The scene ids of ``split`` for sbp-rl's tasks; ``None`` for a task without scene ids."""
-    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
-
-    table: dict[str, Callable[[str], Sequence[int]]] = {
-        "SequentialPickPlace-v1": lambda s: range(TABLETOP_NUM_SCENES[s]),
-        "OutOfViewPick-v1": lambda s: ROOM_SPLITS[s],
-    }
-    if env_id not in table:
-        return None
     try:
-        return [int(i) for i in table[env_id](split)]
-    except KeyError as err:
+        ids = task_scene_ids(env_id, split)
+    except ValueError as err:
         raise ConfigError(f"{env_id} has no scene split {split!r}") from err
+    return None if ids is None else list(ids)
 
 
 def shared_text_encoder(cfg: DictConfig) -> Any:
@@ -109,7 +98,7 @@ def map_priors(cfg: DictConfig, split: str | None) -> str | dict[int, str] | Non
     m = cfg.mapping
     if m.mode == "none" or m.map_dir is None:
         return None
-    folder = Path(to_absolute_path(m.map_dir))
+    folder = resolve_path(m.map_dir)
     split_name = split if split is not None else "train"
     ids = list(m.scene_ids) if m.scene_ids is not None else None
     fixed = OmegaConf.select(cfg, "env.kwargs.scene_id", default=None)
@@ -119,122 +108,16 @@ def map_priors(cfg: DictConfig, split: str | None) -> str | dict[int, str] | Non
     if ids is None:
         ids = _scene_ids_of_task(cfg.env.env_id, split_name)
     if not per_scene:
-        return str(folder / m.map_file.format(split=split_name, scene_id=0))
-    return {int(i): str(folder / m.map_file.format(split=split_name, scene_id=int(i))) for i in ids}
-
-
-def grid_config(cfg: DictConfig):
-    """The :class:`~sbp_rl.modules.hash_grid.GridConfig` of ``mapping.grid``."""
-    from sbp_rl.modules.hash_grid import GridConfig
-
-    g = cfg.mapping.grid
-    try:
-        return GridConfig.from_dict(
-            {
-                "bounds_min": list(g.bounds_min),
-                "bounds_max": list(g.bounds_max),
-                "resolutions": list(g.resolutions),
-                "features_per_level": g.features_per_level,
-                "hashed": g.hashed,
-                "table_size": g.table_size,
-            }
-        )
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"mapping.grid: {err}") from err
-
-
-def encoder_identity(cfg: DictConfig) -> tuple[str, int]:
-    """Name and embedding size of the patch encoder of ``mapping.encoder`` (nothing is loaded)."""
-    from sbp_rl.modules.text import TextEncoder
-
-    if cfg.mapping.encoder.type != "oracle":
-        raise ConfigError(
-            f"mapping.encoder.type must be 'oracle' (the only encoder that needs no image model "
-            f"weights), got {cfg.mapping.encoder.type!r}"
-        )
-    text = TextEncoder()
-    return f"oracle-semantic/{text.name}", text.embed_dim
-
-
-def make_decoder(cfg: DictConfig) -> nn.Module:
-    """The frozen decoder ``D_theta``: from the decoder file ``mapping.decoder.path``, else seeded
-    random weights (``mapping.decoder.seed``), so that every process builds the same weights.
-
-    A decoder file (:func:`sbp_rl.mapping.decoder_file.save_decoder`) must decode latents of this
-    grid's size (``levels * features_per_level`` of ``mapping.grid``) into this encoder's space
-    (``mapping.encoder``); its own architecture replaces ``mapping.decoder.hidden_dim`` /
-    ``num_layers``. Whether the maps were fitted with it is checked by fingerprint.
-    """
-    from sbp_rl.mapping.decoder_file import DecoderFileError, load_decoder
-    from sbp_rl.modules.decoder import LatentDecoder
-
-    grid = grid_config(cfg)
-    name, embed_dim = encoder_identity(cfg)
-    d = cfg.mapping.decoder
-    latent_dim = grid.features_per_level * len(grid.resolutions)
-    if d.path is None:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(d.seed)
-            decoder = LatentDecoder(latent_dim, embed_dim, d.hidden_dim, d.num_layers)
-    else:
-        path = Path(to_absolute_path(d.path))
-        expect = {"in_dim": latent_dim, "out_dim": embed_dim, "encoder_name": name}
-        try:
-            decoder = load_decoder(path, expect=expect)
-        except FileNotFoundError as err:
-            raise ConfigError(f"mapping.decoder.path: no decoder file at {str(path)!r}") from err
-        except DecoderFileError as err:
-            raise ConfigError(
-                f"mapping.decoder.path: {err} (expected from mapping.grid and mapping.encoder)"
-            ) from err
-    decoder.requires_grad_(False)
-    return decoder.eval()
+        return str(folder / map_file_name(m, split_name, 0))
+    return {int(i): str(folder / map_file_name(m, split_name, i)) for i in ids}
 
 
 def _check_maps(cfg: DictConfig, decoder: nn.Module) -> None:
-    from sbp_rl.mapping.map_file import MapFileError, load_map
-
-    grid = grid_config(cfg)
-    name, embed_dim = encoder_identity(cfg)
-    expect = {
-        **grid.to_dict(),
-        "encoder_name": name,
-        "embed_dim": embed_dim,
-        "decoder_fingerprint": decoder.fingerprint(),
-    }
+    expect = map_expect(cfg.mapping, decoder)
     for split in dict.fromkeys(eval_splits(cfg).values()):
         priors = map_priors(cfg, split)
         paths = [priors] if isinstance(priors, str) else list((priors or {}).values())
-        missing = [p for p in paths if not Path(p).is_file()]
-        if missing:
-            shown = ", ".join(repr(p) for p in missing[:3])
-            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
-            raise ConfigError(
-                f"mapping.map_dir: missing map file {shown}{more} ({len(missing)} of {len(paths)} "
-                f"scenes of split {split or 'train'!r}; files follow mapping.map_file="
-                f"{cfg.mapping.map_file!r})"
-            )
-        for path in paths:
-            try:
-                load_map(path, expect=expect)
-            except MapFileError as err:
-                raise ConfigError(
-                    f"mapping.map_dir: {err} (the grid comes from mapping.grid, the decoder from "
-                    "mapping.decoder, the encoder from mapping.encoder)"
-                ) from err
-
-
-def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
-    """A checkpoint file, or the latest checkpoint of a folder; ``what`` names the config key."""
-    path = Path(to_absolute_path(str(path)))
-    if path.is_dir():
-        latest = latest_checkpoint(path)
-        if latest is None:
-            raise ConfigError(f"{what}: no checkpoint file in folder {str(path)!r}")
-        return latest
-    if not path.is_file():
-        raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
-    return path
+        check_map_files(cfg.mapping, paths, split, expect)
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -328,31 +211,10 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
         raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
     if m.mode != "none":
-        grid_config(cfg)
-        decoder = make_decoder(cfg)
+        grid_config(cfg.mapping)
+        decoder = make_decoder(cfg.mapping)
         if m.map_dir is not None:
             _check_maps(cfg, decoder)
-
-
-def check_resume(cfg: DictConfig, saved: Mapping[str, Any], path: Path) -> None:
-    """Raise :class:`ConfigError` if ``cfg`` differs from the checkpoint's config where it matters."""
-    now = OmegaConf.to_container(cfg, resolve=True)
-    diffs = []
-
-    def walk(a: Any, b: Any, prefix: str) -> None:
-        if isinstance(a, dict) and isinstance(b, dict):
-            for k in sorted(set(a) | set(b)):
-                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
-        elif a != b:
-            diffs.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
-
-    for group in RESUME_GROUPS:
-        walk(saved["config"].get(group), now.get(group), group)
-    if diffs:
-        raise ConfigError(
-            f"checkpoint.resume=true: {str(path)!r} was written with another config: "
-            + "; ".join(diffs)
-        )
 
 
 EVAL_OVERRIDES = ("eval", "logger", "seed")
@@ -514,7 +376,6 @@ def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
     from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
     from sbp_rl.transforms import LatentMapTransform
 
-    cfg = OmegaConf.create({"mapping": dict(cfg_mapping)})
     if isinstance(priors, dict):
         scene_key = next((k for k in (_keys.SCENE_ID, "scene_id") if k in observation_keys), None)
         if scene_key is None:
@@ -535,8 +396,8 @@ def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
             text_encoder=text_encoder,
         )
     return LatentMapTransform(
-        grid_config(cfg),
-        make_decoder(cfg),
+        grid_config(cfg_mapping),
+        make_decoder(cfg_mapping),
         encoder,
         cameras=base.camera_names,
         update_every=cfg_mapping["update_every"],
@@ -648,7 +509,7 @@ def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
     from sbp_rl.modules.point_transformer import PointTransformerAggregator
 
     token = cfg.model.map_token
-    decoder = make_decoder(cfg).to(device)
+    decoder = make_decoder(cfg.mapping).to(device)
     k = decoder.out_dim
     if token.aggregator == "pointnet":
         agg = PointNetAggregator(
@@ -831,11 +692,6 @@ def behaviour_log_ratio(actor: nn.Module, batch: TensorDictBase) -> float:
     return (log_prob - batch["action_log_prob"]).abs().mean().item()
 
 
-def batch_seed(seed: int, iteration: int) -> int:
-    """The env / exploration seed of batch ``iteration`` (independent streams per batch)."""
-    return int(np.random.SeedSequence([int(seed), int(iteration)]).generate_state(1)[0])
-
-
 def reseed(collector, seed: int, backend: str) -> None:
     """Reseed every env of the collector and the exploration noise, then reset the envs."""
     torch.manual_seed(seed)
@@ -930,30 +786,6 @@ def random_policy(env: EnvBase) -> Callable[[TensorDictBase], TensorDictBase]:
 # ------------------------------------------------------------------------------------------------
 
 
-def make_logger(cfg: DictConfig, state: Mapping[str, Any] | None = None):
-    """The TorchRL logger of ``logger.backend`` (``None`` when empty); ``state`` resumes one."""
-    from torchrl.record.loggers import generate_exp_name, get_logger
-
-    if not cfg.logger.backend:
-        return None
-    name = generate_exp_name(
-        "PPO", f"{cfg.logger.exp_name}_{cfg.env.env_id}_stage{cfg.curriculum.stage}"
-    )
-    wandb_kwargs = {
-        "offline": cfg.logger.offline,
-        "project": cfg.logger.project,
-        "group": cfg.logger.group,
-        "config": OmegaConf.to_container(cfg, resolve=True),
-    }
-    return get_logger(
-        cfg.logger.backend,
-        logger_name="ppo_logging",
-        experiment_name=name,
-        state_dict=state,
-        wandb_kwargs=wandb_kwargs,
-    )
-
-
 EVAL_METRICS = ("success_once", "success_at_end", "reward", "episodes")
 """The metrics of ``eval.json`` (one per split, and per split for the random baseline)."""
 
@@ -988,20 +820,6 @@ def write_eval_json(
     summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
     text = json.dumps(summary, indent=2)
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
-
-
-def eval_table(metrics: Mapping[str, float]) -> str:
-    """The evaluation as a markdown table: one row per split (and random baseline)."""
-    rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in metrics})
-    lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
-    for row in rows:
-        name, _, rnd = row.partition("/")
-        p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
-        lines.append(
-            f"| {row} | {metrics[p + 'success_once']:.3f} | {metrics[p + 'success_at_end']:.3f} "
-            f"| {metrics[p + 'reward']:.3f} | {metrics[p + 'episodes']} |"
-        )
-    return "\n".join(lines)
 
 
 def episode_stats(data: TensorDictBase) -> dict[str, float]:

@@ -8,12 +8,8 @@ Recipe runs are subprocesses with tiny overrides (TorchRL's recipe smoke-test pa
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -22,27 +18,20 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
 from sbp_rl.mapping.map_file import save_map
 from sbp_rl.modules.hash_grid import HashGridMap
+from tests.recipes import recipe_helpers
+from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, recipe_dir, run_script
 
 pytestmark = pytest.mark.maniskill
 
-ROOT = Path(__file__).resolve().parents[2]
-RECIPE_DIR = ROOT / "recipes" / "bc"
-RECIPE = RECIPE_DIR / "bc.py"
+RECIPE_DIR = recipe_dir("bc")
 STEPS = 8
 """Steps of each recorded episode."""
 
-GRID = [
-    "mapping.grid.bounds_min=[-0.4,-0.5,0.0]",
-    "mapping.grid.bounds_max=[0.4,0.5,0.4]",
-    "mapping.grid.resolutions=[0.2]",
-    "mapping.grid.features_per_level=4",
-    "mapping.decoder.hidden_dim=16",
-    "mapping.decoder.num_layers=2",
-]
 TINY = [
-    *GRID,
+    *TINY_MAPPING,
     "env.camera_size=32",
     f"env.max_episode_steps={STEPS}",
     "model.image.out_dim=16",
@@ -77,15 +66,11 @@ TINY = [
 
 
 def load_utils():
-    spec = importlib.util.spec_from_file_location("bc_recipe_utils", RECIPE_DIR / "utils.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return recipe_helpers.load_utils("bc")
 
 
 def tiny_cfg(demos, *overrides: str):
-    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
-        return compose("config", overrides=[*TINY, *demos.overrides, *overrides])
+    return compose_config("bc", [*TINY, *demos.overrides, *overrides])
 
 
 class Demos:
@@ -128,9 +113,9 @@ def _record(root: Path) -> None:
 
 def write_maps(utils, cfg, folder: Path, decoder=None) -> None:
     """A small map per scene of both splits, a few observed vertices each (more in odd scenes)."""
-    grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
-    name, dim = utils.encoder_identity(cfg)
-    decoder = utils.make_decoder(cfg) if decoder is None else decoder
+    grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
+    name, dim = encoder_identity(cfg.mapping)
+    decoder = make_decoder(cfg.mapping) if decoder is None else decoder
     lo, size = torch.tensor([-0.4, -0.5, 0.0]), torch.tensor([0.8, 1.0, 0.4])
     for split, count in (("train", 100), ("ood", 20)):
         for scene in range(count):
@@ -151,20 +136,11 @@ def demos(tmp_path_factory) -> Demos:
 
 
 def run_recipe(demos, run_dir: Path, *overrides: str, torchrun: bool = False):
-    launcher = [sys.executable]
+    launcher = []
     if torchrun:
         launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
-    proc = subprocess.run(
-        [*launcher, str(RECIPE), f"hydra.run.dir={run_dir}", *TINY, *demos.overrides, *overrides],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, "HYDRA_FULL_ERROR": "1", "OMP_NUM_THREADS": "1"},
-        timeout=300,
-    )
-    if proc.returncode != 0:
-        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
-    return proc
+    overrides = (*TINY, *demos.overrides, *overrides)
+    return run_script("bc", run_dir, overrides, launcher=launcher, env={"OMP_NUM_THREADS": "1"})
 
 
 def csv_rows(run_dir: Path, metric: str) -> list[str]:
@@ -268,7 +244,7 @@ def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
     cfg = tiny_cfg(demos)
     parts, _ = utils.make_bc_policy(cfg, {"action": 8, "proprio": 18}, "hand_camera", "cpu")
     bank = parts["map_token"]
-    grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
+    grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
     scenes = torch.tensor([1, 0, 1])
     for split in ("train", "ood"):
         utils.load_map_bank(parts, cfg, split)
@@ -336,8 +312,8 @@ def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):
     assert state["world_size"] == 2 and state["final"] and state["step"] == 4
     digests = state["param_digests"]
     assert len(digests) == 2 and digests[0] == digests[1], proc.stderr[-2000:]
-    # the ranks drew different minibatches, so equal parameters mean the gradients were averaged
-    assert load_utils().step_seed(0, 0, 0) != load_utils().step_seed(0, 1, 0)
+    # the ranks drew different minibatches (seeds derived from (seed, rank, step), see
+    # tests/test_runs.py), so equal parameters mean the gradients were averaged
 
 
 def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos):
@@ -348,13 +324,3 @@ def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos
     cfg = utils.eval_only_config(now, utils.OmegaConf.to_container(saved), overrides)
     assert list(cfg.eval.seeds) == [7, 8] and cfg.seed == 3 and not cfg.logger.backend
     assert cfg.model.act.d_model == 24 and cfg.model.method == "uplifted"
-
-
-def test_wandb_logger_runs_offline(demos, tmp_path, monkeypatch):
-    pytest.importorskip("wandb")
-    utils = load_utils()
-    monkeypatch.chdir(tmp_path)
-    logger = utils.make_logger(tiny_cfg(demos, "logger.backend=wandb", "logger.offline=true"))
-    logger.log_metrics({"train/loss_act": 1.0}, step=1)
-    logger.experiment.finish()
-    assert any(tmp_path.rglob("offline-run-*"))

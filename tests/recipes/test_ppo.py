@@ -8,29 +8,25 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
 from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.mapping.map_file import save_map
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
+from tests.recipes import recipe_helpers
+from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, run_script
 
 pytestmark = pytest.mark.maniskill
-
-ROOT = Path(__file__).resolve().parents[2]
-RECIPE_DIR = ROOT / "recipes" / "ppo"
-RECIPE = RECIPE_DIR / "ppo.py"
 
 TINY = [
     "env.env_id=SequentialPickPlace-v1",
@@ -48,12 +44,7 @@ TINY = [
     "model.map_token.pointnet.out_dim=16",
     "model.map_token.num_heads=2",
     "model.task_embedding.dim=4",
-    "mapping.grid.bounds_min=[-0.4,-0.5,0.0]",
-    "mapping.grid.bounds_max=[0.4,0.5,0.4]",
-    "mapping.grid.resolutions=[0.2]",
-    "mapping.grid.features_per_level=4",
-    "mapping.decoder.hidden_dim=16",
-    "mapping.decoder.num_layers=2",
+    *TINY_MAPPING,
     "mapping.steps_per_update=2",
     "mapping.update_every=5",
     "mapping.encoder.patch_size=16",
@@ -70,44 +61,25 @@ EVAL = ["eval.at_end=true", "eval.seeds=[7]", "eval.episodes_per_seed=1"]
 def run_recipe(
     run_dir: Path, *overrides: str, check: bool = True, tiny: bool = True, env: dict | None = None
 ) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(RECIPE),
-            f"hydra.run.dir={run_dir}",
-            *(TINY if tiny else []),
-            *overrides,
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, "HYDRA_FULL_ERROR": "1", **(env or {})},
-        timeout=300,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
-    return proc
+    overrides = (*(TINY if tiny else []), *overrides)
+    return run_script("ppo", run_dir, overrides, env=env, check=check)
 
 
 def load_utils():
-    spec = importlib.util.spec_from_file_location("ppo_recipe_utils", RECIPE_DIR / "utils.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return recipe_helpers.load_utils("ppo")
 
 
 def tiny_cfg(*overrides: str):
-    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
-        return compose("config", overrides=[*TINY, *overrides])
+    return compose_config("ppo", [*TINY, *overrides])
 
 
 def write_maps(utils, cfg, root: Path, decoder=None) -> None:
     """One small prior map file per train and OOD scene, fitted to ``decoder`` (default: the config's)."""
-    grid = HashGridMap.from_config(utils.grid_config(cfg), num_maps=1)
+    grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
     grid.mark_observed(torch.tensor([[0.0, 0.0, 0.05], [0.1, 0.2, 0.1]]))
-    name, dim = utils.encoder_identity(cfg)
+    name, dim = encoder_identity(cfg.mapping)
     sparse = grid.export_sparse(0)
-    decoder = utils.make_decoder(cfg) if decoder is None else decoder
+    decoder = make_decoder(cfg.mapping) if decoder is None else decoder
     for split, n in (("train", 100), ("ood", 20)):
         for i in range(n):
             path = root / split / f"scene_{i:03d}.pt"
@@ -354,7 +326,7 @@ def test_config_errors_name_the_problem(tmp_path):
     other = LatentDecoder(4, 384, hidden_dim=16, num_layers=2)
     write_maps(utils, tiny_cfg(), maps, decoder=other)
     (tmp_path / "stage1.pt").write_bytes(b"")
-    name, _ = utils.encoder_identity(tiny_cfg())
+    name, _ = encoder_identity(tiny_cfg().mapping)
     save_decoder(tmp_path / "decoder.pt", other, encoder_name=name)
     save_decoder(tmp_path / "foreign.pt", other, encoder_name="dinov2_vits14")
     offline = [

@@ -1,0 +1,80 @@
+"""Helpers of the recipe tests: load a recipe's ``utils.py``, compose its config, run its script."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import ModuleType
+
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository root (the recipes run from there)."""
+
+TINY_MAPPING = [
+    "mapping.grid.bounds_min=[-0.4,-0.5,0.0]",
+    "mapping.grid.bounds_max=[0.4,0.5,0.4]",
+    "mapping.grid.resolutions=[0.2]",
+    "mapping.grid.features_per_level=4",
+    "mapping.decoder.hidden_dim=16",
+    "mapping.decoder.num_layers=2",
+]
+"""A one-level grid over SequentialPickPlace's table and a small decoder (the ppo / bc ``mapping``)."""
+
+
+def recipe_dir(recipe: str) -> Path:
+    """``recipes/<recipe>`` of this repository."""
+    return ROOT / "recipes" / recipe
+
+
+def load_module(name: str, path: Path) -> ModuleType:
+    """Import the file ``path`` as module ``name`` (registered in ``sys.modules``: dataclasses
+    and pickling look their module up there)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def load_utils(recipe: str) -> ModuleType:
+    """The ``utils.py`` of ``recipes/<recipe>``, as module ``<recipe>_recipe_utils``."""
+    return load_module(f"{recipe}_recipe_utils", recipe_dir(recipe) / "utils.py")
+
+
+def compose_config(recipe: str, overrides: Sequence[str]) -> DictConfig:
+    """The recipe's ``config.yaml`` composed with ``overrides`` (as its command line would)."""
+    with initialize_config_dir(str(recipe_dir(recipe)), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def run_script(
+    recipe: str,
+    run_dir: Path,
+    overrides: Sequence[str],
+    *,
+    launcher: Sequence[str] = (),
+    env: Mapping[str, str] | None = None,
+    check: bool = True,
+    timeout: float = 300,
+) -> subprocess.CompletedProcess:
+    """Run ``python recipes/<recipe>/<recipe>.py hydra.run.dir=<run_dir> <overrides>`` from the
+    repository root with ``HYDRA_FULL_ERROR=1`` (``launcher`` goes after the interpreter, e.g.
+    ``-m torch.distributed.run ...``); with ``check`` a failed run raises, showing its stderr."""
+    script = recipe_dir(recipe) / f"{recipe}.py"
+    proc = subprocess.run(
+        [sys.executable, *launcher, str(script), f"hydra.run.dir={run_dir}", *overrides],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "HYDRA_FULL_ERROR": "1", **(env or {})},
+        timeout=timeout,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return proc
