@@ -27,10 +27,7 @@ from utils import (
     make_env,
     object_names,
     reset_scene,
-    resolve_device,
-    resolve_path,
     slug,
-    write_json,
 )
 
 from sbp_rl.mapping import (
@@ -53,6 +50,7 @@ from sbp_rl.mapping import (
 )
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.runs import resolve_device, resolve_path, write_json
 
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")

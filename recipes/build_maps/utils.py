@@ -2,29 +2,22 @@
 
 from __future__ import annotations
 
-import difflib
 import inspect
-import json
 import math
-import os
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig, OmegaConf
 
+from sbp_rl.envs.registry import task_spec
+from sbp_rl.envs.tasks.scene_splits import task_splits
 from sbp_rl.mapping import DecoderFileError, load_decoder
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap
 from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.runs import ConfigError, resolve_path
 
 ENCODERS = ("oracle",)
-
-
-class ConfigError(ValueError):
-    """The recipe's config cannot work; raised before any scene is built or scanned."""
 
 
 @dataclass(frozen=True)
@@ -53,34 +46,6 @@ class Plan:
 # --------------------------------------------------------------------------------------------- #
 # Config checks
 # --------------------------------------------------------------------------------------------- #
-def _registered_tasks() -> dict[str, Any]:
-    import mani_skill.envs  # noqa: F401  (registers ManiSkill's tasks)
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    import sbp_rl.envs.tasks  # noqa: F401  (registers sbp-rl's tasks)
-
-    return REGISTERED_ENVS
-
-
-def _valid_scene_ids(task: str, split: str) -> Sequence[int] | None:
-    """Scene ids a split holds, for the tasks whose scene sets are known here (else ``None``)."""
-    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
-
-    if task == "SequentialPickPlace-v1":
-        if split not in TABLETOP_NUM_SCENES:
-            raise ConfigError(
-                f"env.split must be one of {sorted(TABLETOP_NUM_SCENES)} for {task}, got {split!r}"
-            )
-        return range(TABLETOP_NUM_SCENES[split])
-    if task == "OutOfViewPick-v1":
-        if split not in ROOM_SPLITS:
-            raise ConfigError(
-                f"env.split must be one of {sorted(ROOM_SPLITS)} for {task}, got {split!r}"
-            )
-        return ROOM_SPLITS[split]
-    return None
-
-
 def _int_list(name: str, value: Any) -> list[int]:
     values = list(value) if value is not None else []
     if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
@@ -117,15 +82,8 @@ def check_config(cfg: DictConfig) -> Plan:
         ConfigError: naming the key and the problem (unknown task, missing scene, incompatible
             or unreadable decoder file, bad scan or grid settings).
     """
-    tasks = _registered_tasks()
     task = cfg.env.task
-    if task not in tasks:
-        close = difflib.get_close_matches(str(task), list(tasks), n=3)
-        raise ConfigError(
-            f"env.task {task!r} is not a registered ManiSkill task"
-            + (f"; did you mean {close}?" if close else "")
-        )
-    params = inspect.signature(tasks[task].cls.__init__).parameters
+    params = inspect.signature(task_spec(task, "env.task").cls.__init__).parameters
     scene_kwargs = "scene_id" in params and "split" in params
 
     pretrain = _int_list("scenes.pretrain_ids", cfg.scenes.pretrain_ids)
@@ -135,7 +93,12 @@ def check_config(cfg: DictConfig) -> Plan:
         raise ConfigError(f"scenes {both} are in both scenes.pretrain_ids and scenes.new_ids")
     if not pretrain and not new:
         raise ConfigError("no scenes: scenes.pretrain_ids and scenes.new_ids are both empty")
-    valid = _valid_scene_ids(task, cfg.env.split) if scene_kwargs else None
+    splits = task_splits(task) if scene_kwargs else None
+    if splits is not None and cfg.env.split not in splits:
+        raise ConfigError(
+            f"env.split must be one of {sorted(splits)} for {task}, got {cfg.env.split!r}"
+        )
+    valid = splits[cfg.env.split] if splits is not None else None
     if valid is not None:
         missing = [s for s in pretrain + new if s not in valid]
         if missing:
@@ -198,17 +161,6 @@ def check_config(cfg: DictConfig) -> Plan:
     return Plan(scenes, scene_kwargs, grid_config, encoder.name, encoder.embed_dim)
 
 
-def resolve_path(path: str) -> Path:
-    """A config path: absolute as it is, relative to the folder the recipe was launched from."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.utils import get_original_cwd
-
-    p = Path(path)
-    if p.is_absolute():
-        return p
-    return Path(get_original_cwd() if HydraConfig.initialized() else os.getcwd()) / p
-
-
 # --------------------------------------------------------------------------------------------- #
 # Env, scenes and encoder
 # --------------------------------------------------------------------------------------------- #
@@ -264,32 +216,9 @@ def object_names(
     return out
 
 
-def resolve_device(device: str | None) -> torch.device:
-    """``fit.device``: empty means cuda when available, else cpu."""
-    if not device:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 # --------------------------------------------------------------------------------------------- #
 # Reports
 # --------------------------------------------------------------------------------------------- #
-def write_json(path: str | os.PathLike, data: Any) -> Path:
-    """Write ``data`` as indented JSON, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
-    try:
-        with open(tmp, "x") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
 def _cell(value: Any) -> str:
     if isinstance(value, float):
         return "nan" if math.isnan(value) else f"{value:.4f}"

@@ -25,7 +25,9 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
-from utils import check_config, finalize, make_env, run_expert, temp_name, write_json
+from utils import check_config, finalize, make_env, run_expert, temp_name
+
+from sbp_rl.runs import write_json
 
 log = logging.getLogger(__name__)
 

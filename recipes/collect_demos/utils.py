@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import importlib
 import json
 import os
@@ -17,14 +16,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbp_rl._io import atomic_write
 from sbp_rl.data import trajectory_paths
+from sbp_rl.envs.registry import task_spec
+from sbp_rl.envs.tasks.scene_splits import task_splits
+from sbp_rl.runs import ConfigError, resolve_path
 
 # ManiSkill observation modes: a named mode, or "+"-joined image textures (e.g. rgb+depth+segmentation).
 OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgbd", "pointcloud")
 TEXTURES = ("rgb", "depth", "segmentation", "normal", "albedo", "position")
-
-
-class ConfigError(ValueError):
-    """The recipe's config cannot work; raised before any env is built."""
 
 
 @dataclass(frozen=True)
@@ -83,41 +81,6 @@ class Plan:
 # --------------------------------------------------------------------------------------------- #
 # Config checks
 # --------------------------------------------------------------------------------------------- #
-def _registered_tasks() -> dict[str, Any]:
-    import mani_skill.envs  # noqa: F401  (registers ManiSkill's tasks)
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    import sbp_rl.envs.tasks  # noqa: F401  (registers sbp-rl's tasks)
-
-    return REGISTERED_ENVS
-
-
-def task_splits(env_id: str) -> dict[str, tuple[int, ...]] | None:
-    """Split name -> scene ids of sbp-rl's scene tasks; None for a task without scenes.
-
-    ``SequentialPickPlace-v1`` numbers the arrangements of each split from 0; ``OutOfViewPick-v1``
-    uses global layout ids (train: 0, ood: 1, pretrain: 2..17).
-    """
-    from sbp_rl.envs.tasks.scene_splits import ROOM_SPLITS, TABLETOP_NUM_SCENES
-
-    if env_id == "SequentialPickPlace-v1":
-        return {s: tuple(range(n)) for s, n in TABLETOP_NUM_SCENES.items()}
-    if env_id == "OutOfViewPick-v1":
-        return {s: tuple(ids) for s, ids in ROOM_SPLITS.items()}
-    return None
-
-
-def resolve_path(path: str | os.PathLike) -> Path:
-    """A config path: absolute as it is, relative to the folder the recipe was launched from."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.utils import get_original_cwd
-
-    p = Path(path).expanduser()
-    if p.is_absolute():
-        return p
-    return Path(get_original_cwd() if HydraConfig.initialized() else os.getcwd()) / p
-
-
 def _check_obs_mode(obs_mode: str) -> None:
     if obs_mode in OBS_MODES:
         return
@@ -145,14 +108,8 @@ def check_config(cfg: DictConfig) -> Plan:
             scene the task lacks, a control mode the expert cannot drive, an existing output file
             without ``output.overwrite=true``, a missing map dir or map file, bad counts).
     """
-    tasks = _registered_tasks()
     env_id = cfg.env.env_id
-    if env_id not in tasks:
-        close = difflib.get_close_matches(str(env_id), list(tasks), n=3)
-        raise ConfigError(
-            f"env.env_id {env_id!r} is not a registered ManiSkill task"
-            + (f"; did you mean {close}?" if close else "")
-        )
+    task_spec(env_id, "env.env_id")
     if cfg.expert.name != "auto":
         raise ConfigError(
             f"expert.name must be 'auto' (the task's own expert), got {cfg.expert.name!r}"
@@ -373,14 +330,3 @@ def finalize(
     atomic_write(js, write)
     tmp_json.unlink()
     return h5, js
-
-
-def write_json(path: str | os.PathLike, data: Any) -> Path:
-    """Write ``data`` as indented JSON, atomically."""
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-
-    return atomic_write(path, write)

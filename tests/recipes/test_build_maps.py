@@ -1,7 +1,6 @@
 """The build_maps recipe through Hydra: a tiny real run, and config errors caught before any work."""
 
 import contextlib
-import importlib.util
 import io
 import json
 import math
@@ -11,7 +10,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from torchrl.envs import TransformedEnv
 
@@ -20,9 +18,10 @@ from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
 from sbp_rl.transforms import LatentMapTransform
 from tests.mocks import CAM, MockRGBDEnv
+from tests.recipes import recipe_helpers
+from tests.recipes.recipe_helpers import compose_config, load_module, recipe_dir
 
-ROOT = Path(__file__).resolve().parents[2]
-RECIPE = ROOT / "recipes" / "build_maps"
+RECIPE = recipe_dir("build_maps")
 TINY = [
     "threads=1",
     "scenes.pretrain_ids=[0,1]",
@@ -63,21 +62,12 @@ def run_recipe(run_dir: Path, *overrides: str, monkeypatch: pytest.MonkeyPatch) 
     return out.getvalue()
 
 
-def load_module(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
 def load_utils():
-    return load_module("build_maps_utils", RECIPE / "utils.py")
+    return recipe_helpers.load_utils("build_maps")
 
 
 def config(*overrides: str):
-    with initialize_config_dir(config_dir=str(RECIPE), version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+    return compose_config("build_maps", overrides)
 
 
 @pytest.fixture(scope="module")

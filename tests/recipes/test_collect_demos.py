@@ -7,9 +7,7 @@ the file back with :func:`sbp_rl.data.read_trajectories`.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -18,15 +16,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from sbp_rl.data import read_trajectories
+from tests.recipes import recipe_helpers
+from tests.recipes.recipe_helpers import ROOT, compose_config, recipe_dir, run_script
 
 pytestmark = pytest.mark.maniskill
 
-ROOT = Path(__file__).resolve().parents[2]
-RECIPE_DIR = ROOT / "recipes" / "collect_demos"
-RECIPE = RECIPE_DIR / "collect_demos.py"
+RECIPE = recipe_dir("collect_demos") / "collect_demos.py"
 SCENES = [3, 5]
 TINY = [
     "episodes.num_episodes=2",
@@ -37,32 +34,15 @@ TINY = [
 
 
 def run_recipe(run_dir: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        [sys.executable, str(RECIPE), f"hydra.run.dir={run_dir}", *TINY, *overrides],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, "HYDRA_FULL_ERROR": "1"},
-        timeout=300,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
-    return proc
+    return run_script("collect_demos", run_dir, [*TINY, *overrides], check=check)
 
 
 def load_utils():
-    spec = importlib.util.spec_from_file_location(
-        "collect_demos_recipe_utils", RECIPE_DIR / "utils.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return recipe_helpers.load_utils("collect_demos")
 
 
 def tiny_cfg(*overrides: str):
-    with initialize_config_dir(str(RECIPE_DIR), version_base="1.3"):
-        return compose("config", overrides=[*TINY, *overrides])
+    return compose_config("collect_demos", [*TINY, *overrides])
 
 
 @pytest.fixture(scope="module")
