@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 
@@ -30,6 +30,7 @@ from sbp_rl.mapping.config import (
     map_file_name,
     map_path,
 )
+from sbp_rl.modules.map_bank import MapBankToken
 from sbp_rl.runs import ConfigError, nested_key, resolve_path
 
 # ------------------------------------------------------------------------------------------------
@@ -373,103 +374,6 @@ def make_replay_buffer(samples: TensorDictBase, batch_size: int, generator: torc
 
 
 # ------------------------------------------------------------------------------------------------
-# Map bank: the offline maps of one split, indexed by scene id
-# ------------------------------------------------------------------------------------------------
-
-
-class MapBankToken(TensorDictModuleBase):
-    """The map token of each sample's scene, from a bank of the offline maps of one split.
-
-    The maps are static per episode, so the samples carry only ``("extra", "scene_id")``; this
-    module holds the finest-level vertices of every scene's map (only the observed, in-bounds
-    vertices, padded to the largest scene) and runs the map-token encoder (frozen decoder,
-    aggregator, attention pool) once per distinct scene of a batch, then gathers the tokens to
-    the samples: the same tokens as encoding each sample's map, at the cost of the scenes.
-    The bank is a set of non-persistent buffers: checkpoints leave it out (the maps come from
-    ``mapping.map_dir``) and :meth:`load` swaps in another split's maps (OOD evaluation).
-    A sample without a scene id reads scene 0 (a task without scenes has one map). In eval mode
-    without gradients (rollouts) each scene's token is computed once and kept until the next
-    :meth:`load` or ``train()``/``eval()`` call.
-
-    Args:
-        encoder (MapTokenEncoder): the map-token encoder.
-    """
-
-    in_keys = [_keys.SCENE_ID]
-    out_keys = [_keys.MAP_TOKEN]
-
-    def __init__(self, encoder: nn.Module) -> None:
-        super().__init__()
-        self.encoder = encoder
-        for name in ("latent", "coords", "mask", "rows"):
-            self.register_buffer(name, torch.zeros(0), persistent=False)
-        self._tokens: dict[int, torch.Tensor] = {}
-
-    def train(self, mode: bool = True) -> MapBankToken:
-        """Set the mode and forget the cached evaluation tokens (the weights may change)."""
-        self._tokens.clear()
-        return super().train(mode)
-
-    @torch.no_grad()
-    def load(self, cfg: DictConfig, split: str | None) -> MapBankToken:
-        """Fill the bank with the maps of ``split`` (files checked against the decoder)."""
-        self._tokens.clear()
-        from sbp_rl.mapping.map_file import load_map
-        from sbp_rl.modules.hash_grid import HashGridMap
-
-        grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
-        expect = map_expect(cfg.mapping, self.encoder.decoder)
-        coords = grid.vertex_coords(-1)
-        files = map_files(cfg, split)
-        latents, points = [], []
-        for path in files.values():
-            grid.reset_maps([0], load_map(path, expect=expect))
-            features, mask = grid.vertex_features(-1, [0])
-            latents.append(features[0, mask[0]])
-            points.append(coords[mask[0]])
-        size = max(1, *(len(p) for p in points))
-        device = self.latent.device
-        self.latent = torch.zeros(len(files), size, latents[0].shape[-1], device=device)
-        self.coords = torch.zeros(len(files), size, 3, device=device)
-        self.mask = torch.zeros(len(files), size, dtype=torch.bool, device=device)
-        for row, (lat, pts) in enumerate(zip(latents, points, strict=True)):
-            self.latent[row, : len(lat)] = lat
-            self.coords[row, : len(pts)] = pts
-            self.mask[row, : len(pts)] = True
-        ids = list(files)
-        self.rows = torch.full((max(ids) + 1,), -1, dtype=torch.long, device=device)
-        self.rows[torch.tensor(ids, device=device)] = torch.arange(len(ids), device=device)
-        return self
-
-    def lookup(self, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Latents ``[..., M, d]``, coords ``[..., M, 3]`` and mask ``[..., M]`` of scene ids."""
-        ids = scene.long().to(self.rows.device)
-        known = (ids >= 0) & (ids < len(self.rows))
-        row = self.rows[ids.clamp(0, len(self.rows) - 1)]
-        if not (known & (row >= 0)).all():
-            bad = ids[~(known & (row >= 0))].unique().tolist()
-            raise KeyError(f"MapBankToken: no map for scene ids {bad} (see mapping.scene_ids)")
-        return self.latent[row], self.coords[row], self.mask[row]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        scene = tensordict.get(_keys.SCENE_ID, None)
-        if scene is None:
-            scene = torch.zeros(tensordict.shape, dtype=torch.long, device=self.rows.device)
-        unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
-        if self.training or torch.is_grad_enabled():
-            tokens = self.encoder(*self.lookup(unique))  # [U, D]: one encoding per distinct scene
-        else:
-            ids = unique.tolist()
-            missing = [i for i in ids if i not in self._tokens]
-            if missing:
-                new = self.encoder(*self.lookup(torch.tensor(missing, device=unique.device)))
-                self._tokens.update(zip(missing, new, strict=True))
-            tokens = torch.stack([self._tokens[i] for i in ids])
-        tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
-        return tensordict
-
-
-# ------------------------------------------------------------------------------------------------
 # Models
 # ------------------------------------------------------------------------------------------------
 
@@ -605,9 +509,18 @@ def trainable(parts: nn.Module) -> list[nn.Parameter]:
 
 
 def load_map_bank(parts: nn.ModuleDict, cfg: DictConfig, split: str | None) -> None:
-    """Fill the Map-BC bank with the maps of ``split`` (no-op for the other methods)."""
-    if "map_token" in parts:
-        parts["map_token"].load(cfg, split)
+    """Fill the Map-BC bank with the maps of ``split`` (no-op for the other methods).
+
+    Every map file is checked against the grid, the encoder and the bank's decoder.
+    """
+    from sbp_rl.mapping.map_file import load_map
+
+    if "map_token" not in parts:
+        return
+    bank = parts["map_token"]
+    expect = map_expect(cfg.mapping, bank.encoder.decoder)
+    maps = {i: load_map(path, expect=expect) for i, path in map_files(cfg, split).items()}
+    bank.load(maps, grid_config(cfg.mapping))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,70 @@
+"""MapBankToken: a bank of per-scene offline maps -> each sample's map token by scene id."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sbp_rl.modules.aggregators import PointNetAggregator
+from sbp_rl.modules.attention_pool import AttentionPool
+from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.map_bank import MapBankToken
+from sbp_rl.modules.map_token import MapTokenEncoder
+
+
+def make_bank_and_grid():
+    torch.manual_seed(0)
+    grid = HashGridMap((0, 0, 0), (1, 1, 1), (0.5, 0.25), 2, num_maps=3, init_scale=0.5)
+    for i, n in enumerate((3, 9, 5)):  # different vertex counts per scene
+        grid.mark_observed(torch.rand(n, 3), map_ids=i)
+    enc = MapTokenEncoder(
+        torch.nn.Linear(4, 8), PointNetAggregator(8, out_dim=16), AttentionPool(16, out_dim=6)
+    )
+    maps = {2: grid.export_sparse(0), 0: grid.export_sparse(1), 7: grid.export_sparse(2)}
+    return MapBankToken(enc).load(maps, grid.config), grid, {2: 0, 0: 1, 7: 2}
+
+
+def test_bank_holds_each_scenes_observed_finest_vertices():
+    bank, grid, slot = make_bank_and_grid()
+    features, valid = grid.vertex_features(-1)
+    latent, coords, mask = bank.lookup(torch.tensor([2, 0, 7]))
+    assert latent.shape[1] == int(valid.sum(-1).max())  # padded to the largest scene
+    for row, scene in enumerate((2, 0, 7)):
+        n = int(valid[slot[scene]].sum())
+        assert int(mask[row].sum()) == n and not mask[row, n:].any()
+        torch.testing.assert_close(latent[row, :n], features[slot[scene], valid[slot[scene]]])
+        torch.testing.assert_close(coords[row, :n], grid.vertex_coords()[valid[slot[scene]]])
+    assert not any(k in bank.state_dict() for k in ("latent", "coords", "mask", "rows"))
+
+
+def test_tokens_equal_per_sample_encoding_and_cache_in_rollouts():
+    bank, _, _ = make_bank_and_grid()
+    scenes = torch.tensor([[7, 2], [7, 0]])
+    tokens = bank(TensorDict({"extra": {"scene_id": scenes}}, [2, 2]))["map_token"]
+    assert tokens.shape == (2, 2, 6)
+    reference = bank.encoder(*bank.lookup(scenes.reshape(-1))).reshape(2, 2, 6)
+    torch.testing.assert_close(tokens, reference)
+    assert not bank._tokens  # training mode: nothing cached
+    bank.eval()
+    with torch.no_grad():
+        for _ in range(2):
+            cached = bank(TensorDict({"extra": {"scene_id": scenes}}, [2, 2]))["map_token"]
+            torch.testing.assert_close(cached, tokens)
+    assert sorted(bank._tokens) == [0, 2, 7]
+    bank.train()
+    assert not bank._tokens
+    no_id = bank(TensorDict({}, [3]))["map_token"]  # no scene id: scene 0
+    torch.testing.assert_close(no_id, tokens[1, 1].expand(3, 6))
+
+
+def test_errors():
+    bank, grid, _ = make_bank_and_grid()
+    with pytest.raises(
+        KeyError, match=r"no map for scene ids \[1, 500\] \(the bank holds \[0, 2, 7\]"
+    ):
+        bank.lookup(torch.tensor([0, 1, 500]))
+    with pytest.raises(ValueError, match="maps is empty"):
+        bank.load({}, grid.config)
+    with pytest.raises(ValueError, match="scene ids must be >= 0"):
+        bank.load({-1: grid.export_sparse(0)}, grid.config)
