@@ -22,6 +22,7 @@ from torch import nn
 
 from sbp_rl import _keys
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids as _task_scene_ids
+from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.mapping.config import (
     check_map_files,
     grid_config,
@@ -530,24 +531,9 @@ def load_map_bank(parts: nn.ModuleDict, cfg: DictConfig, split: str | None) -> N
 
 def make_eval_env(cfg: DictConfig, split: str | None):
     """The ManiSkillEnv of ``env.*`` on ``split`` (the policy builds its own inputs)."""
-    from sbp_rl.envs import ManiSkillEnv
+    from sbp_rl.envs.config import make_env
 
-    e = cfg.env
-    kwargs = dict(e.kwargs or {})
-    kwargs["reward_mode"] = e.reward_mode
-    kwargs["sensor_configs"] = {"width": e.camera_size, "height": e.camera_size}
-    if e.max_episode_steps is not None:
-        kwargs["max_episode_steps"] = e.max_episode_steps
-    if split is not None:
-        kwargs["split"] = split
-    return ManiSkillEnv(
-        e.env_id,
-        num_envs=e.num_envs,
-        obs_mode=e.obs_mode,
-        control_mode=e.control_mode,
-        sim_backend=e.sim_backend,
-        **kwargs,
-    )
+    return make_env(cfg.env, split)
 
 
 def check_env(env, dims: Mapping[str, int], needed: Sequence[NestedKey]) -> None:
@@ -587,7 +573,7 @@ def evaluate(
 
     from sbp_rl.modules.act import TemporalEnsemble
 
-    rewards, once, at_end, lengths = [], [], [], []
+    tallies = []
     ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)
     device = next(iter(policy.parameters())).device if policy is not None else None
     with torch.random.fork_rng(devices=[]), torch.no_grad():
@@ -597,10 +583,7 @@ def evaluate(
             for _ in range(episodes_per_seed):
                 td = env.reset()
                 n = max(1, env.batch_size.numel())
-                ret, length = torch.zeros(n), torch.zeros(n)
-                ok_once = torch.zeros(n, dtype=torch.bool)
-                ok_end = torch.zeros(n, dtype=torch.bool)
-                finished = torch.zeros(n, dtype=torch.bool)
+                tally = EpisodeTally(n)
                 ensemble.reset()
                 for _ in range(max_steps):
                     if policy is None:
@@ -611,31 +594,11 @@ def evaluate(
                         act = ensemble(flat) if ensemble_m is not None else flat[:, 0]
                         td.set("action", act.reshape(*chunk.shape[:-2], -1).to(env.device))
                     td = env.step(td)
-                    nxt = td["next"]
-                    active = ~finished
-                    ret += nxt["reward"].reshape(n).cpu() * active
-                    length += active
-                    success = nxt.get("success", torch.zeros(n, dtype=torch.bool))
-                    success = success.reshape(n).bool().cpu()
-                    ok_once |= success & active
-                    done = nxt["done"].reshape(n).cpu()
-                    ok_end = torch.where(done & active, success, ok_end)
-                    finished |= done
-                    if finished.all():
+                    if tally.update(td["next"]):
                         break
                     td = step_mdp(td)
-                rewards.append(ret)
-                once.append(ok_once)
-                at_end.append(ok_end)
-                lengths.append(length)
-    cat = lambda xs: torch.cat(xs).float()  # noqa: E731
-    return {
-        "success_once": cat(once).mean().item(),
-        "success_at_end": cat(at_end).mean().item(),
-        "reward": cat(rewards).mean().item(),
-        "episode_length": cat(lengths).mean().item(),
-        "episodes": int(cat(rewards).numel()),
-    }
+                tallies.append(tally)
+    return summarize_episodes(tallies)
 
 
 # ------------------------------------------------------------------------------------------------

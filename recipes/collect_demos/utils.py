@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from sbp_rl._io import atomic_write
 from sbp_rl.data import trajectory_paths
+from sbp_rl.envs.config import task_kwargs
 from sbp_rl.envs.registry import task_spec
 from sbp_rl.envs.tasks.scene_splits import task_splits
 from sbp_rl.runs import ConfigError, resolve_path
@@ -211,13 +212,7 @@ def make_env(cfg: DictConfig, plan: Plan, trajectory_name: str) -> gym.Env:
     """
     from mani_skill.utils.wrappers import RecordEpisode
 
-    kwargs: dict[str, Any] = dict(OmegaConf.to_container(cfg.env.kwargs, resolve=True) or {})
-    size = cfg.env.camera_size
-    kwargs["sensor_configs"] = {"width": size, "height": size}
-    if cfg.env.max_episode_steps is not None:
-        kwargs["max_episode_steps"] = cfg.env.max_episode_steps
-    if plan.split is not None:
-        kwargs["split"] = plan.split
+    kwargs = task_kwargs(cfg.env, plan.split)
     kwargs.setdefault("enhanced_determinism", True)
     env = gym.make(
         plan.env_id,

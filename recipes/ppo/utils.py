@@ -39,6 +39,7 @@ from torchrl.envs import (
 from sbp_rl import _keys
 from sbp_rl.checkpoint import load_checkpoint
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids
+from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.mapping.config import (
     check_map_files,
     grid_config,
@@ -325,25 +326,9 @@ def make_env(
     offline / online) :class:`~sbp_rl.transforms.LatentMapTransform` and an
     :class:`~torchrl.envs.ExcludeTransform` of the depth and segmentation images it consumed.
     """
-    from sbp_rl.envs import ManiSkillEnv
+    from sbp_rl.envs.config import make_env as make_maniskill_env
 
-    kwargs = dict(cfg_env["kwargs"] or {})
-    kwargs["reward_mode"] = cfg_env["reward_mode"]
-    size = cfg_env["camera_size"]
-    kwargs["sensor_configs"] = {"width": size, "height": size}
-    if cfg_env["max_episode_steps"] is not None:
-        kwargs["max_episode_steps"] = cfg_env["max_episode_steps"]
-    if split is not None:
-        kwargs["split"] = split
-    base = ManiSkillEnv(
-        cfg_env["env_id"],
-        num_envs=cfg_env["num_envs"],
-        obs_mode=cfg_env["obs_mode"],
-        control_mode=cfg_env["control_mode"],
-        sim_backend=cfg_env["sim_backend"],
-        device=device,
-        **kwargs,
-    )
+    base = make_maniskill_env(cfg_env, split, device)
     observation_keys = list(base.observation_spec.keys(True, True))
     keys = state_keys(cfg_model, observation_keys)
     missing = [k for k in keys if k not in observation_keys]
@@ -722,7 +707,7 @@ def evaluate(
         dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
         step), ``reward`` (episode return), ``episode_length``, ``episodes``.
     """
-    rewards, once, at_end, lengths = [], [], [], []
+    tallies = []
     with (
         torch.random.fork_rng(devices=[]),
         torch.no_grad(),
@@ -732,46 +717,21 @@ def evaluate(
             torch.manual_seed(seed)
             env.set_seed(int(seed))
             for _ in range(episodes_per_seed):
-                stats = _episode(policy, env, max_steps)
-                rewards.append(stats[0])
-                once.append(stats[1])
-                at_end.append(stats[2])
-                lengths.append(stats[3])
-    cat = lambda xs: torch.cat(xs).float()  # noqa: E731
-    return {
-        "success_once": cat(once).mean().item(),
-        "success_at_end": cat(at_end).mean().item(),
-        "reward": cat(rewards).mean().item(),
-        "episode_length": cat(lengths).mean().item(),
-        "episodes": int(cat(rewards).numel()),
-    }
+                tallies.append(_episode(policy, env, max_steps))
+    return summarize_episodes(tallies)
 
 
-def _episode(policy, env: EnvBase, max_steps: int):
+def _episode(policy, env: EnvBase, max_steps: int) -> EpisodeTally:
     td = env.reset()
-    n = max(1, env.batch_size.numel())
     device = td.device if td.device is not None else torch.device("cpu")
-    ret = torch.zeros(n, device=device)
-    length = torch.zeros(n, device=device)
-    once = torch.zeros(n, dtype=torch.bool, device=device)
-    at_end = torch.zeros(n, dtype=torch.bool, device=device)
-    finished = torch.zeros(n, dtype=torch.bool, device=device)
+    tally = EpisodeTally(max(1, env.batch_size.numel()), device)
     for _ in range(max_steps):
         td = policy(td)
         td, td_next = env.step_and_maybe_reset(td)
-        nxt = td["next"]
-        active = ~finished
-        ret += nxt["reward"].reshape(n) * active
-        length += active
-        success = nxt.get("success", torch.zeros_like(once)).reshape(n).bool()
-        once |= success & active
-        done = nxt["done"].reshape(n)
-        at_end = torch.where(done & active, success, at_end)
-        finished |= done
-        if finished.all():
+        if tally.update(td["next"]):
             break
         td = td_next
-    return ret.cpu(), once.cpu(), at_end.cpu(), length.cpu()
+    return tally
 
 
 def random_policy(env: EnvBase) -> Callable[[TensorDictBase], TensorDictBase]:
