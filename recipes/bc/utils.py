@@ -21,6 +21,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from sbp_rl import _keys
+from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids as _task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.mapping.config import (
@@ -46,8 +47,6 @@ METHODS = {
 }
 """``model.method`` -> the method's name in tables and ``eval.json``."""
 
-DEPTH_OBS_MODES = ("rgbd", "sensor_data", "rgb+depth", "rgb+depth+segmentation")
-RGB_OBS_MODES = ("rgb", *DEPTH_OBS_MODES)
 RESUME_GROUPS = ("seed", "env", "data", "mapping", "model", "loss", "optim")
 """Config groups that must not change when a run resumes (the step count may)."""
 EVAL_ONLY_GROUPS = ("eval", "logger", "seed", "hydra")

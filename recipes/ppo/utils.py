@@ -38,6 +38,7 @@ from torchrl.envs import (
 
 from sbp_rl import _keys
 from sbp_rl.checkpoint import load_checkpoint
+from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.mapping.config import (
@@ -55,7 +56,6 @@ from sbp_rl.runs import ConfigError, nested_key, resolve_checkpoint, resolve_pat
 
 MAP_MODES = ("none", "offline", "online")
 BACKENDS = ("single", "multi", "ray")
-IMAGE_OBS_MODES = ("rgb", "rgbd", "sensor_data", "rgb+depth", "rgb+depth+segmentation")
 RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim")
 """Config groups that must not change when a run resumes (the total frame count may)."""
 
@@ -188,7 +188,7 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError(
             f"loss.mini_batch_size={mbs} must divide collector.frames_per_batch={c.frames_per_batch}"
         )
-    if cfg.model.use_image and cfg.env.obs_mode not in IMAGE_OBS_MODES:
+    if cfg.model.use_image and cfg.env.obs_mode not in RGB_OBS_MODES:
         raise ConfigError(
             f"model.use_image=true needs a camera frame every step, which env.obs_mode="
             f"{cfg.env.obs_mode!r} does not give: set env.obs_mode=rgb (or rgb+depth+segmentation "

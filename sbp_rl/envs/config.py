@@ -13,7 +13,12 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["make_env", "task_kwargs"]
+__all__ = ["DEPTH_OBS_MODES", "RGB_OBS_MODES", "make_env", "task_kwargs"]
+
+DEPTH_OBS_MODES = ("rgbd", "sensor_data", "rgb+depth", "rgb+depth+segmentation")
+"""ManiSkill observation modes that give every camera's RGB and depth frames each step."""
+RGB_OBS_MODES = ("rgb", *DEPTH_OBS_MODES)
+"""ManiSkill observation modes that give every camera's RGB frame each step."""
 
 
 def task_kwargs(env: DictConfig | Mapping[str, Any], split: str | None) -> dict[str, Any]:
