@@ -6,12 +6,18 @@ import importlib.util
 import os
 import subprocess
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import ModuleType
 
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
+from torch import nn
+
+from sbp_rl.envs.tasks.scene_splits import task_splits
+from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_file_name
+from sbp_rl.mapping.map_file import save_map
+from sbp_rl.modules.hash_grid import HashGridMap
 
 ROOT = Path(__file__).resolve().parents[2]
 """The repository root (the recipes run from there)."""
@@ -78,3 +84,25 @@ def run_script(
     if check and proc.returncode != 0:
         raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
     return proc
+
+
+def write_scene_maps(
+    cfg: DictConfig,
+    folder: Path,
+    fill: Callable[[HashGridMap, str, int], None],
+    decoder: nn.Module | None = None,
+) -> None:
+    """One map file per scene of the ``train`` and ``ood`` splits of ``cfg.env.env_id``, named by
+    ``cfg.mapping.map_file`` under ``folder``: ``fill(grid, split, scene_id)`` sets the contents
+    of a one-map grid of ``cfg.mapping.grid``, saved as fitted for ``decoder`` (default: the
+    config's)."""
+    grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
+    name, dim = encoder_identity(cfg.mapping)
+    decoder = make_decoder(cfg.mapping) if decoder is None else decoder
+    splits = task_splits(cfg.env.env_id)
+    for split in ("train", "ood"):
+        for scene in splits[split]:
+            grid.reset_maps([0])
+            fill(grid, split, scene)
+            path = folder / map_file_name(cfg.mapping, split, scene)
+            save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)

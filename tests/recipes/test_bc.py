@@ -18,11 +18,16 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
-from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
-from sbp_rl.mapping.map_file import save_map
+from sbp_rl.mapping.config import grid_config
 from sbp_rl.modules.hash_grid import HashGridMap
 from tests.recipes import recipe_helpers
-from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, recipe_dir, run_script
+from tests.recipes.recipe_helpers import (
+    TINY_MAPPING,
+    compose_config,
+    recipe_dir,
+    run_script,
+    write_scene_maps,
+)
 
 pytestmark = pytest.mark.maniskill
 
@@ -111,27 +116,23 @@ def _record(root: Path) -> None:
     (root / "demos.json").write_text(json.dumps(meta))
 
 
-def write_maps(utils, cfg, folder: Path, decoder=None) -> None:
+def write_maps(cfg, folder: Path) -> None:
     """A small map per scene of both splits, a few observed vertices each (more in odd scenes)."""
-    grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
-    name, dim = encoder_identity(cfg.mapping)
-    decoder = make_decoder(cfg.mapping) if decoder is None else decoder
     lo, size = torch.tensor([-0.4, -0.5, 0.0]), torch.tensor([0.8, 1.0, 0.4])
-    for split, count in (("train", 100), ("ood", 20)):
-        for scene in range(count):
-            gen = torch.Generator().manual_seed(1000 * (split == "ood") + scene)
-            grid.reset_maps([0])
-            grid.table.data.uniform_(-1, 1, generator=gen)
-            grid.mark_observed(torch.rand(4 + 6 * (scene % 2), 3, generator=gen) * size + lo)
-            path = folder / split / f"scene_{scene:03d}.pt"
-            save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)
+
+    def fill(grid, split, scene):
+        gen = torch.Generator().manual_seed(1000 * (split == "ood") + scene)
+        grid.table.data.uniform_(-1, 1, generator=gen)
+        grid.mark_observed(torch.rand(4 + 6 * (scene % 2), 3, generator=gen) * size + lo)
+
+    write_scene_maps(cfg, folder, fill)
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory) -> Demos:
     d = Demos(tmp_path_factory.mktemp("bc_demos"))
     _record(d.root)
-    write_maps(load_utils(), tiny_cfg(d), d.maps)
+    write_maps(tiny_cfg(d), d.maps)
     return d
 
 

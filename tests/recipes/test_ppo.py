@@ -18,13 +18,11 @@ import pytest
 import torch
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
-from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
+from sbp_rl.mapping.config import encoder_identity
 from sbp_rl.mapping.decoder_file import save_decoder
-from sbp_rl.mapping.map_file import save_map
 from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
 from tests.recipes import recipe_helpers
-from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, run_script
+from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, run_script, write_scene_maps
 
 pytestmark = pytest.mark.maniskill
 
@@ -73,17 +71,13 @@ def tiny_cfg(*overrides: str):
     return compose_config("ppo", [*TINY, *overrides])
 
 
-def write_maps(utils, cfg, root: Path, decoder=None) -> None:
+def write_maps(cfg, root: Path, decoder=None) -> None:
     """One small prior map file per train and OOD scene, fitted to ``decoder`` (default: the config's)."""
-    grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
-    grid.mark_observed(torch.tensor([[0.0, 0.0, 0.05], [0.1, 0.2, 0.1]]))
-    name, dim = encoder_identity(cfg.mapping)
-    sparse = grid.export_sparse(0)
-    decoder = make_decoder(cfg.mapping) if decoder is None else decoder
-    for split, n in (("train", 100), ("ood", 20)):
-        for i in range(n):
-            path = root / split / f"scene_{i:03d}.pt"
-            save_map(path, sparse, encoder_name=name, embed_dim=dim, decoder=decoder)
+
+    def fill(grid, split, scene):
+        grid.mark_observed(torch.tensor([[0.0, 0.0, 0.05], [0.1, 0.2, 0.1]]))
+
+    write_scene_maps(cfg, root, fill, decoder)
 
 
 def final_state(run_dir: Path) -> dict:
@@ -187,9 +181,8 @@ def test_resume_continues_identically(stage1, tmp_path):
 
 
 def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
-    utils = load_utils()
     maps = tmp_path / "maps"
-    write_maps(utils, tiny_cfg(), maps)
+    write_maps(tiny_cfg(), maps)
     run_dir = tmp_path / "run"
     overrides = [
         "curriculum.stage=2",
@@ -300,9 +293,8 @@ def test_unknown_key_fails_before_any_work(tmp_path):
 
 
 def test_missing_map_file_fails_before_any_work(tmp_path):
-    utils = load_utils()
     maps = tmp_path / "maps"
-    write_maps(utils, tiny_cfg(), maps)
+    write_maps(tiny_cfg(), maps)
     (maps / "ood" / "scene_013.pt").unlink()
     (tmp_path / "stage1.pt").write_bytes(b"")  # never read: the map check fails first
     run_dir = tmp_path / "run"
@@ -324,7 +316,7 @@ def test_config_errors_name_the_problem(tmp_path):
     utils = load_utils()
     maps = tmp_path / "maps"
     other = LatentDecoder(4, 384, hidden_dim=16, num_layers=2)
-    write_maps(utils, tiny_cfg(), maps, decoder=other)
+    write_maps(tiny_cfg(), maps, decoder=other)
     (tmp_path / "stage1.pt").write_bytes(b"")
     name, _ = encoder_identity(tiny_cfg().mapping)
     save_decoder(tmp_path / "decoder.pt", other, encoder_name=name)
