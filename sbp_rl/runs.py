@@ -32,6 +32,7 @@ __all__ = [
     "resolve_checkpoint",
     "resolve_device",
     "resolve_path",
+    "write_eval_json",
     "write_json",
 ]
 
@@ -310,3 +311,32 @@ def write_json(path: str | os.PathLike, data: Any) -> Path:
             f.write("\n")
 
     return atomic_write(path, write)
+
+
+def write_eval_json(
+    path: str | os.PathLike,
+    method: str,
+    task: str,
+    metrics: Mapping[str, float],
+    checkpoint: str | os.PathLike | None,
+    **counts: int,
+) -> Path:
+    """Write a run's evaluation summary, ``eval.json``: one flat JSON object, atomically.
+
+    Keys, in order: ``method``, ``task``, the ``eval/{split}[/random]/{metric}`` entries of
+    ``metrics``, each of ``counts`` (``collected_frames=...``, ``train_steps=...``) and
+    ``checkpoint`` (the absolute path of the evaluated checkpoint, or ``None`` when its weights
+    were not saved).
+
+    Examples:
+        >>> import json, tempfile
+        >>> out = Path(tempfile.mkdtemp()) / "eval.json"
+        >>> _ = write_eval_json(out, "Map-BC", "PickCube-v1", {"eval/id/reward": 1.5}, None,
+        ...                     train_steps=4)
+        >>> json.loads(out.read_text())
+        {'method': 'Map-BC', 'task': 'PickCube-v1', 'eval/id/reward': 1.5, 'train_steps': 4, 'checkpoint': None}
+    """
+    summary: dict[str, Any] = {"method": method, "task": task, **metrics}
+    summary.update({name: int(value) for name, value in counts.items()})
+    summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
+    return write_json(path, summary)

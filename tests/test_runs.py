@@ -20,6 +20,7 @@ from sbp_rl.runs import (
     resolve_checkpoint,
     resolve_device,
     resolve_path,
+    write_eval_json,
     write_json,
 )
 
@@ -135,3 +136,22 @@ def test_write_json_is_atomic_and_indented(tmp_path):
     write_json(path, {"x": 3})
     assert json.loads(path.read_text()) == {"x": 3}
     assert [p.name for p in path.parent.iterdir()] == ["summary.json"]  # no temporary left
+
+
+def test_write_eval_json_flat_summary(tmp_path):
+    ckpt = tmp_path / "checkpoints" / "checkpoint_000000004.pt"
+    metrics = {"eval/id/success_once": 0.5, "eval/ood/random/reward": -1.0}
+    path = write_eval_json(
+        tmp_path / "eval.json",
+        "Map-RL (online)",
+        "SequentialPickPlace-v1",
+        metrics,
+        ckpt,
+        collected_frames=80.0,
+    )
+    result = json.loads(path.read_text())
+    assert list(result) == ["method", "task", *metrics, "collected_frames", "checkpoint"]
+    assert result["collected_frames"] == 80 and isinstance(result["collected_frames"], int)
+    assert result["checkpoint"] == str(ckpt.resolve()) and result["method"] == "Map-RL (online)"
+    result = json.loads(write_eval_json(path, "Map-BC", "t", {}, None, train_steps=3).read_text())
+    assert result == {"method": "Map-BC", "task": "t", "train_steps": 3, "checkpoint": None}

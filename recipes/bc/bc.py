@@ -23,7 +23,6 @@ from omegaconf import DictConfig
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    import json
     import time
     from pathlib import Path
 
@@ -52,7 +51,6 @@ def main(cfg: DictConfig) -> None:
         trainable,
     )
 
-    from sbp_rl._io import atomic_write
     from sbp_rl.checkpoint import (
         checkpoint_path,
         latest_checkpoint,
@@ -70,6 +68,7 @@ def main(cfg: DictConfig) -> None:
         make_logger,
         resolve_checkpoint,
         resolve_device,
+        write_eval_json,
     )
 
     # Checks first: a bad config fails here, before the data, a model or an env exists.
@@ -154,18 +153,16 @@ def main(cfg: DictConfig) -> None:
         policy.train()
         return out
 
-    def write_eval_json(stats: dict[str, float], checkpoint: Path | None) -> None:
-        summary = {"method": METHODS[cfg.model.method], "task": cfg.env.env_id, **stats}
-        summary["train_steps"] = step
-        summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
-        atomic_write("eval.json", lambda tmp: Path(tmp).write_text(json.dumps(summary, indent=2)))
+    def write_results(stats: dict[str, float], checkpoint: Path | None) -> None:
+        method = METHODS[cfg.model.method]
+        write_eval_json("eval.json", method, cfg.env.env_id, stats, checkpoint, train_steps=step)
         torchrl_logger.info("evaluation (deterministic policy):\n" + eval_table(stats))
 
     if eval_only:
         stats = run_eval()
         if logger is not None:
             logger.log_metrics({**stats, **timeit.todict(prefix="time")}, step=step)
-        write_eval_json(stats, ckpt)
+        write_results(stats, ckpt)
         for env in eval_envs.values():
             env.close()
         return
@@ -254,7 +251,7 @@ def main(cfg: DictConfig) -> None:
     if lead and not last_eval and cfg.eval.at_end:
         last_eval = run_eval()
     if lead and last_eval:
-        write_eval_json(last_eval, last_path)
+        write_results(last_eval, last_path)
     if world > 1:
         import torch.distributed as dist
 

@@ -36,7 +36,7 @@ from torchrl.envs import (
     set_exploration_type,
 )
 
-from sbp_rl import _keys
+from sbp_rl import _keys, runs
 from sbp_rl.checkpoint import load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids
@@ -764,22 +764,17 @@ def write_eval_json(
     collected_frames: int,
     checkpoint: str | os.PathLike | None,
 ) -> Path:
-    """Write the evaluation summary (one flat JSON object) atomically.
-
-    Keys: ``method``, ``task``, ``eval/{split}/{metric}`` (and ``eval/{split}/random/{metric}``)
-    for the metrics of :data:`EVAL_METRICS`, ``collected_frames`` and ``checkpoint`` (the
-    absolute path of the evaluated checkpoint, or ``None`` when its weights were not saved).
-    """
-    import json
-
-    from sbp_rl._io import atomic_write
-
-    summary: dict[str, Any] = {"method": method_name(cfg), "task": cfg.env.env_id}
-    summary.update({k: v for k, v in metrics.items() if k.rsplit("/", 1)[-1] in EVAL_METRICS})
-    summary["collected_frames"] = int(collected_frames)
-    summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
-    text = json.dumps(summary, indent=2)
-    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    """Write ``eval.json`` (:func:`sbp_rl.runs.write_eval_json`) with the metrics of
+    :data:`EVAL_METRICS` and ``collected_frames``."""
+    kept = {k: v for k, v in metrics.items() if k.rsplit("/", 1)[-1] in EVAL_METRICS}
+    return runs.write_eval_json(
+        path,
+        method_name(cfg),
+        cfg.env.env_id,
+        kept,
+        checkpoint,
+        collected_frames=collected_frames,
+    )
 
 
 def episode_stats(data: TensorDictBase) -> dict[str, float]:
