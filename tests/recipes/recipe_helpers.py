@@ -106,3 +106,9 @@ def write_scene_maps(
             fill(grid, split, scene)
             path = folder / map_file_name(cfg.mapping, split, scene)
             save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)
+
+
+def csv_rows(run_dir: Path, logger_name: str, metric: str) -> list[str]:
+    """The ``step,value`` rows of one metric of a run's CSV logger (folder ``logger_name``)."""
+    (exp,) = (run_dir / logger_name).iterdir()
+    return (exp / "scalars" / f"{metric}.csv").read_text().split()

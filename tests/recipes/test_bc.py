@@ -145,8 +145,7 @@ def run_recipe(demos, run_dir: Path, *overrides: str, torchrun: bool = False):
 
 
 def csv_rows(run_dir: Path, metric: str) -> list[str]:
-    (exp,) = (run_dir / "bc_logging").iterdir()
-    return (exp / "scalars" / f"{metric}.csv").read_text().split()
+    return recipe_helpers.csv_rows(run_dir, "bc_logging", metric)
 
 
 @pytest.fixture(scope="module")

@@ -85,8 +85,7 @@ def final_state(run_dir: Path) -> dict:
 
 
 def csv_rows(run_dir: Path, metric: str) -> list[str]:
-    (exp,) = (run_dir / "ppo_logging").iterdir()
-    return (exp / "scalars" / f"{metric}.csv").read_text().split()
+    return recipe_helpers.csv_rows(run_dir, "ppo_logging", metric)
 
 
 @pytest.fixture(scope="module")
