@@ -2,9 +2,10 @@
 
     python benchmarks/env_throughput.py [--env-id PickCube-v1] [--frames 1000] [--modes state rgbd]
 
-Goal: ManiSkillEnv costs at most 10 % over the raw loop. Every figure uses random actions of the
-same shape; each row's ratio is against the raw loop of the same mode, measured in the same run (raw and
-wrapper alternate in rounds on one env; their ratio is the median over rounds).
+Goal: ManiSkillEnv costs at most 10 % over the raw loop. Both loops draw their random actions with
+the same tensor expression (a policy's cost is not the wrapper's); each row's ratio is against the
+raw loop of the same mode, measured in the same run (raw and wrapper alternate in rounds on one
+env; their ratio is the median over rounds). The collectors sample with the action spec.
 """
 
 from __future__ import annotations
@@ -19,17 +20,22 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from sbp_rl.envs import ManiSkillEnv
 
 
-def _raw_steps(raw: gym.Env, steps: int, num_envs: int) -> float:
+def _action_sampler(raw: gym.Env, num_envs: int):
+    """Uniform random actions in the task's box: the one "policy" of both loops, so that its cost is
+    not counted as the wrapper's."""
     space = raw.unwrapped.single_action_space
     device = raw.unwrapped.device
     low = torch.as_tensor(space.low, device=device)
     high = torch.as_tensor(space.high, device=device)
     shape = (num_envs, *space.shape)
+    return lambda: torch.rand(shape, device=device) * (high - low) + low
+
+
+def _raw_steps(raw: gym.Env, steps: int, num_envs: int) -> float:
+    sample = _action_sampler(raw, num_envs)
     start = time.perf_counter()
     for _ in range(steps):
-        _, _, terminated, truncated, _ = raw.step(
-            torch.rand(shape, device=device) * (high - low) + low
-        )
+        _, _, terminated, truncated, _ = raw.step(sample())
         done = terminated | truncated
         if done.any():
             raw.reset(options={"env_idx": done.nonzero().flatten()} if num_envs > 1 else None)
@@ -37,10 +43,11 @@ def _raw_steps(raw: gym.Env, steps: int, num_envs: int) -> float:
 
 
 def _wrapper_steps(env: ManiSkillEnv, td, steps: int):
-    spec = env.full_action_spec
+    sample = _action_sampler(env._env, env.num_envs)
+    shape = env.full_action_spec["action"].shape
     start = time.perf_counter()
     for _ in range(steps):
-        td.update(spec.rand())
+        td.set("action", sample().view(shape))
         _, td = env.step_and_maybe_reset(td)
     return time.perf_counter() - start, td
 
