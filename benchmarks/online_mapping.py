@@ -40,7 +40,7 @@ def rate(env, frames: int) -> float:
 
 
 def build(
-    env_id: str, obs_mode: str, size: int, mapping: str | None, patch: int
+    env_id: str, obs_mode: str, size: int, mapping: str | None, patch: int, hidden: int = 240
 ) -> TransformedEnv | ManiSkillEnv:
     base = ManiSkillEnv(
         env_id, obs_mode=obs_mode, sim_backend="cpu", sensor_configs={"width": size, "height": size}
@@ -50,7 +50,9 @@ def build(
     encoder = OracleSemanticEncoder.from_segmentation_id_map(
         base.unwrapped.segmentation_id_map, patch_size=patch
     )
-    decoder = LatentDecoder(TABLE.features_per_level * len(TABLE.resolutions), encoder.embed_dim)
+    decoder = LatentDecoder(
+        TABLE.features_per_level * len(TABLE.resolutions), encoder.embed_dim, hidden_dim=hidden
+    )
     transform = LatentMapTransform(
         TABLE,
         decoder,
@@ -70,6 +72,12 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=128, help="camera width and height")
     parser.add_argument("--patch", type=int, default=8, help="oracle encoder patch size (pixels)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--decoder-hidden",
+        type=int,
+        default=240,
+        help="decoder width (its K-step cost grows with it)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
@@ -81,13 +89,14 @@ def main() -> None:
         ("rgb+depth+segmentation", "online"),
     ]
     for obs_mode, mapping in configs:
-        env = build(args.env_id, obs_mode, args.size, mapping, args.patch)
+        env = build(args.env_id, obs_mode, args.size, mapping, args.patch, args.decoder_hidden)
         frames = args.frames if obs_mode == "state" else max(30, args.frames // 5)
         rows.append((obs_mode, mapping or "no map", rate(env, frames)))
         env.close()
     reference = rows[0][2]
     print(
-        f"\n{args.env_id}, {args.size}x{args.size} camera, patch {args.patch}, T=5, K=20, torch threads={args.threads}"
+        f"\n{args.env_id}, {args.size}x{args.size} camera, patch {args.patch}, T=5, K=20, "
+        f"decoder width {args.decoder_hidden}, torch threads={args.threads}"
     )
     print("| obs_mode | map | frames/s | ratio to state, no map |\n|---|---|---|---|")
     for obs_mode, mapping, fps in rows:
