@@ -48,6 +48,7 @@ from sbp_rl.mapping import (
     vertex_similarity,
     write_ply,
 )
+from sbp_rl.mapping.config import MAP_FILE, map_file_name
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
 from sbp_rl.runs import resolve_device, resolve_path, write_json
@@ -185,7 +186,7 @@ def main(cfg: DictConfig) -> None:
     for scene in plan.scenes:
         grid, sid = grids[scene.group], scene.scene_id
         cosine = float(reconstruction_cosine(grid, decoder, held_sets[sid])[scene.slot])
-        path = Path(cfg.output.maps_dir) / f"{cfg.env.split}_{sid:03d}.pt"
+        path = Path(cfg.output.maps_dir) / map_file_name({"map_file": MAP_FILE}, cfg.env.split, sid)
         save_map(
             path,
             grid,

@@ -72,7 +72,7 @@ pictures:
   dpi: 80  # resolution of the PNGs
 
 output:
-  maps_dir: maps  # map files, one per scene: <maps_dir>/<split>_<scene id>.pt
+  maps_dir: maps  # map files, one per scene: <maps_dir>/<split>/scene_<scene id, 3 digits>.pt
   decoder_file: decoder.pt  # the decoder (pre-trained, or the loaded one)
   figures_dir: figures  # PNG pictures and PLY clouds
   summary_file: summary.json  # cosine similarities, localisation errors and timings

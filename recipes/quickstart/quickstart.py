@@ -34,10 +34,10 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from sbp_rl.mapping.config import MAP_FILE
+
 ROOT = Path(__file__).resolve().parents[2]
 MARKER = ".quickstart_stage.json"
-MAP_FILE_PATTERNS = ("{split}/scene_{scene_id:03d}.pt", "{split}_{scene_id:03d}.pt")
-"""Layouts of build_maps' map files that the PPO stage can be pointed at (mapping.map_file)."""
 
 
 class StageError(RuntimeError):
@@ -184,19 +184,17 @@ def map_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
 
 
 def map_file_pattern(maps_dir: Path, scenes: dict[str, Sequence[int]]) -> str:
-    """The ``mapping.map_file`` pattern under which every map of ``scenes`` (split -> ids) exists."""
-    for pattern in MAP_FILE_PATTERNS:
-        files = [
-            maps_dir / pattern.format(split=split, scene_id=i)
-            for split, ids in scenes.items()
-            for i in ids
-        ]
-        if all(f.is_file() for f in files):
-            return pattern
-    wanted = {split: list(ids) for split, ids in scenes.items()}
-    raise StageError(
-        f"maps: no map files for scenes {wanted} in {maps_dir} under any of {MAP_FILE_PATTERNS}"
-    )
+    """The ``mapping.map_file`` pattern of build_maps' files, once every map of ``scenes`` (split -> ids)
+    is there."""
+    missing = [
+        str(maps_dir / MAP_FILE.format(split=split, scene_id=i))
+        for split, ids in scenes.items()
+        for i in ids
+        if not (maps_dir / MAP_FILE.format(split=split, scene_id=i)).is_file()
+    ]
+    if missing:
+        raise StageError(f"maps: missing map files {missing}")
+    return MAP_FILE
 
 
 def ppo_stages(cfg: DictConfig, out: Path, python: str, map_file: str | None) -> list[Stage]:
@@ -264,7 +262,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str, map_file: str | None) ->
             override("curriculum.init_from", s1_dir / "checkpoints"),
             override("mapping.mode", "offline"),
             override("mapping.map_dir", out / "maps"),
-            override("mapping.map_file", map_file or MAP_FILE_PATTERNS[0]),
+            override("mapping.map_file", map_file or MAP_FILE),
             override("mapping.decoder.path", out / "build_maps_train" / "decoder.pt"),
             override("collector.total_frames", p.stage2.frames),
             override("loss.ppo_epochs", p.stage2.ppo_epochs),

@@ -22,6 +22,7 @@ from sbp_rl.modules.hash_grid import GridConfig
 from sbp_rl.runs import ConfigError, resolve_path
 
 __all__ = [
+    "MAP_FILE",
     "check_map_files",
     "encoder_identity",
     "grid_config",
@@ -140,6 +141,10 @@ def map_expect(mapping: DictConfig | Mapping[str, Any], decoder: nn.Module) -> d
         "embed_dim": embed_dim,
         "decoder_fingerprint": decoder.fingerprint(),
     }
+
+
+MAP_FILE = "{split}/scene_{scene_id:03d}.pt"
+"""The default ``mapping.map_file`` pattern: what ``recipes/build_maps`` writes under its maps dir."""
 
 
 def map_file_name(

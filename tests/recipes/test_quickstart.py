@@ -35,7 +35,7 @@ def config(*overrides: str):
 
 def all_stages(cfg, out: Path):
     maps = Q.map_stages(cfg, out, "python")
-    ppo = Q.ppo_stages(cfg, out, "python", "{split}_{scene_id:03d}.pt")
+    ppo = Q.ppo_stages(cfg, out, "python", "{split}/scene_{scene_id:03d}.pt")
     return [*maps, *ppo, Q.evaluate_stage(cfg, out, "python", [s.run_dir for s in ppo])]
 
 
@@ -56,7 +56,7 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
             cfg = compose("config", overrides=overrides)  # an unknown key would raise here
         assert all(Path(p).is_relative_to(tmp_path) for p in stage.outputs)
         if stage.name == "ppo_stage2":
-            assert cfg.mapping.map_file == "{split}_{scene_id:03d}.pt"
+            assert cfg.mapping.map_file == "{split}/scene_{scene_id:03d}.pt"
             assert cfg.mapping.map_dir == str(tmp_path / "maps")
             assert list(cfg.mapping.grid.resolutions) == [0.2, 0.1]
             assert cfg.curriculum.init_from == str(tmp_path / "ppo_stage1" / "checkpoints")
@@ -91,16 +91,13 @@ def test_user_overrides_come_last_and_per_stage(tmp_path):
     assert stage2.command[-2:] == ("collector.backend=single", "mapping.mode=online")
 
 
-def test_map_layout_is_found_or_named(tmp_path):
+def test_map_files_are_found_or_named(tmp_path):
     scenes = {"train": [0], "ood": [0]}
-    with pytest.raises(Q.StageError, match="no map files for scenes"):
-        Q.map_file_pattern(tmp_path, scenes)
-    (tmp_path / "train_000.pt").write_text("")
-    (tmp_path / "ood_000.pt").write_text("")
-    assert Q.map_file_pattern(tmp_path, scenes) == "{split}_{scene_id:03d}.pt"
     (tmp_path / "train").mkdir()
-    (tmp_path / "ood").mkdir()
     (tmp_path / "train" / "scene_000.pt").write_text("")
+    with pytest.raises(Q.StageError, match="missing map files .*ood/scene_000.pt"):
+        Q.map_file_pattern(tmp_path, scenes)
+    (tmp_path / "ood").mkdir()
     (tmp_path / "ood" / "scene_000.pt").write_text("")
     assert Q.map_file_pattern(tmp_path, scenes) == "{split}/scene_{scene_id:03d}.pt"
 
