@@ -480,27 +480,10 @@ def make_bc_policy(
 
 
 def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
-    from sbp_rl.modules.aggregators import PointNetAggregator
-    from sbp_rl.modules.attention_pool import AttentionPool
-    from sbp_rl.modules.map_token import MapTokenEncoder
-    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+    from sbp_rl.modules.map_token import make_map_token_encoder
 
-    token = cfg.model.map_token
     decoder = make_decoder(cfg.mapping).to(device)
-    k = decoder.out_dim
-    if token.aggregator == "pointnet":
-        agg = PointNetAggregator(
-            k, token.pointnet.out_dim, list(token.pointnet.hidden_dims), device=device
-        )
-        width = token.pointnet.out_dim
-    else:
-        pt = token.point_transformer
-        agg = PointTransformerAggregator(
-            k, list(pt.dims), list(pt.num_samples), pt.num_neighbors, device=device
-        )
-        width = pt.dims[-1]
-    pool = AttentionPool(width, token.num_heads, out_dim=token.dim, device=device)
-    return MapTokenEncoder(decoder, agg, pool)
+    return make_map_token_encoder(decoder, cfg.model.map_token, device=device)
 
 
 def trainable(parts: nn.Module) -> list[nn.Parameter]:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -13,7 +14,7 @@ from sbp_rl._keys import MAP_COORDS, MAP_LATENT, MAP_MASK, MAP_TOKEN
 from sbp_rl.modules.aggregators import PointSet
 from sbp_rl.modules.attention_pool import AttentionPool
 
-__all__ = ["MapTokenEncoder", "make_map_token_module"]
+__all__ = ["MapTokenEncoder", "make_map_token_encoder", "make_map_token_module"]
 
 
 class MapTokenEncoder(nn.Module):
@@ -134,3 +135,54 @@ def make_map_token_module(
     if len(in_keys) != 3:
         raise ValueError(f"in_keys must be (latent, coords, mask) keys, got {in_keys}.")
     return TensorDictModule(encoder, in_keys=list(in_keys), out_keys=[out_key])
+
+
+def make_map_token_encoder(
+    decoder: nn.Module,
+    token: Mapping[str, Any],
+    *,
+    device: torch.device | str | None = None,
+) -> MapTokenEncoder:
+    """A :class:`MapTokenEncoder` from a recipe's ``model.map_token`` group.
+
+    Args:
+        decoder (nn.Module): the frozen decoder ``D_theta`` (its ``out_dim`` is the point feature size).
+        token (Mapping): ``dim`` (token size), ``aggregator`` (``"pointnet"`` or
+            ``"point_transformer"``), ``num_heads`` (attention-pool heads), and the chosen
+            aggregator's group: ``pointnet`` (``hidden_dims``, ``out_dim``) or ``point_transformer``
+            (``dims``, ``num_samples``, ``num_neighbors``).
+
+    Keyword Args:
+        device (torch.device, optional): device of the new modules. Defaults to ``None``.
+
+    Examples:
+        >>> from sbp_rl.modules.decoder import LatentDecoder
+        >>> token = {"dim": 8, "aggregator": "pointnet", "num_heads": 2,
+        ...          "pointnet": {"hidden_dims": [16], "out_dim": 16}}
+        >>> enc = make_map_token_encoder(LatentDecoder(4, 12, 16, 2), token)
+        >>> enc(torch.randn(3, 20, 4), torch.randn(3, 20, 3), torch.ones(3, 20, dtype=torch.bool)).shape
+        torch.Size([3, 8])
+    """
+    from sbp_rl.modules.aggregators import PointNetAggregator
+    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+
+    k = decoder.out_dim
+    if token["aggregator"] == "pointnet":
+        pn = token["pointnet"]
+        aggregator: nn.Module = PointNetAggregator(
+            k, pn["out_dim"], list(pn["hidden_dims"]), device=device
+        )
+        width = pn["out_dim"]
+    elif token["aggregator"] == "point_transformer":
+        pt = token["point_transformer"]
+        aggregator = PointTransformerAggregator(
+            k, list(pt["dims"]), list(pt["num_samples"]), pt["num_neighbors"], device=device
+        )
+        width = pt["dims"][-1]
+    else:
+        raise ValueError(
+            f"map_token.aggregator must be 'pointnet' or 'point_transformer', got "
+            f"{token['aggregator']!r}."
+        )
+    pool = AttentionPool(width, token["num_heads"], out_dim=token["dim"], device=device)
+    return MapTokenEncoder(decoder, aggregator, pool)

@@ -131,3 +131,26 @@ def test_cuda_matches_cpu():
     out = enc.to(dev)(latent.to(dev), coords.to(dev), mask.to(dev))
     assert out.device.type == "cuda"
     torch.testing.assert_close(out.cpu(), ref, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("aggregator", ["pointnet", "point_transformer"])
+def test_make_map_token_encoder_from_a_recipe_group(aggregator):
+    from sbp_rl.modules.decoder import LatentDecoder
+    from sbp_rl.modules.map_token import make_map_token_encoder
+    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+
+    token = {
+        "dim": 6,
+        "aggregator": aggregator,
+        "num_heads": 2,
+        "pointnet": {"hidden_dims": [8], "out_dim": 8},
+        "point_transformer": {"dims": [8, 12], "num_samples": [10, 4], "num_neighbors": 3},
+    }
+    decoder = LatentDecoder(4, 10, 8, 2)
+    enc = make_map_token_encoder(decoder, token)
+    assert enc.decoder is decoder
+    assert isinstance(enc.aggregator, PointTransformerAggregator) == (aggregator != "pointnet")
+    out = enc(torch.randn(2, 16, 4), torch.randn(2, 16, 3), torch.ones(2, 16, dtype=torch.bool))
+    assert out.shape == (2, 6)
+    with pytest.raises(ValueError, match="map_token.aggregator"):
+        make_map_token_encoder(decoder, {**token, "aggregator": "mlp"})
