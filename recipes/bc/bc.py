@@ -37,7 +37,6 @@ def main(cfg: DictConfig) -> None:
         RESUME_GROUPS,
         check_config,
         check_env,
-        eval_only_config,
         eval_splits,
         evaluate,
         init_distributed,
@@ -64,6 +63,7 @@ def main(cfg: DictConfig) -> None:
         ConfigError,
         check_resume,
         derived_seed,
+        eval_only_config,
         eval_table,
         make_logger,
         resolve_checkpoint,
@@ -78,7 +78,7 @@ def main(cfg: DictConfig) -> None:
         saved = load_checkpoint(ckpt)
         if "dims" not in saved or saved.get("config", {}).get("model", {}).get("method") is None:
             raise ConfigError(f"eval.checkpoint: {str(ckpt)!r} is not a BC checkpoint")
-        cfg = eval_only_config(cfg, saved["config"], HydraConfig.get().overrides.task)
+        cfg = eval_only_config(cfg, saved["config"], HydraConfig.get().overrides.task, ckpt)
         check_config(cfg, train=False)
         resume_from = None
     else:

@@ -49,7 +49,6 @@ METHODS = {
 
 RESUME_GROUPS = ("seed", "env", "data", "mapping", "model", "loss", "optim")
 """Config groups that must not change when a run resumes (the step count may)."""
-EVAL_ONLY_GROUPS = ("eval", "logger", "seed", "hydra")
 """Command-line overrides that apply on top of a checkpoint's config in eval-only mode."""
 
 
@@ -303,22 +302,6 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
 def evaluates(cfg: DictConfig) -> bool:
     """Whether this run evaluates at all."""
     return bool(cfg.eval.at_end or cfg.eval.interval_steps or cfg.eval.checkpoint)
-
-
-def eval_only_config(cfg: DictConfig, saved_config: Mapping[str, Any], overrides: Sequence[str]):
-    """The checkpoint's config with the command line's ``eval.*``, ``logger.*``, ``seed`` on top.
-
-    Args:
-        cfg (DictConfig): this run's composed config (where the overridden values are read).
-        saved_config (Mapping): the config stored in the checkpoint.
-        overrides (Sequence[str]): the command line's overrides (``key=value``).
-    """
-    out = OmegaConf.create(dict(saved_config))
-    for item in overrides:
-        key = item.split("=", 1)[0].lstrip("+~")
-        if key.split(".")[0] in EVAL_ONLY_GROUPS and key.split(".")[0] != "hydra":
-            OmegaConf.update(out, key, OmegaConf.select(cfg, key), force_add=True)
-    return out
 
 
 # ------------------------------------------------------------------------------------------------

@@ -39,7 +39,6 @@ def main(cfg: DictConfig) -> None:
         check_config,
         env_factory,
         episode_stats,
-        eval_only_config,
         eval_splits,
         evaluate,
         load_eval_checkpoint,
@@ -66,6 +65,7 @@ def main(cfg: DictConfig) -> None:
     from sbp_rl.runs import (
         check_resume,
         derived_seed,
+        eval_only_config,
         eval_table,
         make_logger,
         resolve_checkpoint,

@@ -218,62 +218,6 @@ def check_config(cfg: DictConfig) -> None:
             _check_maps(cfg, decoder)
 
 
-EVAL_OVERRIDES = ("eval", "logger", "seed")
-"""Config groups (and keys) that a command line may change in an evaluation-only run."""
-
-
-def eval_only_config(
-    cfg: DictConfig, saved_config: Mapping[str, Any], overrides: Sequence[str], checkpoint: Path
-) -> DictConfig:
-    """The config of an evaluation-only run (``eval.checkpoint``): the checkpoint's own config,
-    with the command line's ``eval.*``, ``logger.*`` and ``seed`` overrides on top.
-
-    Keys added to ``config.yaml`` after the checkpoint was written take their defaults, so older
-    checkpoints stay readable. ``hydra.*`` overrides never reach the job's config (Hydra applies
-    them itself). Any other override is refused: the env and the model must be the ones the
-    weights were trained with.
-
-    Args:
-        cfg (DictConfig): the config composed from ``config.yaml`` and the command line.
-        saved_config (Mapping): the ``"config"`` entry of the checkpoint.
-        overrides (sequence of str): the command line's task overrides
-            (``HydraConfig.get().overrides.task``).
-        checkpoint (Path): the checkpoint file; ``eval.checkpoint`` is set to it.
-
-    Raises:
-        ConfigError: for an override outside ``eval.*``, ``logger.*`` and ``seed``.
-    """
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    parsed = OverridesParser.create().parse_overrides(list(overrides))
-    keys = [o.key_or_group for o in parsed]
-    refused = [
-        o for o, k in zip(overrides, keys, strict=True) if k.split(".")[0] not in EVAL_OVERRIDES
-    ]
-    if refused:
-        raise ConfigError(
-            f"eval.checkpoint: the env and the model are rebuilt from the config saved in "
-            f"{str(checkpoint)!r}; only eval.*, logger.*, seed and hydra.* overrides apply, "
-            f"not {refused}"
-        )
-    merged = OmegaConf.to_container(cfg, resolve=True)
-
-    def overlay(into: dict, saved: Mapping[str, Any]) -> None:
-        for key, value in saved.items():
-            if isinstance(value, Mapping) and isinstance(into.get(key), dict) and key != "kwargs":
-                overlay(into[key], value)
-            else:
-                into[key] = value
-
-    overlay(merged, dict(saved_config))
-    out = OmegaConf.create(merged)
-    for key in dict.fromkeys(keys):
-        OmegaConf.update(out, key, OmegaConf.select(cfg, key), merge=False)
-    out.eval.checkpoint = str(checkpoint)
-    OmegaConf.set_struct(out, True)
-    return out
-
-
 def load_eval_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     """The checkpoint file of ``eval.checkpoint`` (a file, or a folder's newest) and its state."""
     from sbp_rl.checkpoint import CheckpointError

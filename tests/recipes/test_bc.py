@@ -16,6 +16,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.mapping.config import grid_config
@@ -185,14 +186,13 @@ def test_resume_continues_identically(demos, map_bc_run, tmp_path):
 
 def test_eval_only_writes_eval_json(demos, map_bc_run, tmp_path):
     ckpts = map_bc_run / "checkpoints"
-    # A model override is ignored in eval-only mode (the checkpoint's config rebuilds the model).
-    run_recipe(
-        demos,
-        tmp_path,
+    # only eval.* (and logger.*, seed) on the command line: the checkpoint's config is the rest
+    overrides = [
         f"eval.checkpoint={ckpts}",
         "eval.random_baseline=true",
-        "model.act.d_model=48",
-    )
+        "logger.progress_bar=false",
+    ]
+    run_script("bc", tmp_path, overrides, env={"OMP_NUM_THREADS": "1"})
     out = json.loads((tmp_path / "eval.json").read_text())
     assert out["method"] == "Map-BC" and out["task"] == "SequentialPickPlace-v1"
     assert out["train_steps"] == 4
@@ -316,11 +316,18 @@ def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):
     # tests/test_runs.py), so equal parameters mean the gradients were averaged
 
 
-def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos):
-    utils = load_utils()
+def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos, tmp_path):
+    from sbp_rl.runs import ConfigError, eval_only_config
+
     saved = tiny_cfg(demos, "model.method=uplifted", "eval.seeds=[1]")
-    now = tiny_cfg(demos, "eval.seeds=[7,8]", "seed=3", "logger.backend=", "model.act.d_model=48")
-    overrides = ["eval.seeds=[7,8]", "seed=3", "logger.backend=", "model.act.d_model=48"]
-    cfg = utils.eval_only_config(now, utils.OmegaConf.to_container(saved), overrides)
+    now = tiny_cfg(demos, "eval.seeds=[7,8]", "seed=3", "logger.backend=")
+    overrides = ["eval.seeds=[7,8]", "seed=3", "logger.backend="]
+    ckpt = tmp_path / "checkpoint.pt"
+    cfg = eval_only_config(now, OmegaConf.to_container(saved), overrides, ckpt)
     assert list(cfg.eval.seeds) == [7, 8] and cfg.seed == 3 and not cfg.logger.backend
-    assert cfg.model.act.d_model == 24 and cfg.model.method == "uplifted"
+    assert cfg.model.method == "uplifted" and cfg.eval.checkpoint == str(ckpt)
+    # the model is the checkpoint's: an override of it is refused, not silently dropped
+    with pytest.raises(ConfigError, match=r"model\.act\.d_model=48"):
+        eval_only_config(
+            now, OmegaConf.to_container(saved), [*overrides, "model.act.d_model=48"], ckpt
+        )

@@ -21,6 +21,7 @@ from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.mapping.config import encoder_identity
 from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.runs import eval_only_config
 from tests.recipes import recipe_helpers
 from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, run_script, write_scene_maps
 
@@ -149,12 +150,12 @@ def test_eval_only_config_and_errors(stage1, tmp_path):
     ckpt = latest_checkpoint(stage1 / "checkpoints")
     saved = load_checkpoint(ckpt)["config"]
     cfg = tiny_cfg(f"eval.checkpoint={ckpt}", "eval.episodes_per_seed=3")
-    out = utils.eval_only_config(
+    out = eval_only_config(
         cfg, saved, [f"eval.checkpoint={ckpt}", "eval.episodes_per_seed=3"], ckpt
     )
     assert out.eval.episodes_per_seed == 3 and out.eval.seeds == [7]
     with pytest.raises(utils.ConfigError, match=r"env\.env_id=PickCube-v1"):
-        utils.eval_only_config(cfg, saved, ["env.env_id=PickCube-v1", "seed=1"], ckpt)
+        eval_only_config(cfg, saved, ["env.env_id=PickCube-v1", "seed=1"], ckpt)
     # a stage-2 checkpoint evaluates without its stage-1 checkpoint (the weights are all in it)
     stage2 = ["curriculum.stage=2", "mapping.mode=online", f"eval.checkpoint={ckpt}"]
     utils.check_config(tiny_cfg(*stage2, f"curriculum.init_from={tmp_path / 'gone.pt'}"))
