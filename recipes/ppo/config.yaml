@@ -17,7 +17,6 @@ env:
   control_mode: pd_joint_delta_pos  # ManiSkill controller; null: the task's default
   reward_mode: normalized_dense  # ManiSkill reward: normalized_dense, dense or sparse
   sim_backend: cpu             # auto (GPU when CUDA and num_envs > 1), cpu or gpu
-  partial_reset: true          # GPU sim: reset only the finished sub-envs (CPU envs always reset alone)
   max_episode_steps: null      # override the task's episode length; null: the task's own
   camera_size: 64              # width and height of every sensor camera (pixels)
   split: null                  # task scene split used for training (train); null: the task has no splits
