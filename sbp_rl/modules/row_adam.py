@@ -126,18 +126,14 @@ class RowSparseAdam(torch.optim.Optimizer):
                     rows, g = _unique_rows(grad, p.shape[:-1])
                     t = steps.index_select(0, rows) + 1
                     steps.index_copy_(0, rows, t)
-                    m_rows = m.index_select(0, rows).lerp_(g, 1.0 - beta1)
-                    v_rows = v.index_select(0, rows).mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-                    m.index_copy_(0, rows, m_rows)
-                    v.index_copy_(0, rows, v_rows)
-                    update = _adam_update(m_rows, v_rows, t, lr, beta1, beta2, eps)
-                    param.index_copy_(0, rows, param.index_select(0, rows).add_(update))
+                    p_rows, m_rows, v_rows = (x.index_select(0, rows) for x in (param, m, v))
+                    _adam_step_(p_rows, m_rows, v_rows, g, t, lr, beta1, beta2, eps)
+                    for x, x_rows in ((param, p_rows), (m, m_rows), (v, v_rows)):
+                        x.index_copy_(0, rows, x_rows)
                 else:
                     g = grad.reshape(-1, c)
                     steps.add_(1)
-                    m.lerp_(g, 1.0 - beta1)
-                    v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-                    param.add_(_adam_update(m, v, steps, lr, beta1, beta2, eps))
+                    _adam_step_(param, m, v, g, steps, lr, beta1, beta2, eps)
         return loss
 
     @torch.no_grad()
@@ -193,9 +189,7 @@ class RowSparseAdam(torch.optim.Optimizer):
                 loss = loss_fn(local)
                 (grad,) = torch.autograd.grad(loss, local)
             t += 1
-            m_rows.lerp_(grad, 1.0 - beta1)
-            v_rows.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
-            local.add_(_adam_update(m_rows, v_rows, t, lr, beta1, beta2, eps))
+            _adam_step_(local, m_rows, v_rows, grad, t, lr, beta1, beta2, eps)
         flat.index_copy_(0, rows, local.detach())
         m.index_copy_(0, rows, m_rows)
         v.index_copy_(0, rows, v_rows)
@@ -252,13 +246,25 @@ def _unique_rows(grad: Tensor, row_shape: torch.Size) -> tuple[Tensor, Tensor]:
     return _linear_rows(grad._indices(), row_shape), grad._values()
 
 
-def _adam_update(
-    m: Tensor, v: Tensor, t: Tensor, lr: float, beta1: float, beta2: float, eps: float
-) -> Tensor:
-    """``-lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)`` with per-row bias corrections from ``t``."""
+def _adam_step_(
+    p: Tensor,
+    m: Tensor,
+    v: Tensor,
+    g: Tensor,
+    t: Tensor,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+) -> None:
+    """One Adam step of rows ``p`` ``[n, c]`` in place: moments ``m``, ``v`` take the gradient ``g``,
+    then ``p += -lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)`` with per-row bias corrections from the
+    step counts ``t`` ``[n]`` (already incremented)."""
+    m.lerp_(g, 1.0 - beta1)
+    v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
     t = t.to(torch.float64)
     bc1 = 1.0 - torch.pow(beta1, t)
     bc2_sqrt = (1.0 - torch.pow(beta2, t)).sqrt_()
     step_size = (-lr / bc1).to(m.dtype)[:, None]
     denom = (v.sqrt() / bc2_sqrt.to(v.dtype)[:, None]).add_(eps)
-    return m.div(denom).mul_(step_size)
+    p.add_(m.div(denom).mul_(step_size))
