@@ -14,12 +14,11 @@ from typing import Any
 import gymnasium as gym
 from omegaconf import DictConfig
 
-from sbp_rl._io import atomic_write
 from sbp_rl.data import trajectory_paths
 from sbp_rl.envs.config import task_kwargs
 from sbp_rl.envs.registry import task_spec
 from sbp_rl.envs.tasks.scene_splits import task_splits
-from sbp_rl.runs import ConfigError, resolve_path
+from sbp_rl.runs import ConfigError, resolve_path, write_json
 
 # ManiSkill observation modes: a named mode, or "+"-joined image textures (e.g. rgb+depth+segmentation).
 OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgbd", "pointcloud")
@@ -315,13 +314,7 @@ def finalize(
         entry.update({k: record[k] for k in ("scene_id", "split", "map_file", "solved")})
     data["collect_demos"] = header
     h5, js = trajectory_paths(output)
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-
     os.replace(tmp_h5, h5)
-    atomic_write(js, write)
+    write_json(js, data)
     tmp_json.unlink()
     return h5, js

@@ -34,9 +34,10 @@ def main(cfg: DictConfig) -> None:
         reevaluate,
         results_payload,
         run_config,
-        write_json,
         write_text,
     )
+
+    from sbp_rl.runs import write_json
 
     base = Path(get_original_cwd())
     out = Path.cwd()

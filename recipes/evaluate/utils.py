@@ -555,11 +555,6 @@ def write_text(path: Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
-def write_json(path: Path, data: Any) -> Path:
-    """Write ``data`` as indented JSON, atomically."""
-    return write_text(path, json.dumps(data, indent=2) + "\n")
-
-
 def plot_bars(
     cells: Sequence[Cell], path: Path, tasks: Sequence[str] | None = None, dpi: int = 100
 ) -> Path:
