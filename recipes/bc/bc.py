@@ -153,16 +153,16 @@ def main(cfg: DictConfig) -> None:
         policy.train()
         return out
 
-    def write_results(stats: dict[str, float], checkpoint: Path | None) -> None:
+    def write_results(stats: dict[str, float], checkpoint: Path | None, at_step: int) -> None:
         method = METHODS[cfg.model.method]
-        write_eval_json("eval.json", method, cfg.env.env_id, stats, checkpoint, train_steps=step)
+        write_eval_json("eval.json", method, cfg.env.env_id, stats, checkpoint, train_steps=at_step)
         torchrl_logger.info("evaluation (deterministic policy):\n" + eval_table(stats))
 
     if eval_only:
         stats = run_eval()
         if logger is not None:
             logger.log_metrics({**stats, **timeit.todict(prefix="time")}, step=step)
-        write_results(stats, ckpt)
+        write_results(stats, ckpt, step)
         for env in eval_envs.values():
             env.close()
         return
@@ -199,6 +199,7 @@ def main(cfg: DictConfig) -> None:
     pbar = tqdm.tqdm(total=total, initial=step, disable=not (lead and cfg.logger.progress_bar))
     last_eval: dict[str, float] = {}
     last_path, digests = None, None
+    eval_step, eval_path = step, None  # when last_eval was measured, and its checkpoint
     start, run_steps = time.perf_counter(), 0
     while step < total:
         # Each step's minibatch and dropout depend only on (seed, rank, step): resumes exactly.
@@ -228,7 +229,7 @@ def main(cfg: DictConfig) -> None:
             }
         interval = cfg.eval.interval_steps
         if lead and ((interval and step % interval == 0) or (last and cfg.eval.at_end)):
-            last_eval = run_eval()
+            last_eval, eval_step = run_eval(), step
             log.update(last_eval)
         digests = parameter_digests(params, world) if last else None
         if lead:
@@ -239,6 +240,8 @@ def main(cfg: DictConfig) -> None:
                     logger.log_metrics(log, step=step)
             if last or step % cfg.checkpoint.interval == 0:
                 last_path = save(final=last, digests=digests)
+                if eval_step == step:
+                    eval_path = last_path
             sr = last_eval.get("eval/id/success_once")
             pbar.update(1)
             pbar.set_postfix(loss=f"{loss.item():.4f}", sr="-" if sr is None else f"{sr:.2f}")
@@ -249,9 +252,9 @@ def main(cfg: DictConfig) -> None:
             f"{run_steps} steps in {elapsed:.1f} s ({run_steps / elapsed:.2f} steps/s)"
         )
     if lead and not last_eval and cfg.eval.at_end:
-        last_eval = run_eval()
+        last_eval, eval_step, eval_path = run_eval(), step, last_path
     if lead and last_eval:
-        write_results(last_eval, last_path)
+        write_results(last_eval, eval_path, eval_step)
     if world > 1:
         import torch.distributed as dist
 

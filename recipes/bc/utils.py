@@ -173,7 +173,7 @@ def _check_demos(cfg: DictConfig) -> None:
             if int(ep.get("scene_id") or 0) not in held:
                 raise ConfigError(
                     f"data.path: episode {ep['episode_id']} is of scene {ep.get('scene_id')}, "
-                    f"which mapping.scene_ids={list(cfg.mapping.scene_ids)} leaves out of the map bank"
+                    f"which the map bank (scenes {sorted(held)}) leaves out"
                 )
             expected = map_file_name(cfg.mapping, ep.get("split"), ep.get("scene_id"))
             if ep.get("split", cfg.env.split) != cfg.env.split:

@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 from utils import check_config, finalize, make_env, run_expert, temp_name
 
+from sbp_rl.data import trajectory_paths
 from sbp_rl.runs import write_json
 
 log = logging.getLogger(__name__)
@@ -111,12 +112,22 @@ def main(cfg: DictConfig) -> None:
             "kept": len(records),
             "complete": complete,
         }
-        target = plan.output if complete else plan.output.with_suffix(".partial.h5")
-        h5, js = finalize(tmp_h5, target, records, header)
-        if not complete:
-            log.error(
-                "interrupted after %d episodes; kept %d in %s", len(episodes), len(records), h5
-            )
+        if not records:  # RecordEpisode wrote no JSON: there is nothing to keep
+            for leftover in trajectory_paths(tmp_h5):
+                leftover.unlink(missing_ok=True)
+            if complete:
+                raise RuntimeError(
+                    f"collect_demos: none of the {len(episodes)} episodes was kept ({successes} "
+                    f"solved, episodes.only_successful={cfg.episodes.only_successful}); nothing "
+                    f"was written to {plan.output}"
+                )
+        else:
+            target = plan.output if complete else plan.output.with_suffix(".partial.h5")
+            h5, js = finalize(tmp_h5, target, records, header)
+            if not complete:
+                log.error(
+                    "interrupted after %d episodes; kept %d in %s", len(episodes), len(records), h5
+                )
 
     # ----------------------------------------------------------------------------------------- #
     # Summary

@@ -314,6 +314,7 @@ def finalize(
         entry.update({k: record[k] for k in ("scene_id", "split", "map_file", "solved")})
     data["collect_demos"] = header
     h5, js = trajectory_paths(output)
+    js.unlink(missing_ok=True)  # never a new .h5 beside an old .json, even after a crash here
     os.replace(tmp_h5, h5)
     write_json(js, data)
     tmp_json.unlink()

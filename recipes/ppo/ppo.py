@@ -198,6 +198,7 @@ def main(cfg: DictConfig) -> None:
     remaining = 0 if eval_from is not None else total_frames - collected_frames
     last_eval: dict[str, float] = {}
     eval_checkpoint = eval_from if eval_from is not None else resume_from
+    eval_frames = collected_frames  # when last_eval was measured
     # Collection (and the Ray runtime of collector.backend=ray) ends cleanly, errors included.
     backend = cfg.collector.backend
     ray_async = backend == "ray" and not cfg.collector.ray.sync
@@ -288,7 +289,7 @@ def main(cfg: DictConfig) -> None:
                     interval
                     and collected_frames // interval > (collected_frames - frames) // interval
                 ) or (last and cfg.eval.at_end):
-                    last_eval = run_eval()
+                    last_eval, eval_frames = run_eval(), collected_frames
                     log.update(last_eval)
                     eval_checkpoint = checkpoint_path(cfg.checkpoint.dir, iteration)
                 log.update(timeit.todict(prefix="time"))
@@ -319,7 +320,7 @@ def main(cfg: DictConfig) -> None:
     if last_eval:
         if eval_checkpoint is not None and not Path(eval_checkpoint).is_file():
             eval_checkpoint = None  # the evaluated weights were not saved, or no longer kept
-        write_eval_json("eval.json", cfg, last_eval, collected_frames, eval_checkpoint)
+        write_eval_json("eval.json", cfg, last_eval, eval_frames, eval_checkpoint)
         torchrl_logger.info("evaluation (deterministic policy):\n" + eval_table(last_eval))
     for env in eval_envs.values():
         env.close()

@@ -293,11 +293,12 @@ class ACTPolicy(TensorDictModuleBase):
                 coords.append(xyz)
                 rotate.append(torch.full_like(pad, key in self.position_keys))
         x = torch.cat(parts, dim=1)  # [N, T, d_model]
-        pad = torch.cat(pads, dim=1)
-        # A fully padded sequence must not leave a row with nothing to attend to: vector tokens
-        # are never padded, so only a policy made of sequences alone needs this guard.
-        pad = pad & ~pad.all(-1, keepdim=True)
-        padding = pad if pad.any() else None
+        padding = None  # no masked token: no mask (and no device sync to find that out)
+        if masks:
+            pad = torch.cat(pads, dim=1)
+            # A fully padded sequence must not leave a row with nothing to attend to: vector tokens
+            # are never padded, so only a policy made of sequences alone needs this guard.
+            padding = pad & ~pad.all(-1, keepdim=True)
         if self.position_keys:
             xyz = torch.cat(coords, dim=1)
             memory = self.encoder(x, xyz, torch.cat(rotate, dim=1), padding)

@@ -125,8 +125,14 @@ class MapBankToken(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         scene = tensordict.get(_keys.SCENE_ID, None)
-        if scene is None:
-            scene = torch.zeros(tensordict.shape, dtype=torch.long, device=self.rows.device)
+        if scene is None:  # a task without scenes: only a bank of one map can answer
+            held = torch.nonzero(self.rows >= 0).flatten()
+            if held.numel() != 1:
+                raise KeyError(
+                    f"MapBankToken: the input has no {_keys.SCENE_ID} entry, so which of the "
+                    f"bank's {held.numel()} maps to read is unknown"
+                )
+            scene = held.expand(tensordict.shape)
         unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
         if self.training or torch.is_grad_enabled():
             tokens = self.encoder(*self.lookup(unique))  # [U, D]: one encoding per distinct scene

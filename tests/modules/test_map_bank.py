@@ -54,8 +54,6 @@ def test_tokens_equal_per_sample_encoding_and_cache_in_rollouts():
     assert sorted(bank._tokens) == [0, 2, 7]
     bank.train()
     assert not bank._tokens
-    no_id = bank(TensorDict({}, [3]))["map_token"]  # no scene id: scene 0
-    torch.testing.assert_close(no_id, tokens[1, 1].expand(3, 6))
 
 
 def test_errors():
@@ -68,3 +66,14 @@ def test_errors():
         bank.load({}, grid.config)
     with pytest.raises(ValueError, match="scene ids must be >= 0"):
         bank.load({-1: grid.export_sparse(0)}, grid.config)
+
+
+def test_without_a_scene_id_only_a_one_map_bank_answers():
+    bank, grid, _ = make_bank_and_grid()  # three scenes: which map is unknown
+    with pytest.raises(KeyError, match="no .*scene_id.* entry"):
+        bank(TensorDict({}, [2]))
+    bank.load({4: grid.export_sparse(0)}, grid.config)  # a task without scenes: one map
+    bank.eval()
+    alone = bank(TensorDict({}, [2]))["map_token"]
+    tagged = bank(TensorDict({"extra": {"scene_id": torch.tensor([4, 4])}}, [2]))["map_token"]
+    torch.testing.assert_close(alone, tagged)

@@ -119,6 +119,11 @@ def test_failed_episodes_are_dropped_or_kept_with_their_flags(tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["successes"] == 0 and summary["kept"] == 2
     assert all("time limit" in e["failure"] for e in summary["episodes"])
+    # dropping every (failed) episode writes nothing and says so
+    dropped = tmp_path / "dropped.h5"
+    proc = run_recipe(tmp_path / "run2", *common, f"output.path={dropped}", check=False)
+    assert proc.returncode != 0 and "none of the 2 episodes was kept" in proc.stderr
+    assert not dropped.exists() and not list(tmp_path.glob(".dropped*"))
 
 
 def test_config_errors_name_the_problem(tmp_path):
