@@ -73,6 +73,78 @@ class LatentDecoder(nn.Module):
             )
         return self.net(latents)
 
+    @torch.no_grad()
+    def cosine_loss_and_grad(
+        self, latents: Tensor, unit_targets: Tensor, weight: Tensor, eps: float = 1e-8
+    ) -> tuple[Tensor, Tensor]:
+        """``sum_i w_i (1 - cos(D(z_i), y_i))`` and its gradient in the latents ``z``, weights fixed.
+
+        The inner loop of fitting a map through a frozen decoder, written by hand: autograd's
+        bookkeeping costs more than the arithmetic for a few hundred points on a CPU, and this
+        pass takes about half the time of ``torch.autograd.grad`` on the same loss. It equals
+        autograd's (``F.cosine_similarity`` with the same ``eps``) up to rounding, and it never
+        computes or touches a gradient of the decoder's weights.
+
+        Args:
+            latents (Tensor): ``[N, in_dim]`` latents.
+            unit_targets (Tensor): ``[N, out_dim]`` targets divided by their norm (e.g.
+                ``F.normalize(targets, dim=-1, eps=eps)``, computed once for many steps); a zero
+                row counts as ``cos = 0``.
+            weight (Tensor): ``[N]`` loss weight of each entry.
+            eps (float): lower bound of the prediction norms. Defaults to ``1e-8``.
+
+        Returns:
+            tuple[Tensor, Tensor]: the scalar loss and its gradient ``[N, in_dim]``.
+
+        Examples:
+            >>> import torch
+            >>> import torch.nn.functional as F
+            >>> decoder = LatentDecoder(4, 3, hidden_dim=8).requires_grad_(False)
+            >>> z, y, w = torch.randn(5, 4, requires_grad=True), torch.randn(5, 3), torch.ones(5)
+            >>> loss, grad = decoder.cosine_loss_and_grad(z.detach(), F.normalize(y, dim=-1), w)
+            >>> ref = (1 - F.cosine_similarity(decoder(z), y, dim=-1)).sum()
+            >>> torch.allclose(loss, ref), torch.allclose(grad, torch.autograd.grad(ref, z)[0], atol=1e-6)
+            (True, True)
+        """
+        if latents.dim() != 2 or latents.shape[-1] != self.in_dim:
+            raise ValueError(f"latents must be [N, {self.in_dim}], got {tuple(latents.shape)}.")
+        modules = list(self.net)
+        x, saved = latents, []
+        for i in range(0, len(modules) - 1, 3):  # Linear, LayerNorm, ReLU
+            linear, norm = modules[i], modules[i + 1]
+            a = torch.addmm(linear.bias, x, linear.weight.t())
+            out, mean, rstd = torch.native_layer_norm(
+                a, norm.normalized_shape, norm.weight, norm.bias, norm.eps
+            )
+            x = out.relu_()
+            saved.append((linear, norm, a, mean, rstd, x))
+        last = modules[-1]
+        y = torch.addmm(last.bias, x, last.weight.t())
+        norm_y = torch.linalg.vector_norm(y, dim=-1, keepdim=True)
+        # Where the norm is clamped, cos is linear in y (as in F.cosine_similarity).
+        unclamped = norm_y > eps
+        norm_y = norm_y.clamp_min_(eps)
+        y_unit = y.div_(norm_y)
+        cos = (y_unit * unit_targets).sum(-1, keepdim=True)
+        w = weight.reshape(-1, 1).to(y.dtype)
+        loss = (w * (1.0 - cos)).sum()
+        # d/dy of -w cos = -(w / |y|) (t - cos * y_unit)
+        grad = (y_unit.mul_(cos * unclamped) - unit_targets).mul_(w / norm_y) @ last.weight
+        for linear, norm, a, mean, rstd, out in reversed(saved):
+            grad = torch.ops.aten.threshold_backward(grad, out, 0)
+            grad = torch.ops.aten.native_layer_norm_backward(
+                grad,
+                a,
+                norm.normalized_shape,
+                mean,
+                rstd,
+                norm.weight,
+                norm.bias,
+                [True, False, False],
+            )[0]
+            grad = grad @ linear.weight
+        return loss, grad
+
     def fingerprint(self) -> str:
         """16 hex digits of a SHA-256 over the architecture and the weights (name, dtype, bytes).
 

@@ -675,6 +675,34 @@ class HashGridMap(nn.Module):
         return out.view(*plan.valid.shape, self.get_out_dim())
 
     @torch.no_grad()
+    def interpolate_grad(self, grad: Tensor, plan: RowPlan) -> Tensor:
+        """The rows' gradient ``[R, c]`` from the features' gradient ``[K, N, d]`` (the adjoint of
+        :meth:`interpolate`), for a backward pass written by hand.
+
+        Invalid points read nothing, so their entries of ``grad`` (which must be finite) count
+        for nothing.
+
+        Examples:
+            >>> import torch
+            >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), resolutions=(0.5,), features_per_level=2)
+            >>> plan = grid.plan(torch.rand(1, 6, 3))
+            >>> rows = torch.randn(plan.rows.numel(), 2, requires_grad=True)
+            >>> g = torch.randn(1, 6, 2)
+            >>> (auto,) = torch.autograd.grad((grid.interpolate(rows, plan) * g).sum(), rows)
+            >>> torch.allclose(grid.interpolate_grad(g, plan), auto)
+            True
+        """
+        c = self.features_per_level
+        if grad.shape != (*plan.valid.shape, self.get_out_dim()):
+            raise ValueError(
+                f"grad must have shape {[*plan.valid.shape, self.get_out_dim()]} (the plan's "
+                f"points), got {list(grad.shape)}."
+            )
+        per_entry = grad.reshape(-1, 1, c) * plan.weights.unsqueeze(-1).to(grad.dtype)
+        out = grad.new_zeros(plan.rows.numel(), c)
+        return out.index_add_(0, plan.local_ids.reshape(-1), per_entry.view(-1, c))
+
+    @torch.no_grad()
     def mark_observed(self, points: Tensor, map_ids: MapIds = None) -> None:
         """Mark the 8 corner vertices, at every level, of each valid point as observed.
 

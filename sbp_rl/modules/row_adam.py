@@ -127,18 +127,26 @@ class RowSparseAdam(torch.optim.Optimizer):
                     t = steps.index_select(0, rows) + 1
                     steps.index_copy_(0, rows, t)
                     p_rows, m_rows, v_rows = (x.index_select(0, rows) for x in (param, m, v))
-                    _adam_step_(p_rows, m_rows, v_rows, g, t, lr, beta1, beta2, eps)
+                    scales = _bias_corrections(t, lr, beta1, beta2, p.dtype)
+                    _adam_step_(p_rows, m_rows, v_rows, g, scales, beta1, beta2, eps)
                     for x, x_rows in ((param, p_rows), (m, m_rows), (v, v_rows)):
                         x.index_copy_(0, rows, x_rows)
                 else:
                     g = grad.reshape(-1, c)
                     steps.add_(1)
-                    _adam_step_(param, m, v, g, steps, lr, beta1, beta2, eps)
+                    scales = _bias_corrections(steps, lr, beta1, beta2, p.dtype)
+                    _adam_step_(param, m, v, g, scales, beta1, beta2, eps)
         return loss
 
     @torch.no_grad()
     def fit_rows(
-        self, param: Tensor, rows: Tensor, loss_fn: Callable[[Tensor], Tensor], num_steps: int
+        self,
+        param: Tensor,
+        rows: Tensor,
+        loss_fn: Callable[[Tensor], Tensor] | Callable[[Tensor], tuple[Tensor, Tensor]],
+        num_steps: int,
+        *,
+        returns_grad: bool = False,
     ) -> Tensor:
         """``num_steps`` steps on the rows ``rows`` of ``param`` alone, for a loss that reads only them.
 
@@ -151,9 +159,15 @@ class RowSparseAdam(torch.optim.Optimizer):
         Args:
             param (Tensor): a parameter of this optimiser, ``[*rows, c]``.
             rows (Tensor): ``[R]`` distinct flat row ids into ``param.view(-1, c)``.
-            loss_fn (Callable[[Tensor], Tensor]): maps the gathered rows ``[R, c]`` (a leaf that
-                requires grad) to a scalar loss.
+            loss_fn (Callable): maps the gathered rows ``[R, c]`` (a leaf that requires grad) to a
+                scalar loss; with ``returns_grad``, maps the rows (no grad) to the loss and its
+                gradient ``[R, c]`` computed by hand (e.g. with
+                :meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_loss_and_grad`).
             num_steps (int): optimiser steps.
+
+        Keyword Args:
+            returns_grad (bool): ``loss_fn`` gives ``(loss, grad)`` itself, no autograd. Defaults
+                to ``False``.
 
         Returns:
             Tensor: the loss of the last step (detached).
@@ -177,23 +191,28 @@ class RowSparseAdam(torch.optim.Optimizer):
         flat, m, v = (t.view(-1, c) for t in (param, state["exp_avg"], state["exp_avg_sq"]))
         steps = state["step"].view(-1)
         rows = rows.to(device=param.device, dtype=torch.long)
-        local = flat.index_select(0, rows).requires_grad_(True)
+        local = flat.index_select(0, rows).requires_grad_(not returns_grad)
         m_rows, v_rows, t = (
             m.index_select(0, rows),
             v.index_select(0, rows),
             steps.index_select(0, rows),
         )
+        # Every row takes each of the num_steps steps: all bias corrections at once.
+        ahead = torch.arange(1, num_steps + 1, device=t.device, dtype=t.dtype)
+        step_size, bc2_sqrt = _bias_corrections(t + ahead[:, None], lr, beta1, beta2, param.dtype)
         loss = param.new_zeros(())
-        for _ in range(num_steps):
-            with torch.enable_grad():
-                loss = loss_fn(local)
-                (grad,) = torch.autograd.grad(loss, local)
-            t += 1
-            _adam_step_(local, m_rows, v_rows, grad, t, lr, beta1, beta2, eps)
+        for k in range(num_steps):
+            if returns_grad:
+                loss, grad = loss_fn(local)
+            else:
+                with torch.enable_grad():
+                    loss = loss_fn(local)
+                    (grad,) = torch.autograd.grad(loss, local)
+            _adam_step_(local, m_rows, v_rows, grad, (step_size[k], bc2_sqrt[k]), beta1, beta2, eps)
         flat.index_copy_(0, rows, local.detach())
         m.index_copy_(0, rows, m_rows)
         v.index_copy_(0, rows, v_rows)
-        steps.index_copy_(0, rows, t)
+        steps.index_copy_(0, rows, t + num_steps)
         return loss.detach()
 
     @torch.no_grad()
@@ -246,25 +265,32 @@ def _unique_rows(grad: Tensor, row_shape: torch.Size) -> tuple[Tensor, Tensor]:
     return _linear_rows(grad._indices(), row_shape), grad._values()
 
 
+def _bias_corrections(
+    t: Tensor, lr: float, beta1: float, beta2: float, dtype: torch.dtype
+) -> tuple[Tensor, Tensor]:
+    """Per-row Adam scales for step counts ``t`` ``[..., n]`` (already incremented): the step size
+    ``-lr / (1 - beta1 ** t)`` and ``sqrt(1 - beta2 ** t)``, each ``[..., n, 1]`` in ``dtype``."""
+    t = t.to(torch.float64)
+    step_size = -lr / (1.0 - torch.pow(beta1, t))
+    bc2_sqrt = (1.0 - torch.pow(beta2, t)).sqrt_()
+    return step_size.to(dtype)[..., None], bc2_sqrt.to(dtype)[..., None]
+
+
 def _adam_step_(
     p: Tensor,
     m: Tensor,
     v: Tensor,
     g: Tensor,
-    t: Tensor,
-    lr: float,
+    scales: tuple[Tensor, Tensor],
     beta1: float,
     beta2: float,
     eps: float,
 ) -> None:
     """One Adam step of rows ``p`` ``[n, c]`` in place: moments ``m``, ``v`` take the gradient ``g``,
-    then ``p += -lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)`` with per-row bias corrections from the
-    step counts ``t`` ``[n]`` (already incremented)."""
+    then ``p += step_size * m / (sqrt(v) / bc2_sqrt + eps)``, with ``scales = (step_size,
+    bc2_sqrt)`` from :func:`_bias_corrections`."""
+    step_size, bc2_sqrt = scales
     m.lerp_(g, 1.0 - beta1)
     v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-    t = t.to(torch.float64)
-    bc1 = 1.0 - torch.pow(beta1, t)
-    bc2_sqrt = (1.0 - torch.pow(beta2, t)).sqrt_()
-    step_size = (-lr / bc1).to(m.dtype)[:, None]
-    denom = (v.sqrt() / bc2_sqrt.to(v.dtype)[:, None]).add_(eps)
+    denom = (v.sqrt() / bc2_sqrt).add_(eps)
     p.add_(m.div(denom).mul_(step_size))

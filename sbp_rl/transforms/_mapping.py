@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import torch
@@ -17,7 +17,8 @@ from torchrl.envs.transforms.utils import _get_reset
 
 from sbp_rl import _keys
 from sbp_rl.geometry import backproject_patches, depth_to_metres, project
-from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap
+from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, RowPlan, SparseMap
 from sbp_rl.modules.patch_encoders import PatchEncoder
 from sbp_rl.modules.row_adam import RowSparseAdam
 
@@ -35,6 +36,19 @@ _CAMERA_ENTRIES = (
     (_keys.SENSOR_PARAM, _keys.INTRINSIC_CV),
     (_keys.SENSOR_PARAM, _keys.EXTRINSIC_CV),
 )
+
+
+def _valid_first(points: Tensor, targets: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Each map's valid points first (in order), cut to the most valid points of any map."""
+    most = int(valid.sum(-1).max())
+    if most == valid.shape[1]:
+        return points, targets, valid
+    order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :most]
+    return (
+        points.gather(1, order[..., None].expand(-1, -1, points.shape[-1])),
+        targets.gather(1, order[..., None].expand(-1, -1, targets.shape[-1])),
+        valid.gather(1, order),
+    )
 
 
 def _load_prior(prior: PriorLike) -> SparseMap:
@@ -486,6 +500,7 @@ class LatentMapTransform(Transform):
             )
         if ids.numel() == 0:
             return
+        points, targets, valid = _valid_first(points, targets, valid)
         weight = valid / valid.sum(-1, keepdim=True).clamp_min(1)  # mean over each map's own points
         self.decoder.train(self.train_decoder)
         with torch.enable_grad():  # collectors and batched-env workers step under no_grad
@@ -500,10 +515,34 @@ class LatentMapTransform(Transform):
         cos = F.cosine_similarity(self.decoder(features), targets, dim=-1)
         return ((1.0 - cos) * weight).sum()
 
+    def _loss_and_grad(
+        self, plan: RowPlan, targets: Tensor, weight: Tensor
+    ) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+        """:meth:`_loss` of the plan's rows and its gradient in them, for a frozen LatentDecoder."""
+        shape = (*plan.valid.shape, self.grid.get_out_dim())
+        unit = F.normalize(targets, dim=-1, eps=1e-8).flatten(0, 1)
+        weight = weight.flatten()
+
+        def loss_and_grad(rows: Tensor) -> tuple[Tensor, Tensor]:
+            features = self.grid.interpolate(rows, plan).flatten(0, 1)
+            loss, grad = self.decoder.cosine_loss_and_grad(features, unit, weight)
+            return loss, self.grid.interpolate_grad(grad.view(shape), plan)
+
+        return loss_and_grad
+
     def _fit(self, ids: Tensor, points: Tensor, targets: Tensor, weight: Tensor) -> None:
         if self._decoder_optim is None:
             # The same points for all K steps: locate them once and step only the rows they read.
             plan = self.grid.plan(points, ids)
+            if type(self.decoder) is LatentDecoder:  # its backward pass by hand: no autograd
+                self._optim.fit_rows(
+                    self.grid.table,
+                    plan.rows,
+                    self._loss_and_grad(plan, targets, weight),
+                    self.steps_per_update,
+                    returns_grad=True,
+                )
+                return
             self._optim.fit_rows(
                 self.grid.table,
                 plan.rows,

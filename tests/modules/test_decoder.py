@@ -1,5 +1,6 @@
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.testing import assert_close
 
@@ -48,3 +49,49 @@ def test_cosine_loss():
     assert loss.item() == 0.0 and (x.grad == 0).all()
     with pytest.raises(ValueError, match=r"mask must have shape \(4,\)"):
         cosine_loss(x, x, torch.ones(4, 6, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("num_layers", [1, 2, 3])
+def test_cosine_loss_and_grad_equals_autograd(num_layers):
+    torch.manual_seed(num_layers)
+    dec = LatentDecoder(6, 5, hidden_dim=7, num_layers=num_layers).double().requires_grad_(False)
+    with torch.no_grad():  # non-trivial LayerNorm affines
+        for m in dec.net:
+            if isinstance(m, nn.LayerNorm):
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_()
+    z = torch.randn(9, 6, dtype=torch.float64)
+    targets = torch.randn(9, 5, dtype=torch.float64)
+    targets[3] = 0.0  # a zero target counts as cos = 0
+    weight = torch.rand(9, dtype=torch.float64)
+    weight[4] = 0.0
+    before = {k: v.clone() for k, v in dec.state_dict().items()}
+
+    loss, grad = dec.cosine_loss_and_grad(z, F.normalize(targets, dim=-1, eps=1e-8), weight)
+
+    leaf = z.clone().requires_grad_()
+    ref = ((1 - F.cosine_similarity(dec(leaf), targets, dim=-1)) * weight).sum()
+    (ref_grad,) = torch.autograd.grad(ref, leaf)
+    assert_close(loss, ref)
+    assert_close(grad, ref_grad)
+    assert grad[4].abs().max() == 0 and grad[3].abs().max() == 0
+    assert all(torch.equal(v, before[k]) for k, v in dec.state_dict().items())
+    assert all(p.grad is None for p in dec.parameters())
+    with pytest.raises(ValueError, match=r"latents must be \[N, 6\]"):
+        dec.cosine_loss_and_grad(z[None], targets, weight)
+
+
+def test_cosine_loss_and_grad_where_the_prediction_norm_is_clamped():
+    dec = LatentDecoder(2, 3, num_layers=1).double().requires_grad_(False)
+    with torch.no_grad():  # |D(z)| ~ 1e-12 < eps: cos is linear in the prediction there
+        dec.net[0].weight.copy_(1e-12 * torch.tensor([[1.0, 2.0], [-1.0, 0.5], [3.0, 1.0]]))
+        dec.net[0].bias.zero_()
+    z = torch.tensor([[0.3, -0.7]], dtype=torch.float64)
+    target = torch.tensor([[1.0, 2.0, 2.0]], dtype=torch.float64)
+    leaf = z.clone().requires_grad_()
+    ref = (1 - F.cosine_similarity(dec(leaf), target, dim=-1)).sum()
+    (ref_grad,) = torch.autograd.grad(ref, leaf)
+    loss, grad = dec.cosine_loss_and_grad(z, F.normalize(target, dim=-1), torch.ones(1))
+    assert_close(loss, ref)
+    assert_close(grad, ref_grad)
+    assert grad.abs().min() > 1e-6  # t / eps @ W: far from zero

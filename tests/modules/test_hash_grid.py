@@ -205,8 +205,12 @@ def test_plan_reads_the_same_features_and_gradients_as_forward(hashed):
     assert_close(planned, features)
     (planned * torch.arange(planned.shape[-1], dtype=planned.dtype)).sum().backward()
     assert_close(rows.grad, dense_grad[plan.rows])
+    weights = torch.arange(features.shape[-1], dtype=features.dtype).expand_as(features)
+    assert_close(grid.interpolate_grad(weights, plan), dense_grad[plan.rows])  # by hand
     with pytest.raises(ValueError, match="rows must have shape"):
         grid.interpolate(rows[1:], plan)
+    with pytest.raises(ValueError, match="grad must have shape"):
+        grid.interpolate_grad(weights[:, 1:], plan)
 
 
 @pytest.mark.parametrize("hashed", [False, True])

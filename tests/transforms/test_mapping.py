@@ -165,6 +165,48 @@ def test_updates_exactly_every_T_steps_with_K_optimiser_steps():
     assert not any(p.requires_grad for p in t.decoder.parameters())
 
 
+class _AutogradDecoder(torch.nn.Module):
+    """The same function as a LatentDecoder, but not one: the transform fits it with autograd."""
+
+    def __init__(self, decoder):
+        super().__init__()
+        self.decoder = decoder
+
+    def forward(self, latents):
+        return self.decoder(latents)
+
+
+def test_hand_written_fit_equals_autograd_fit():
+    # Two envs with different numbers of valid points (env 1 loses some to NaN depth), so the
+    # per-map compaction of D_tau is exercised too.
+    def make(wrap):
+        decoder = make_decoder()
+        transform = LatentMapTransform(
+            CONFIG,
+            _AutogradDecoder(decoder) if wrap else decoder,
+            SegmentationPatchEncoder(),
+            cameras=[CAM],
+            lr=0.05,
+        )
+        env = TransformedEnv(MockRGBDEnv(batch_size=(2,), float_depth=True), transform)
+        depth = torch.ones(2, 16, 16)
+        depth[1, :6] = float("nan")
+        env.base_env.depth_override = depth
+        return env
+
+    fast, slow = make(wrap=False), make(wrap=True)
+    actions = [torch.stack([NO_GRASP, NO_GRASP])] * (2 * T)
+    out_fast, out_slow = run(fast, actions), run(slow, actions)
+    assert steps_of(fast.transform).tolist() == [2 * K, 2 * K]
+    torch.testing.assert_close(fast.transform.grid.table, slow.transform.grid.table)
+    state_fast = fast.transform._optim.state[fast.transform.grid.table]
+    state_slow = slow.transform._optim.state[slow.transform.grid.table]
+    for key in ("exp_avg", "exp_avg_sq", "step"):
+        torch.testing.assert_close(state_fast[key], state_slow[key])
+    torch.testing.assert_close(out_fast[-1]["map", "latent"], out_slow[-1]["map", "latent"])
+    assert out_fast[-1]["map", "mask"][1].sum() < out_fast[-1]["map", "mask"][0].sum()
+
+
 def test_step_counter_restarts_at_each_reset():
     env = make_env()
     t = env.transform
