@@ -218,6 +218,17 @@ def test_excluded_ids():
         G.segmentation_mask(seg, torch.tensor([[1]]))
 
 
+@pytest.mark.parametrize(
+    "ids", [[3, 7, 7, 40], [0], [], [-2, 5], [32767]], ids=["ids", "zero", "none", "neg", "big"]
+)
+def test_segmentation_mask_equals_isin(ids):
+    seg = torch.randint(-5, 60, (2, 9, 11, 1), generator=torch.Generator().manual_seed(0))
+    seg[0, 0, 0] = 32767
+    for dtype in (torch.int16, torch.int32, torch.int64):
+        expected = torch.isin(seg[..., 0], torch.tensor(ids, dtype=torch.long))
+        assert torch.equal(G.segmentation_mask(seg.to(dtype), ids), expected), dtype
+
+
 def test_depth_must_be_channels_last():
     with pytest.raises(ValueError, match=r"depth must have shape \[\.\.\., H, W, 1\]"):
         G.backproject_depth(torch.ones(H, W), intrinsics(), extrinsic_cv=torch.eye(4)[:3])

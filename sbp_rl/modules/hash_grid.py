@@ -523,6 +523,7 @@ class HashGridMap(nn.Module):
             torch.tensor(self.vertex_offsets[:-1], **long),
             persistent=False,
         )
+        self._vertex_bag_cache: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
         self.reset_maps()
 
     # ------------------------------------------------------------------ configuration
@@ -757,9 +758,32 @@ class HashGridMap(nn.Module):
             tuple[Tensor, Tensor]: features ``[K, M, d]`` and mask ``[K, M]`` (bool).
         """
         maps = list(range(self.num_maps)) if map_ids is None else self._map_list(map_ids)
-        coords = self.vertex_coords(level)
-        features, inside = self(coords.expand(len(maps), -1, -1), maps)
+        ids, weights, inside = self._vertex_bags(level)
+        offsets = torch.tensor(maps, device=ids.device, dtype=ids.dtype) * self.level_offsets[-1]
+        out = _TrilinearGather.apply(
+            self.table,
+            (ids + offsets[:, None, None]).view(-1, 8),
+            weights.expand(len(maps), -1, -1).reshape(-1, 8),
+            inside.expand(len(maps), -1).reshape(-1),
+            self.sparse_grad,
+        )
+        features = out.view(len(maps), inside.numel(), self.get_out_dim())
         return features, inside & self.observed_mask(level)[maps]
+
+    @torch.no_grad()
+    def _vertex_bags(self, level: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Map 0's corner rows and weights ``[M * L, 8]`` and the in-bounds mask ``[M]`` of a level's
+        vertices, cached: the lattice never moves, and map ``m`` reads rows ``+ m * R``."""
+        key = (self._level(level), self.table.device, self.table.dtype)
+        cached = self._vertex_bag_cache.get(key)
+        if cached is None:
+            valid, base, frac = self._locate(self.vertex_coords(level))
+            ids = self._corner_ids(
+                base, torch.zeros(1, dtype=torch.long, device=base.device), lattice=False
+            )
+            cached = (ids, self._corner_weights(frac, valid), valid)
+            self._vertex_bag_cache[key] = cached
+        return cached
 
     # ------------------------------------------------------------------ map management
     @torch.no_grad()

@@ -256,15 +256,28 @@ def test_vertex_coords_read_their_rows(hashed):
     assert_close(feats[:, inside, -4:], finest[:, inside])
 
 
-def test_vertex_features_are_the_masked_readout():
-    grid = make_grid(hashed=True)
+@pytest.mark.parametrize("hashed", [False, True])
+def test_vertex_features_are_the_masked_readout(hashed):
+    grid = make_grid(hashed=hashed)
     grid.mark_observed(sample_points(3, 20, seed=6))
-    feats, mask = grid.vertex_features(map_ids=[2, 0])
-    ref, inside = grid(grid.vertex_coords()[None].expand(3, -1, -1))
-    assert feats.shape == (2, grid.vertices_per_level[-1], 12)
-    assert_close(feats, ref[[2, 0]])
-    assert torch.equal(mask, inside[[2, 0]] & grid.observed_mask()[[2, 0]])
+    for level in (0, -1):
+        feats, mask = grid.vertex_features(level, map_ids=[2, 0])
+        ref, inside = grid(grid.vertex_coords(level)[None].expand(3, -1, -1))
+        assert feats.shape == (2, grid.vertices_per_level[level], 12)
+        assert_close(feats, ref[[2, 0]])
+        assert torch.equal(mask, inside[[2, 0]] & grid.observed_mask(level)[[2, 0]])
     assert 0 < mask.sum() < grid.observed_mask()[[2, 0]].sum()  # observed, but some past bounds
+    # Differentiable like forward (the lattice lookup is cached, the table is read afresh).
+    feats.square().sum().backward()
+    by_vertices = grid.table.grad.to_dense()
+    grid.table.grad = None
+    grid(grid.vertex_coords()[None].expand(2, -1, -1), [2, 0])[0].square().sum().backward()
+    assert_close(by_vertices, grid.table.grad.to_dense())
+    with torch.no_grad():
+        grid.table.add_(1.0)
+    assert_close(grid.vertex_features(map_ids=[1])[0], grid(grid.vertex_coords(), 1)[0][None])
+    grid.float()  # the cache follows the table's dtype (and device)
+    assert grid.vertex_features(map_ids=[1])[0].dtype == torch.float32
 
 
 def test_reset_maps_leaves_other_maps_bit_identical():
