@@ -1,6 +1,6 @@
 """Env frames/s with no map, an offline map and an online map (T = 5, K = 20), for ManiSkillEnv.
 
-    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 200] [--size 128]
+    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 300] [--size 128]
 
 In ``obs_mode="state"`` the online map renders the cameras on demand (one capture per T steps);
 in ``"rgb+depth+segmentation"`` the env renders every step. Ratios are against the state-mode env
@@ -63,20 +63,47 @@ def build(
     return TransformedEnv(base, transform)
 
 
+PHASES = ("render", "dataset", "fit", "readout")
+
+
+def breakdown(env: TransformedEnv, frames: int) -> dict[str, float]:
+    """Median ms per update of each phase of the transform's update (its profiler ranges)."""
+    from torch.profiler import profile
+
+    with profile() as prof:
+        rate(env, frames)
+    times: dict[str, list[float]] = {phase: [] for phase in PHASES}
+    for event in prof.events():
+        phase = event.name.removeprefix("LatentMapTransform.")
+        if phase in times:
+            times[phase].append(event.cpu_time_total / 1e3)
+    return {phase: torch.tensor(t).median().item() for phase, t in times.items() if t}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--env-id", default="PickCube-v1")
-    parser.add_argument("--frames", type=int, default=200, help="frames per state-mode measurement")
+    parser.add_argument("--frames", type=int, default=300, help="frames per state-mode measurement")
     parser.add_argument("--size", type=int, default=128, help="camera width and height")
-    parser.add_argument("--patch", type=int, default=8, help="oracle encoder patch size (pixels)")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--patch", type=int, default=16, help="oracle encoder patch size (pixels; 16: 8x8 patches)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (1, as in TorchRL's ParallelEnv workers; 2 is slower on 2 cores)",
+    )
     parser.add_argument(
         "--decoder-hidden",
         type=int,
         default=240,
         help="decoder width (its K-step cost grows with it)",
+    )
+    parser.add_argument(
+        "--breakdown", action="store_true", help="also time each phase of an online update"
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -103,6 +130,14 @@ def main() -> None:
         print(f"| {obs_mode} | {mapping} | {fps:.1f} | {fps / reference:.3f} |")
     online = next(fps for m, mp, fps in rows if m == "state" and mp == "online")
     print(f"\nonline mapping with on-demand rendering: {online:.1f} frames/s (goal: >= 80)")
+    if args.breakdown:
+        env = build(args.env_id, "state", args.size, "online", args.patch, args.decoder_hidden)
+        phases = breakdown(env, args.frames)
+        env.close()
+        print(
+            "\nper update (median ms, under the profiler): "
+            + ", ".join(f"{phase} {ms:.1f}" for phase, ms in phases.items())
+        )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import NestedKey, TensorDictBase
 from torch import Tensor, nn
+from torch.profiler import record_function
 from torchrl.data import Categorical, TensorSpec, Unbounded
 from torchrl.envs import Transform
 from torchrl.envs.transforms.utils import _get_reset
@@ -488,8 +489,11 @@ class LatentMapTransform(Transform):
         return torch.cat(points, 1), torch.cat(targets, 1), torch.cat(valid, 1)
 
     def _update(self, next_tensordict: TensorDictBase, ids: Tensor) -> None:
-        frames = self._frames(next_tensordict)
-        points, targets, valid = self._dataset(frames, ids)
+        # Each phase is a torch.profiler range (e.g. benchmarks/online_mapping.py --breakdown).
+        with record_function("LatentMapTransform.render"):
+            frames = self._frames(next_tensordict)
+        with record_function("LatentMapTransform.dataset"):
+            points, targets, valid = self._dataset(frames, ids)
         has_points = valid.any(-1)
         if not has_points.all():  # a frame with no valid point gives no update for that env
             ids, points, targets, valid = (
@@ -503,12 +507,14 @@ class LatentMapTransform(Transform):
         points, targets, valid = _valid_first(points, targets, valid)
         weight = valid / valid.sum(-1, keepdim=True).clamp_min(1)  # mean over each map's own points
         self.decoder.train(self.train_decoder)
-        with torch.enable_grad():  # collectors and batched-env workers step under no_grad
+        with record_function("LatentMapTransform.fit"), torch.enable_grad():
+            # enable_grad: collectors and batched-env workers step under no_grad
             self._fit(ids, points, targets, weight)
-        if self.clear_free_space:
-            self._clear_free_space(frames, ids)
-        self.grid.mark_observed(points, ids)
-        self._refresh_latents(ids)
+        with record_function("LatentMapTransform.readout"):
+            if self.clear_free_space:
+                self._clear_free_space(frames, ids)
+            self.grid.mark_observed(points, ids)
+            self._refresh_latents(ids)
         self.num_updates += 1
 
     def _loss(self, features: Tensor, targets: Tensor, weight: Tensor) -> Tensor:
