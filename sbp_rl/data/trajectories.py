@@ -197,6 +197,10 @@ def read_trajectories(
     h5_path, json_path = trajectory_paths(path)
     meta = _load_json(json_path, h5_path)
     by_id = {int(ep["episode_id"]): ep for ep in meta["episodes"]}
+    if len(by_id) < len(meta["episodes"]):
+        seen = [int(ep["episode_id"]) for ep in meta["episodes"]]
+        twice = sorted({i for i in seen if seen.count(i) > 1})
+        raise ValueError(f"{json_path} lists episode ids {twice} more than once")
     ids = list(by_id) if episodes is None else [int(e) for e in episodes]
     wanted = None if obs_keys is None else [_as_key(k) for k in obs_keys]
 
@@ -205,12 +209,13 @@ def read_trajectories(
         trajs = []
         for ep_id in ids:
             name = f"traj_{ep_id}"
-            if ep_id not in by_id or name not in f:
-                where = "JSON" if ep_id not in by_id else "h5 file"
+            if ep_id not in by_id:
                 raise KeyError(
-                    f"episode {ep_id} is not in the {where} of {h5_path} "
-                    f"(its episode ids: {sorted(by_id)})"
+                    f"episode {ep_id} is not in {json_path} (its episode ids: {sorted(by_id)})"
                 )
+            if name not in f:
+                held = sorted(int(k[5:]) for k in f if k.startswith("traj_") and k[5:].isdigit())
+                raise KeyError(f"episode {ep_id} is not in {h5_path} (its episode ids: {held})")
             trajs.append((f[name], f"{h5_path} ({name})"))
             entries.append(by_id[ep_id])
         if not trajs:

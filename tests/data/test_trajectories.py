@@ -242,3 +242,15 @@ def test_action_chunks_split_episodes_and_step_gaps():
         action_chunks(td, 0)
     with pytest.raises(ValueError, match="one batch dimension"):
         action_chunks(td.view(2, 3), 2)
+
+
+def test_episode_ids_missing_or_listed_twice(tmp_path):
+    h5, js = _tiny_file(tmp_path)
+    js.write_text(json.dumps({"episodes": [{"episode_id": 0}, {"episode_id": 4}]}))
+    with pytest.raises(KeyError, match=r"episode 4 is not in .*tiny.h5 \(its episode ids: \[0\]\)"):
+        read_trajectories(h5)  # the ids the h5 file holds, not the JSON's
+    with pytest.raises(KeyError, match=r"episode 7 is not in .*tiny.json \(.*ids: \[0, 4\]\)"):
+        read_trajectories(h5, episodes=[7])
+    js.write_text(json.dumps({"episodes": [{"episode_id": 0}, {"episode_id": 0, "seed": 1}]}))
+    with pytest.raises(ValueError, match=r"lists episode ids \[0\] more than once"):
+        read_trajectories(h5)  # never silently keep one of the two entries
