@@ -84,7 +84,25 @@ class MapTokenEncoder(nn.Module):
     def forward(
         self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        """The map token ``[..., D]`` from ``latent [..., M, d]``, ``coords [..., M, 3]``, ``mask [..., M]``."""
+        """The map token ``[..., D]`` from ``latent [..., M, d]``, ``coords [..., M, 3]``, ``mask [..., M]``.
+
+        Samples of a batch that hold the same map (an episode's offline prior, an online map
+        between two updates) are encoded once: the token of each distinct map is computed and
+        handed to all its samples, which equals encoding every sample (gradients included).
+        """
+        batch = latent.shape[:-2]
+        if len(batch) >= 1 and latent.shape[:-1] == coords.shape[:-1] == mask.shape:
+            flat = [x.reshape(-1, *x.shape[len(batch) :]) for x in (latent, coords, mask)]
+            groups = _distinct_maps(*flat)
+            if groups is not None:
+                first, inverse = groups
+                token = self._token(*(x[first] for x in flat))[inverse]
+                return token.reshape(*batch, -1)
+        return self._token(latent, coords, mask)
+
+    def _token(
+        self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         points = self.aggregate(latent, coords, mask)
         return self.pool(points.features, points.mask)
 
@@ -101,6 +119,48 @@ class MapTokenEncoder(nn.Module):
         points = self.aggregate(latent, coords, mask)
         _, weights = self.pool(points.features, points.mask, need_weights=True)
         return PointSet(points.coords, weights.transpose(-1, -2), points.mask)
+
+
+def _distinct_maps(
+    latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The first sample of each distinct map ``[U]`` and each sample's map ``[B]`` (padded vertices
+    do not count), or ``None`` when every map differs (or under vmap or torch.compile).
+
+    A hash of each map's bits groups the samples; samples that share a hash are then compared
+    exactly, so a collision never merges two maps (it only turns the grouping off).
+    """
+    b = latent.shape[0]
+    if b < 2 or torch.compiler.is_compiling() or torch._C._functorch.is_batchedtensor(latent):
+        return None
+    keep = mask.unsqueeze(-1)
+    parts = (
+        torch.where(keep, latent.detach(), 0.0).flatten(1),
+        torch.where(keep, coords.detach(), 0.0).flatten(1),
+        mask.to(latent.dtype),
+    )
+    generator = torch.Generator(device=latent.device).manual_seed(0)
+    fingerprint = sum(_bit_hash(x, generator) for x in parts)
+    _, inverse = torch.unique(fingerprint, return_inverse=True)
+    u = int(inverse.max()) + 1
+    if u == b:
+        return None
+    order = torch.arange(b, device=latent.device)
+    first = torch.full((u,), b, device=latent.device).scatter_reduce_(0, inverse, order, "amin")
+    rep = first[inverse]
+    dup = rep != order
+    if not all(torch.equal(x[dup], x[rep[dup]]) for x in parts):
+        return None
+    return first, inverse
+
+
+def _bit_hash(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """``[B]`` int64 hash of the bits of each row of ``x`` ``[B, L]``: a random linear form mod
+    ``2**64``, exact and independent of the summation order (equal rows, equal hashes)."""
+    x = x.contiguous()
+    bits = x.view({2: torch.int16, 4: torch.int32, 8: torch.int64}[x.element_size()]).long()
+    weights = torch.randint(-(2**62), 2**62, (x.shape[1],), device=x.device, generator=generator)
+    return (bits * weights).sum(1)
 
 
 def make_map_token_module(

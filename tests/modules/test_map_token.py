@@ -154,3 +154,49 @@ def test_make_map_token_encoder_from_a_recipe_group(aggregator):
     assert out.shape == (2, 6)
     with pytest.raises(ValueError, match="map_token.aggregator"):
         make_map_token_encoder(decoder, {**token, "aggregator": "mlp"})
+
+
+@pytest.mark.parametrize("kind", ["pointnet", "point_transformer"])
+def test_samples_sharing_a_map_are_encoded_once(kind):
+    enc = _encoder(kind)
+    latent, coords, mask = _map(batch=3, counts=(30, 9, 17))
+    # A batch of 7 samples holding 3 distinct maps; sample 5 repeats map 1 with junk padding.
+    index = torch.tensor([0, 1, 1, 2, 0, 1, 2])
+    lat, pts, msk = latent[index].clone(), coords[index].clone(), mask[index].clone()
+    lat[5, 9:], pts[5, 9:] = float("nan"), 5.0
+    seen = []
+    enc.aggregator.register_forward_hook(lambda m, args, out: seen.append(args[0].shape[0]))
+    token = enc(lat, pts, msk)
+    assert seen == [3]  # 3 encodings for 7 samples
+    ref = torch.cat([enc(latent[i : i + 1], coords[i : i + 1], mask[i : i + 1]) for i in index])
+    torch.testing.assert_close(token, ref)
+    # Gradients of the trained parts equal those of encoding every sample on its own.
+    weights = torch.randn(7, 12, generator=torch.Generator().manual_seed(3))
+    grads = torch.autograd.grad((token * weights).sum(), list(enc.pool.parameters()))
+    ref_grads = torch.autograd.grad((ref * weights).sum(), list(enc.pool.parameters()))
+    for g, r in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(g, r)
+    # Maps that differ in one real vertex are two maps.
+    lat[4, 0, 0] += 1e-6
+    seen.clear()
+    enc(lat, pts, msk)
+    assert seen == [4]
+
+
+def test_distinct_maps_under_vmap_encode_each_sample():
+    enc = _encoder()
+    latent, coords, mask = _map(batch=2, counts=(30, 9))
+    stacked = [torch.stack([x, x]) for x in (latent, coords, mask)]  # [2, 2, ...]: both copies
+    out = torch.vmap(enc)(*stacked)
+    torch.testing.assert_close(out, enc(latent, coords, mask).expand(2, -1, -1))
+
+
+def test_distinct_maps_over_several_batch_dims():
+    enc = _encoder()
+    latent, coords, mask = _map(batch=2, counts=(30, 9))
+    index = torch.tensor([[0, 1, 1], [1, 0, 0]])  # [workers, time] as a collector hands them out
+    seen = []
+    enc.aggregator.register_forward_hook(lambda m, args, out: seen.append(args[0].shape[0]))
+    token = enc(latent[index], coords[index], mask[index])
+    assert token.shape == (2, 3, 12) and seen == [2]
+    torch.testing.assert_close(token, enc(latent, coords, mask)[index])
