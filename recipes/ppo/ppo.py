@@ -121,13 +121,13 @@ def main(cfg: DictConfig) -> None:
     )
 
     # Loss and advantage
-    # deactivate_vmap: the critic sees plain batches, so samples sharing a map are encoded once.
     adv_module = GAE(
         gamma=cfg.loss.gamma,
         lmbda=cfg.loss.gae_lambda,
         value_network=critic,
         average_gae=False,
-        deactivate_vmap=True,
+        # Stage 2: plain batches for the critic, so samples sharing a map are encoded once.
+        deactivate_vmap=cfg.curriculum.stage == 2,
     )
     loss_module = ClipPPOLoss(
         actor_network=actor,

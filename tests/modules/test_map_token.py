@@ -172,8 +172,9 @@ def test_samples_sharing_a_map_are_encoded_once(kind):
     torch.testing.assert_close(token, ref)
     # Gradients of the trained parts equal those of encoding every sample on its own.
     weights = torch.randn(7, 12, generator=torch.Generator().manual_seed(3))
-    grads = torch.autograd.grad((token * weights).sum(), list(enc.pool.parameters()))
-    ref_grads = torch.autograd.grad((ref * weights).sum(), list(enc.pool.parameters()))
+    trained = [p for p in enc.parameters() if p.requires_grad]  # aggregator and pool
+    grads = torch.autograd.grad((token * weights).sum(), trained)
+    ref_grads = torch.autograd.grad((ref * weights).sum(), trained)
     for g, r in zip(grads, ref_grads, strict=True):
         torch.testing.assert_close(g, r)
     # Maps that differ in one real vertex are two maps.
