@@ -73,7 +73,10 @@ class LatentMapTransform(Transform):
     env while it grasps (``pause_while_grasped``) or when its frame has no valid point, and no
     pixel with an excluded segmentation id (the robot's links by default) enters ``D_tau``.
     All updating envs take their optimiser steps together; each map's loss is the mean over its
-    own points, so the result equals per-env steps.
+    own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
+    touches; with a frozen :class:`~sbp_rl.modules.decoder.LatentDecoder` they use its
+    hand-written backward pass (:meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_loss_and_grad`,
+    about twice as fast on CPU), any other decoder goes through autograd.
 
     Camera frames come from the step's observation when it holds every camera key, otherwise from
     the env's ``render_cameras()`` (ManiSkillEnv in ``obs_mode="state"``), only on update steps.
