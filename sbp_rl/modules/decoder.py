@@ -122,14 +122,15 @@ class LatentDecoder(nn.Module):
         y = torch.addmm(last.bias, x, last.weight.t())
         norm_y = torch.linalg.vector_norm(y, dim=-1, keepdim=True)
         # Where the norm is clamped, cos is linear in y (as in F.cosine_similarity).
-        unclamped = norm_y > eps
+        clamped = norm_y <= eps
         norm_y = norm_y.clamp_min_(eps)
         y_unit = y.div_(norm_y)
         cos = (y_unit * unit_targets).sum(-1, keepdim=True)
         w = weight.reshape(-1, 1).to(y.dtype)
         loss = (w * (1.0 - cos)).sum()
         # d/dy of -w cos = -(w / |y|) (t - cos * y_unit)
-        grad = (y_unit.mul_(cos * unclamped) - unit_targets).mul_(w / norm_y) @ last.weight
+        grad = y_unit.mul_(cos.masked_fill(clamped, 0.0)).sub_(unit_targets).mul_(w / norm_y)
+        grad = grad @ last.weight
         for linear, norm, a, mean, rstd, out in reversed(saved):
             grad = torch.ops.aten.threshold_backward(grad, out, 0)
             grad = torch.ops.aten.native_layer_norm_backward(

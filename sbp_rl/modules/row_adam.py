@@ -292,5 +292,5 @@ def _adam_step_(
     step_size, bc2_sqrt = scales
     m.lerp_(g, 1.0 - beta1)
     v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-    denom = (v.sqrt() / bc2_sqrt).add_(eps)
-    p.add_(m.div(denom).mul_(step_size))
+    denom = v.sqrt().div_(bc2_sqrt).add_(eps)
+    p.addcdiv_(m * step_size, denom)
