@@ -1,6 +1,6 @@
 """Env frames/s with no map, an offline map and an online map (T = 5, K = 20), for ManiSkillEnv.
 
-    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 300] [--size 128]
+    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 600] [--windows 3] [--breakdown]
 
 In ``obs_mode="state"`` the online map renders the cameras on demand (one capture per T steps);
 in ``"rgb+depth+segmentation"`` the env renders every step. Ratios are against the state-mode env
@@ -11,6 +11,7 @@ rendering at 80 frames/s or more on PickCube-sized scenes (rendering every step 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import torch
@@ -25,18 +26,24 @@ from sbp_rl.transforms import LatentMapTransform
 TABLE = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)
 
 
-def rate(env, frames: int) -> float:
+def rate(env, frames: int, windows: int = 1) -> float:
+    """Frames/s: the median over ``windows`` consecutive windows of ``frames // windows`` frames
+    (a multiple of T = 5, so that each holds the same updates)."""
     env.set_seed(0)
     td = env.reset()
     spec = env.full_action_spec
     for _ in range(6):  # warm-up: first render, first update
         td.update(spec.rand())
         _, td = env.step_and_maybe_reset(td)
-    start = time.perf_counter()
-    for _ in range(frames):
-        td.update(spec.rand())
-        _, td = env.step_and_maybe_reset(td)
-    return frames / (time.perf_counter() - start)
+    per_window = max(5, frames // windows // 5 * 5)
+    rates = []
+    for _ in range(windows):
+        start = time.perf_counter()
+        for _ in range(per_window):
+            td.update(spec.rand())
+            _, td = env.step_and_maybe_reset(td)
+        rates.append(per_window / (time.perf_counter() - start))
+    return statistics.median(rates)
 
 
 def build(
@@ -85,7 +92,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--env-id", default="PickCube-v1")
-    parser.add_argument("--frames", type=int, default=300, help="frames per state-mode measurement")
+    parser.add_argument("--frames", type=int, default=600, help="frames per state-mode measurement")
     parser.add_argument("--size", type=int, default=128, help="camera width and height")
     parser.add_argument(
         "--patch", type=int, default=16, help="oracle encoder patch size (pixels; 16: 8x8 patches)"
@@ -103,6 +110,13 @@ def main() -> None:
         help="decoder width (its K-step cost grows with it)",
     )
     parser.add_argument(
+        "--windows",
+        type=int,
+        default=3,
+        help="report the median over this many windows of each measurement (a VM's CPU share "
+        "moves; one slow stretch then does not set the figure)",
+    )
+    parser.add_argument(
         "--breakdown", action="store_true", help="also time each phase of an online update"
     )
     args = parser.parse_args()
@@ -118,7 +132,7 @@ def main() -> None:
     for obs_mode, mapping in configs:
         env = build(args.env_id, obs_mode, args.size, mapping, args.patch, args.decoder_hidden)
         frames = args.frames if obs_mode == "state" else max(30, args.frames // 5)
-        rows.append((obs_mode, mapping or "no map", rate(env, frames)))
+        rows.append((obs_mode, mapping or "no map", rate(env, frames, args.windows)))
         env.close()
     reference = rows[0][2]
     print(
