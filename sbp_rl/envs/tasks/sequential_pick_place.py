@@ -12,6 +12,7 @@ from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.building import actors
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
@@ -224,19 +225,23 @@ class SequentialPickPlaceEnv(BaseEnv):
     def _target_positions(self) -> torch.Tensor:
         return torch.stack([t.pose.p for t in self.targets], dim=1)
 
-    def _in_basket(self, actor) -> torch.Tensor:
-        local = (self.basket.pose.inv() * actor.pose).p
+    def _in_basket(self) -> torch.Tensor:
+        """``[num_envs, num_targets]`` bool: each target's centre inside the basket's walls."""
+        basket = self.basket.pose
+        rotation = quaternion_to_matrix(basket.q)  # [b, 3, 3], basket -> world
+        # In the basket's frame: R^T (p - c), for all targets at once.
+        local = (self._target_positions() - basket.p[:, None]) @ rotation
         margin = self.basket_inner_half - 0.01
         return (
-            (local[:, 0].abs() <= margin)
-            & (local[:, 1].abs() <= margin)
-            & (local[:, 2] >= 0.0)
-            & (local[:, 2] <= self.basket_wall_height + 0.01)
+            (local[..., 0].abs() <= margin)
+            & (local[..., 1].abs() <= margin)
+            & (local[..., 2] >= 0.0)
+            & (local[..., 2] <= self.basket_wall_height + 0.01)
         )
 
     def evaluate(self):
         grasped = torch.stack([self.agent.is_grasping(t) for t in self.targets], dim=1)
-        placed = torch.stack([self._in_basket(t) for t in self.targets], dim=1) & ~grasped
+        placed = self._in_basket() & ~grasped
         first_placed = placed.gather(1, self._order[:, :1])[:, 0]
         second_placed = placed.gather(1, self._order[:, 1:])[:, 0]
         # progress is sticky: a stage is reached once and stays reached; putting the second
