@@ -523,7 +523,7 @@ class HashGridMap(nn.Module):
             torch.tensor(self.vertex_offsets[:-1], **long),
             persistent=False,
         )
-        self._vertex_bag_cache: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
+        self._vertex_bag_cache: dict[int, tuple[tuple, tuple[Tensor, Tensor, Tensor]]] = {}
         self.reset_maps()
 
     # ------------------------------------------------------------------ configuration
@@ -774,16 +774,16 @@ class HashGridMap(nn.Module):
     def _vertex_bags(self, level: int) -> tuple[Tensor, Tensor, Tensor]:
         """Map 0's corner rows and weights ``[M * L, 8]`` and the in-bounds mask ``[M]`` of a level's
         vertices, cached: the lattice never moves, and map ``m`` reads rows ``+ m * R``."""
-        key = (self._level(level), self.table.device, self.table.dtype)
-        cached = self._vertex_bag_cache.get(key)
-        if cached is None:
+        lvl, where = self._level(level), (self.table.device, self.table.dtype)
+        cached = self._vertex_bag_cache.get(lvl)
+        if cached is None or cached[0] != where:  # first read, or the table moved (.to())
             valid, base, frac = self._locate(self.vertex_coords(level))
             ids = self._corner_ids(
                 base, torch.zeros(1, dtype=torch.long, device=base.device), lattice=False
             )
-            cached = (ids, self._corner_weights(frac, valid), valid)
-            self._vertex_bag_cache[key] = cached
-        return cached
+            cached = (where, (ids, self._corner_weights(frac, valid), valid))
+            self._vertex_bag_cache[lvl] = cached
+        return cached[1]
 
     # ------------------------------------------------------------------ map management
     @torch.no_grad()
