@@ -257,7 +257,7 @@ def segmentation_mask(segmentation: Tensor, ids: Tensor | Sequence[int]) -> Tens
     if ids.numel() == 0:
         return torch.zeros_like(seg, dtype=torch.bool)
     lo, hi = (int(x) for x in torch.aminmax(ids))
-    if lo < 0:
+    if lo < 0 or hi >= 1 << 20:  # the table is for small non-negative ids (e.g. link ids)
         return torch.isin(seg, ids)
     # A lookup table, 4x faster than torch.isin: rows 0..hi hold the ids; row hi + 1 (larger ids)
     # and row -1 (negative ids, after clamping) stay False.

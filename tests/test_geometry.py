@@ -219,7 +219,9 @@ def test_excluded_ids():
 
 
 @pytest.mark.parametrize(
-    "ids", [[3, 7, 7, 40], [0], [], [-2, 5], [32767]], ids=["ids", "zero", "none", "neg", "big"]
+    "ids",
+    [[3, 7, 7, 40], [0], [], [-2, 5], [32767], [5, 2**40]],
+    ids=["ids", "zero", "none", "neg", "big", "huge"],
 )
 def test_segmentation_mask_equals_isin(ids):
     seg = torch.randint(-5, 60, (2, 9, 11, 1), generator=torch.Generator().manual_seed(0))
