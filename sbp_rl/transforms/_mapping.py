@@ -75,7 +75,7 @@ class LatentMapTransform(Transform):
     All updating envs take their optimiser steps together; each map's loss is the mean over its
     own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
     touches; with a frozen :class:`~sbp_rl.modules.decoder.LatentDecoder` they use its
-    hand-written backward pass (:meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_loss_and_grad`,
+    hand-written backward pass (:meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_objective`,
     about twice as fast on CPU), any other decoder goes through autograd.
 
     Camera frames come from the step's observation when it holds every camera key, otherwise from
@@ -530,11 +530,10 @@ class LatentMapTransform(Transform):
         """:meth:`_loss` of the plan's rows and its gradient in them, for a frozen LatentDecoder."""
         shape = (*plan.valid.shape, self.grid.get_out_dim())
         unit = F.normalize(targets, dim=-1, eps=1e-8).flatten(0, 1)
-        weight = weight.flatten()
+        objective = self.decoder.cosine_objective(unit, weight.flatten())
 
         def loss_and_grad(rows: Tensor) -> tuple[Tensor, Tensor]:
-            features = self.grid.interpolate(rows, plan).flatten(0, 1)
-            loss, grad = self.decoder.cosine_loss_and_grad(features, unit, weight)
+            loss, grad = objective(self.grid.interpolate(rows, plan).flatten(0, 1))
             return loss, self.grid.interpolate_grad(grad.view(shape), plan)
 
         return loss_and_grad

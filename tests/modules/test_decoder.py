@@ -77,7 +77,7 @@ def test_cosine_loss_and_grad_equals_autograd(num_layers):
     assert grad[4].abs().max() == 0 and grad[3].abs().max() == 0
     assert all(torch.equal(v, before[k]) for k, v in dec.state_dict().items())
     assert all(p.grad is None for p in dec.parameters())
-    with pytest.raises(ValueError, match=r"latents must be \[N, 6\]"):
+    with pytest.raises(ValueError, match=r"latents must be \[N, 6\] with N = 9"):
         dec.cosine_loss_and_grad(z[None], targets, weight)
 
 
@@ -95,3 +95,59 @@ def test_cosine_loss_and_grad_where_the_prediction_norm_is_clamped():
     assert_close(loss, ref)
     assert_close(grad, ref_grad)
     assert grad.abs().min() > 1e-6  # t / eps @ W: far from zero
+
+
+def _autograd_loss_and_grad(dec, z, targets, weight):
+    leaf = z.clone().requires_grad_()
+    with torch.enable_grad():
+        ref = ((1 - F.cosine_similarity(dec(leaf), targets, dim=-1)) * weight).sum()
+        (ref_grad,) = torch.autograd.grad(ref, leaf)
+    return ref.detach(), ref_grad
+
+
+def test_cosine_objective_in_float32_at_the_sizes_of_online_mapping():
+    torch.manual_seed(0)
+    dec = LatentDecoder(64, 384).requires_grad_(False)  # 240 hidden: the last layer is 384 x 240
+    z = torch.randn(41, 64)
+    targets = torch.randn(41, 384)
+    weight = torch.full((41,), 1 / 41)
+    objective = dec.cosine_objective(F.normalize(targets, dim=-1, eps=1e-8), weight)
+    for _ in range(3):  # one objective, many latents
+        loss, grad = objective(z)
+        ref, ref_grad = _autograd_loss_and_grad(dec, z, targets, weight)
+        assert_close(loss, ref, rtol=1e-5, atol=1e-6)
+        assert_close(grad, ref_grad, rtol=1e-4, atol=1e-7)
+        z = z - 100.0 * grad
+    with pytest.raises(ValueError, match=r"unit_targets must be \[N, 384\] and weight \[N\]"):
+        dec.cosine_objective(targets, weight[:-1])
+
+
+def test_cosine_objective_where_the_last_layer_cancels_in_float32():
+    # b = -W h for the hidden output of z[0]: |y| = |W h + b| is 0 up to rounding there, and
+    # |y|^2 from W^T W would be pure rounding error; the objective must still match autograd.
+    torch.manual_seed(1)
+    dec = LatentDecoder(8, 32, hidden_dim=16).requires_grad_(False)
+    z = torch.randn(5, 8)
+    hidden = dec.net[:-1](z)
+    with torch.no_grad():
+        dec.net[-1].bias.copy_(-(dec.net[-1].weight @ hidden[0]) + 1e-3 * torch.randn(32))
+    targets = torch.randn(5, 32)
+    weight = torch.ones(5)
+    loss, grad = dec.cosine_loss_and_grad(z, F.normalize(targets, dim=-1), weight)
+    ref, ref_grad = _autograd_loss_and_grad(dec, z, targets, weight)
+    assert_close(loss, ref, rtol=1e-5, atol=1e-5)
+    assert_close(grad, ref_grad, rtol=1e-4, atol=1e-5)
+
+
+def test_cosine_objective_follows_in_place_edits_of_the_weights():
+    torch.manual_seed(2)
+    dec = LatentDecoder(6, 12, hidden_dim=10).double().requires_grad_(False)
+    z, targets, weight = torch.randn(4, 6).double(), torch.randn(4, 12).double(), torch.ones(4)
+    unit = F.normalize(targets, dim=-1).double()
+    dec.cosine_loss_and_grad(z, unit, weight.double())  # caches W^T W
+    dec.net[-1].weight.data.mul_(-0.5)  # .data: no version bump, the cache must still notice
+    dec.net[-1].bias.data.add_(1.0)
+    loss, grad = dec.cosine_loss_and_grad(z, unit, weight.double())
+    ref, ref_grad = _autograd_loss_and_grad(dec, z, targets, weight.double())
+    assert_close(loss, ref)
+    assert_close(grad, ref_grad)
