@@ -60,6 +60,7 @@ class MockRGBDEnv(EnvBase):
         self.obs_mode, self.size, self.speed, self.num_scenes = obs_mode, size, speed, num_scenes
         self.float_depth = float_depth
         self.render_calls = 0
+        self.capture_requests: list[list[int]] = []  # the step counter ``t`` at each request
         self.depth_override: torch.Tensor | None = None  # e.g. all-NaN depth, for bad-input tests
         self.box_offset = 0.0  # move the box along +x (metres), e.g. to test a moved object
         self.register_buffer("t", torch.zeros(self.batch_size, dtype=torch.long))
@@ -126,6 +127,10 @@ class MockRGBDEnv(EnvBase):
         """Capture the camera now (counts calls)."""
         self.render_calls += 1
         return TensorDict(self._camera_data(), batch_size=self.batch_size)
+
+    def request_camera_capture(self) -> None:
+        """Record that the next step's capture was asked for ahead (ManiSkillEnv's overlap hook)."""
+        self.capture_requests.append(self.t.flatten().tolist())
 
     def _camera_data(self) -> dict:
         s, b = self.size, self.batch_size

@@ -211,6 +211,8 @@ class ManiSkillEnv(EnvBase):
         self._sim_device = sim_device
         self._unbatch = backend != "gpu"
         self._pending_seed: int | None = None
+        self._capture_requested = False  # capture right after the next step's physics
+        self._captured = False  # this step's capture is in flight: render_cameras() collects it
         obs, info = self._env.reset()
         self._info_keys = self._select_info_keys(info, info_keys)
         self._make_specs(info)
@@ -329,6 +331,7 @@ class ManiSkillEnv(EnvBase):
         action = tensordict.get("action")
         if action.device != self._sim_device:
             action = action.to(self._sim_device)
+        self._captured = False  # a capture of an earlier step is stale
         obs, reward, terminated, truncated, info = self._env.step(action)
         data = self._to_td(obs, info)
         terminated = terminated.view(self.num_envs, 1)
@@ -346,6 +349,7 @@ class ManiSkillEnv(EnvBase):
             if not mask.all():
                 options["env_idx"] = mask.nonzero().squeeze(-1).to(self._sim_device)
         seed, self._pending_seed = self._pending_seed, None
+        self._capture_requested = self._captured = False
         obs, info = self._env.reset(seed=seed, options=options)
         data = self._to_td(obs, info)
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self._sim_device)
@@ -369,7 +373,8 @@ class ManiSkillEnv(EnvBase):
         return [n for n, s in self.unwrapped.scene.sensors.items() if isinstance(s, Camera)]
 
     def render_cameras(self) -> TensorDict:
-        """Capture every sensor camera now, whatever ``obs_mode`` is (e.g. every few steps from ``"state"``).
+        """Capture every sensor camera now, whatever ``obs_mode`` is (e.g. every few steps from ``"state"``),
+        or collect the capture that :meth:`request_camera_capture` started during this step.
 
         Returns the same keys as the ``"rgb+depth+segmentation"`` observation mode:
         ``("sensor_data", CAM, "rgb" | "depth" | "segmentation")`` (uint8 / int16 mm / int16) and
@@ -378,10 +383,9 @@ class ManiSkillEnv(EnvBase):
         from mani_skill.sensors.camera import Camera
 
         base = self.unwrapped
-        for obj in base._hidden_objects:
-            obj.hide_visual()
-        base.scene.update_render(update_sensors=True, update_human_render_cameras=False)
-        base.capture_sensor_data()
+        if not self._captured:
+            self._capture()
+        self._captured = False
         data: dict[str, dict] = {
             _keys.SENSOR_DATA: {},
             _keys.SENSOR_PARAM: base.get_sensor_params(),
@@ -392,6 +396,38 @@ class ManiSkillEnv(EnvBase):
                 images[_keys.SEGMENTATION] = images[_keys.SEGMENTATION].to(torch.int16)
                 data[_keys.SENSOR_DATA][name] = images
         return self._finish(data)
+
+    def request_camera_capture(self) -> None:
+        """Capture the sensor cameras as soon as the next step's physics is done.
+
+        The capture runs on the renderer's own thread (lavapipe on a CPU), so it then overlaps the
+        rest of that step: ManiSkill's ``evaluate()``, observation and reward, and this wrapper. The
+        :meth:`render_cameras` call right after the step only collects the picture, the same one it
+        would have taken itself. A capture nobody collects is dropped at the next step or reset.
+        Does nothing on the GPU simulation, or when ``obs_mode`` renders the cameras every step.
+        """
+        base = self.unwrapped
+        if self.sim_backend == "gpu" or base._obs_mode not in ("none", "state", "state_dict"):
+            return
+        if "_after_control_step" not in vars(base):  # hook in once, after the task's own hook
+            task_hook = base._after_control_step
+
+            def after_control_step() -> None:
+                task_hook()
+                if self._capture_requested:
+                    self._capture_requested = False
+                    self._capture()
+                    self._captured = True
+
+            base._after_control_step = after_control_step
+        self._capture_requested = True
+
+    def _capture(self) -> None:
+        base = self.unwrapped
+        for obj in base._hidden_objects:
+            obj.hide_visual()
+        base.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+        base.capture_sensor_data()
 
     @property
     def robot_segmentation_ids(self) -> torch.Tensor:

@@ -13,7 +13,7 @@ from tensordict import NestedKey, TensorDictBase
 from torch import Tensor, nn
 from torch.profiler import record_function
 from torchrl.data import Categorical, TensorSpec, Unbounded
-from torchrl.envs import Transform
+from torchrl.envs import EnvBase, Transform
 from torchrl.envs.transforms.utils import _get_reset
 
 from sbp_rl import _keys
@@ -215,6 +215,7 @@ class LatentMapTransform(Transform):
             self.reset_key = reset_key
         self.decoder.requires_grad_(train_decoder)
         self.num_updates = 0  # map-update rounds run (any env), for tests and logs
+        self._captures_ahead: bool | None = None  # set at the first reset
 
     # ------------------------------------------------------------------ specs
     @property
@@ -369,6 +370,8 @@ class LatentMapTransform(Transform):
     ) -> TensorDictBase:
         if not self.initialised:
             self._initialise(tensordict_reset)
+        if self._captures_ahead is None:
+            self._captures_ahead = self._find_captures_ahead(tensordict_reset)
         reset = _get_reset(self.reset_key, tensordict).reshape(-1)
         if reset.numel() == 1 and self.num_maps > 1:
             reset = reset.expand(self.num_maps)
@@ -390,6 +393,35 @@ class LatentMapTransform(Transform):
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
         return self._reset(tensordict, tensordict_reset)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Before a step that will update a map, an env that renders on demand starts that step's
+        # capture as soon as its physics is done, so the render overlaps the rest of the step.
+        if self._captures_ahead:
+            due = (self.tau + 1) % self.update_every == 0
+            if self.pause_while_grasped and self.grasp_key is not None and due.any():
+                grasped = tensordict.get(self.grasp_key, None)  # grasping now: likely paused next
+                if grasped is not None:
+                    due &= ~grasped.reshape(-1).to(due.device).bool()
+            if due.any():
+                self.parent.base_env.request_camera_capture()
+        return tensordict
+
+    def set_container(self, container: Transform | EnvBase) -> None:
+        self._captures_ahead = None  # found again at the next reset, for the new parent
+        super().set_container(container)
+
+    def _find_captures_ahead(self, tensordict_reset: TensorDictBase) -> bool:
+        """Whether this transform renders its frames on demand from an env that can start a
+        step's capture early (``request_camera_capture``, e.g. ManiSkillEnv in state mode).
+
+        Asked of the env's class: a batched env answers any attribute with a dispatcher to its
+        workers, and one that has no such method would fail inside them.
+        """
+        keys = tensordict_reset.keys(True)
+        if self.mode != "online" or all(k in keys for k in self.in_keys) or self.parent is None:
+            return False
+        return callable(getattr(type(self.parent.base_env), "request_camera_capture", None))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if not self.initialised:

@@ -6,6 +6,7 @@ import sys
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
@@ -189,6 +190,54 @@ def test_render_cameras_match_rgbd_mode():
     finally:
         state.close()
         rgbd.close()
+
+
+def test_a_capture_requested_ahead_is_the_frame_render_cameras_would_take():
+    ahead, plain = (
+        ManiSkillEnv("PickCube-v1", obs_mode="state", sim_backend="cpu", **SMALL_CAMERA)
+        for _ in range(2)
+    )
+    rgbd = ManiSkillEnv(
+        "PickCube-v1", obs_mode="rgb+depth+segmentation", sim_backend="cpu", **SMALL_CAMERA
+    )
+    captures = []
+    for env in (ahead, plain, rgbd):
+        capture = env.unwrapped.capture_sensor_data
+        env.unwrapped.capture_sensor_data = lambda c=capture, e=env: captures.append(e) or c()
+    try:
+        for env in (ahead, plain, rgbd):
+            env.set_seed(3)
+            env.reset()
+
+        def step(*envs):
+            for env in envs:
+                env.step(TensorDict(action=torch.linspace(-0.5, 0.5, 8)))
+
+        def assert_same_frames(a, b):
+            for key in a.keys(True, True):
+                assert torch.equal(a[key], b[key]), key
+
+        ahead.request_camera_capture()
+        captures.clear()
+        step(ahead, plain)
+        assert captures == [ahead]  # captured inside the step, right after its physics
+        assert_same_frames(ahead.render_cameras(), plain.render_cameras())
+        assert captures == [ahead, plain]  # ahead only collected its capture
+
+        ahead.request_camera_capture()  # a capture nobody collects is dropped at the next step
+        step(ahead, plain)
+        step(ahead, plain)
+        captures.clear()
+        assert_same_frames(ahead.render_cameras(), plain.render_cameras())
+        assert captures == [ahead, plain]
+
+        rgbd.request_camera_capture()  # it renders every step anyway: no second capture
+        captures.clear()
+        step(rgbd)
+        assert captures == [rgbd]
+    finally:
+        for env in (ahead, plain, rgbd):
+            env.close()
 
 
 def test_bad_arguments_fail_clearly():

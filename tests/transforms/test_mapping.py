@@ -355,6 +355,18 @@ def test_state_mode_renders_and_encodes_only_on_update_steps():
     assert env.transform.encoder.calls == 3
 
 
+def test_state_mode_asks_ahead_for_each_update_steps_capture():
+    env = make_env("state")
+    # Grasping from step 2T + 1 on until 3T: step 3T updates nothing, and was not asked for.
+    actions = [NO_GRASP] * (2 * T) + [GRASP] * T + [NO_GRASP] * (T + 1)
+    run(env, actions)
+    assert env.base_env.capture_requests == [[T - 1], [2 * T - 1], [4 * T - 1]]
+    assert env.base_env.render_calls == 3 and env.transform.num_updates == 3
+    for other in (make_env("rgbd"), make_env("state", mode="offline")):
+        run(other, [NO_GRASP] * (2 * T))
+        assert other.base_env.capture_requests == []  # frames in the observation, or no updates
+
+
 def test_state_dict_round_trip_and_continuation():
     a = make_env()
     run(a, [NO_GRASP] * (T + 2))
