@@ -319,9 +319,19 @@ def pixel_centres(
         >>> pixel_centres(2, 3)[1, 2].tolist()
         [2.5, 1.5]
     """
+    return _grid_of(*_pixel_axes(height, width, device, dtype))
+
+
+def _pixel_axes(height: int, width: int, device, dtype) -> tuple[Tensor, Tensor]:
+    """``u`` ``[W]`` and ``v`` ``[H]`` of the pixel centres."""
     dtype = dtype or torch.float32
-    v = torch.arange(height, device=device, dtype=dtype) + 0.5
     u = torch.arange(width, device=device, dtype=dtype) + 0.5
+    v = torch.arange(height, device=device, dtype=dtype) + 0.5
+    return u, v
+
+
+def _grid_of(u: Tensor, v: Tensor) -> Tensor:
+    """``[len(v), len(u), 2]`` coordinates ``(u, v)`` of every pair."""
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     return torch.stack((uu, vv), dim=-1)
 
@@ -369,18 +379,20 @@ def patch_centres(
         >>> patch_centres(4, 6, (2, 3))[1, 2].tolist()
         [5.0, 3.0]
     """
+    return _grid_of(*_patch_axes(height, width, grid, device, dtype))
+
+
+def _patch_axes(
+    height: int, width: int, grid: Sequence[int], device, dtype
+) -> tuple[Tensor, Tensor]:
+    """``u`` ``[w]`` and ``v`` ``[h]`` of the patch-cell centres (see :func:`patch_centres`)."""
     h, w = _check_grid(grid)
     dtype = dtype or torch.float32
     rs, re = _cell_edges(height, h, "grid[0]")
     cs, ce = _cell_edges(width, w, "grid[1]")
-    v = (
-        torch.tensor(rs, device=device, dtype=dtype) + torch.tensor(re, device=device, dtype=dtype)
-    ) / 2
-    u = (
-        torch.tensor(cs, device=device, dtype=dtype) + torch.tensor(ce, device=device, dtype=dtype)
-    ) / 2
-    vv, uu = torch.meshgrid(v, u, indexing="ij")
-    return torch.stack((uu, vv), dim=-1)
+    u = torch.tensor([(a + b) / 2 for a, b in zip(cs, ce, strict=True)], device=device, dtype=dtype)
+    v = torch.tensor([(a + b) / 2 for a, b in zip(rs, re, strict=True)], device=device, dtype=dtype)
+    return u, v
 
 
 def gather_patches(x: Tensor, grid: Sequence[int]) -> tuple[Tensor, Tensor]:
@@ -412,6 +424,11 @@ def gather_patches(x: Tensor, grid: Sequence[int]) -> tuple[Tensor, Tensor]:
     if x.ndim < 2:
         raise ValueError(f"x must have shape [..., H, W], got {list(x.shape)}")
     height, width = x.shape[-2], x.shape[-1]
+    if height % h == 0 and width % w == 0 and height >= h and width >= w:  # equal cells: a view
+        lh, lw = height // h, width // w
+        cells = x.unflatten(-1, (w, lw)).unflatten(-3, (h, lh)).transpose(-3, -2)
+        real = torch.ones(h, w, lh * lw, dtype=torch.bool, device=x.device)
+        return cells.reshape(*x.shape[:-2], h, w, lh * lw), real
     rows, row_real = _cell_index(height, h, "grid[0]", x.device)
     cols, col_real = _cell_index(width, w, "grid[1]", x.device)
     lh, lw = rows.shape[1], cols.shape[1]
@@ -432,13 +449,14 @@ def _cell_index(size: int, cells: int, name: str, device) -> tuple[Tensor, Tenso
     return torch.minimum(idx, e - 1), real
 
 
-def _unproject(uv: Tensor, z: Tensor, intrinsic_cv: Tensor, c2w: Tensor) -> Tensor:
-    """``uv`` ``[..., P, Q, 2]`` (broadcast), ``z`` ``[..., P, Q]``, matrices ``[..., 3|4, 3|4]``."""
-    ray_to_world = c2w[..., :3, :3] @ torch.linalg.inv(intrinsic_cv)  # R K^-1, [..., 3, 3]
-    pix = torch.cat((uv, torch.ones_like(uv[..., :1])), dim=-1)
-    # One [P * Q, 3] x [3, 3] product per camera, not a 3x3 product per pixel.
-    rays = (pix.flatten(-3, -2) @ ray_to_world.mT).unflatten(-2, pix.shape[-3:-1])
-    return rays * z[..., None] + c2w[..., None, None, :3, 3]
+def _unproject(u: Tensor, v: Tensor, z: Tensor, intrinsic_cv: Tensor, c2w: Tensor) -> Tensor:
+    """World points ``[..., P, Q, 3]`` of the pixels ``(u_q, v_p)`` (``u`` ``[Q]``, ``v`` ``[P]``)
+    at depths ``z`` ``[..., P, Q]``, for matrices ``[..., 3|4, 3|4]``."""
+    cols = (c2w[..., :3, :3] @ torch.linalg.inv(intrinsic_cv)).mT  # rows: the columns of R K^-1
+    cols = cols[..., None, None, :, :]
+    # R K^-1 [u, v, 1] = u c0 + v c1 + c2: two broadcast products, no per-pixel matrix product.
+    rays = cols[..., 0, :] * u[:, None] + (cols[..., 1, :] * v[:, None, None] + cols[..., 2, :])
+    return torch.addcmul(c2w[..., None, None, :3, 3], rays, z[..., None])
 
 
 def backproject_depth(
@@ -478,9 +496,9 @@ def backproject_depth(
     c2w = cam2world_cv(extrinsic_cv=extrinsic_cv, cam2world_gl=cam2world_gl)
     dtype = _float_dtype(intrinsic_cv, c2w, depth)
     z = depth_to_metres(depth[..., 0], depth_scale=depth_scale).to(dtype)
-    uv = pixel_centres(depth.shape[-3], depth.shape[-2], device=depth.device, dtype=dtype)
+    u, v = _pixel_axes(depth.shape[-3], depth.shape[-2], depth.device, dtype)
     k = intrinsic_cv.to(device=depth.device, dtype=dtype)
-    return _unproject(uv, z, k, c2w.to(device=depth.device, dtype=dtype))
+    return _unproject(u, v, z, k, c2w.to(device=depth.device, dtype=dtype))
 
 
 def _pixel_valid(
@@ -642,8 +660,8 @@ def backproject_patches(
     z = depth_to_metres(depth[..., 0], depth_scale=depth_scale).to(dtype)
     valid = _pixel_valid(z, segmentation, exclude_ids, far)
     if bounds_min is not None:
-        pix_uv = pixel_centres(depth.shape[-3], depth.shape[-2], device=depth.device, dtype=dtype)
-        valid = valid & in_bounds_mask(_unproject(pix_uv, z, k, c2w), bounds_min, bounds_max)
+        u, v = _pixel_axes(depth.shape[-3], depth.shape[-2], depth.device, dtype)
+        valid = valid & in_bounds_mask(_unproject(u, v, z, k, c2w), bounds_min, bounds_max)
 
     z_cells, real = gather_patches(z, (h, w))
     valid_cells, _ = gather_patches(valid, (h, w))
@@ -654,8 +672,8 @@ def backproject_patches(
     z_patch = torch.where(valid_cells, z_cells, torch.nan).nanmedian(dim=-1).values
     z_patch = torch.where(patch_valid, z_patch, 1.0)
 
-    uv = patch_centres(depth.shape[-3], depth.shape[-2], (h, w), device=depth.device, dtype=dtype)
-    points = _unproject(uv, z_patch, k, c2w)
+    u, v = _patch_axes(depth.shape[-3], depth.shape[-2], (h, w), depth.device, dtype)
+    points = _unproject(u, v, z_patch, k, c2w)
     if bounds_min is not None:
         patch_valid = patch_valid & in_bounds_mask(points, bounds_min, bounds_max)
     shape = torch.broadcast_shapes(points.shape[:-1], patch_valid.shape)

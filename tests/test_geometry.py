@@ -261,6 +261,17 @@ def test_gather_patches_partitions_pixels(size, grid):
     assert_close(centres[..., 1], (lo_v + hi_v) / 2)
 
 
+def test_gather_patches_orders_each_cells_pixels_row_major_over_batch_dims():
+    x = torch.randn(2, 3, 12, 16)
+    for grid in ((3, 4), (12, 16), (1, 1)):
+        cells, real = G.gather_patches(x, grid)
+        lh, lw = 12 // grid[0], 16 // grid[1]
+        assert cells.shape == (2, 3, *grid, lh * lw) and real.all()
+        for i, j in ((0, 0), (grid[0] - 1, grid[1] - 1), (grid[0] // 2, 0)):
+            block = x[..., i * lh : (i + 1) * lh, j * lw : (j + 1) * lw]
+            assert torch.equal(cells[..., i, j, :], block.flatten(-2))
+
+
 def test_patch_grid_errors():
     with pytest.raises(ValueError, match=r"grid\[0\] must be in \[1, 4\]"):
         G.gather_patches(torch.zeros(4, 4), (5, 2))
