@@ -76,10 +76,14 @@ class LatentMapTransform(Transform):
     own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
     touches; with a frozen :class:`~sbp_rl.modules.decoder.LatentDecoder` they use its
     hand-written backward pass (:meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_objective`,
-    about twice as fast on CPU), any other decoder goes through autograd.
+    two to three times as fast on CPU), any other decoder goes through autograd.
 
     Camera frames come from the step's observation when it holds every camera key, otherwise from
     the env's ``render_cameras()`` (ManiSkillEnv in ``obs_mode="state"``), only on update steps.
+    Before such a step an env with ``request_camera_capture()`` (ManiSkillEnv, CPU simulation) is
+    asked to start the capture right after the step's physics, so the render overlaps the rest of
+    the step. A batched env renders at the update step instead: for the overlap, give each worker
+    its own transform (``ParallelEnv(n, lambda: TransformedEnv(ManiSkillEnv(...), ...))``).
 
     Outputs, for the finest level's ``M`` vertices (``d = L * c``): ``("map", "coords")``
     ``[*B, M, 3]``, ``("map", "latent")`` ``[*B, M, d]`` (detached: the policy objective never
