@@ -112,17 +112,20 @@ class LatentDecoder(nn.Module):
         """``z -> (sum_i w_i (1 - cos(D(z_i), y_i)), its gradient in z)`` for fixed targets and weights.
 
         The inner loop of fitting a map through a frozen decoder, written by hand: autograd's
-        bookkeeping costs more than the arithmetic for a few hundred points on a CPU. It equals
-        autograd's (``F.cosine_similarity`` with the same ``eps``) up to rounding, and it never
-        computes or touches a gradient of the decoder's weights.
+        bookkeeping costs more than the arithmetic for a few hundred points on a CPU, and no
+        autograd formula takes the shortcut below. It equals autograd's (``F.cosine_similarity``
+        with the same ``eps``) up to rounding, and it never computes or touches a gradient of the
+        decoder's weights.
 
         The last layer ``y = W h + b`` is never applied: ``cos`` needs only ``y . t = h . (W^T t)
         + b . t`` and ``|y|^2 = h^T (W^T W) h + 2 (W^T b) . h + |b|^2``, whose gradient in ``h``
         reuses ``(W^T W) h``. ``W^T t`` is computed once here and ``W^T W`` once per weight value,
         so the last layer costs one ``[N, hidden] x [hidden, hidden]`` product per call instead of
-        two ``[N, hidden] x [hidden, out_dim]`` ones (1.3x faster for 384-d targets, 1.8x for 768-d).
-        Where that form would lose precision (``|y|^2`` under 2 % of ``|W h|^2 + |b|^2``, so its
-        terms cancel) the call takes the direct path instead.
+        two ``[N, hidden] x [hidden, out_dim]`` ones. Where that form would lose precision
+        (``|y|^2`` under 2 % of ``|W h|^2 + |b|^2``, so its terms cancel) the call takes the
+        direct path instead. Against autograd on one CPU thread
+        (``benchmarks/decoder_objective.py``): 1.8x faster for 41 points and 384-d targets, 2.4x
+        for 768-d targets, 3.3x for 256 points.
 
         Args:
             unit_targets (Tensor): ``[N, out_dim]`` targets divided by their norm; a zero row

@@ -76,7 +76,7 @@ class LatentMapTransform(Transform):
     own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
     touches; with a frozen :class:`~sbp_rl.modules.decoder.LatentDecoder` they use its
     hand-written backward pass (:meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_objective`,
-    two to three times as fast on CPU), any other decoder goes through autograd.
+    about 2x faster than autograd on CPU), any other decoder goes through autograd.
 
     Camera frames come from the step's observation when it holds every camera key, otherwise from
     the env's ``render_cameras()`` (ManiSkillEnv in ``obs_mode="state"``), only on update steps.
