@@ -408,8 +408,9 @@ def gather_patches(x: Tensor, grid: Sequence[int]) -> tuple[Tensor, Tensor]:
         grid (tuple of int): ``(h, w)``.
 
     Returns:
-        tuple[Tensor, Tensor]: ``cells`` ``[..., h, w, L]`` (same dtype as ``x``) and ``real``
-        ``[h, w, L]`` bool, false on padding slots.
+        tuple[Tensor, Tensor]: ``cells`` ``[..., h, w, L]`` (same dtype as ``x``; a view of ``x``
+        where the layout allows, so do not write to it) and ``real`` ``[h, w, L]`` bool, false on
+        padding slots.
 
     Examples:
         >>> x = torch.arange(16).reshape(4, 4)

@@ -121,9 +121,10 @@ class LatentDecoder(nn.Module):
         + b . t`` and ``|y|^2 = h^T (W^T W) h + 2 (W^T b) . h + |b|^2``, whose gradient in ``h``
         reuses ``(W^T W) h``. ``W^T t`` is computed once here and ``W^T W`` once per weight value,
         so the last layer costs one ``[N, hidden] x [hidden, hidden]`` product per call instead of
-        two ``[N, hidden] x [hidden, out_dim]`` ones. Where that form would lose precision
-        (``|y|^2`` under 2 % of ``|W h|^2 + |b|^2``, so its terms cancel) the call takes the
-        direct path instead. Against autograd on one CPU thread
+        two ``[N, hidden] x [hidden, out_dim]`` ones. Where that form could lose precision
+        (``|y|^2`` under 2 % of ``|G|``'s largest row sum times ``|[h, 1]|^2``, ``G = [W, b]^T [W,
+        b]``: its terms could cancel; trained and freshly initialised decoders stay above 6 %)
+        the call takes the direct path instead. Against autograd on one CPU thread
         (``benchmarks/decoder_objective.py``): 1.8x faster for 41 points and 384-d targets, 2.4x
         for 768-d targets, 3.3x for 256 points.
 
@@ -158,28 +159,33 @@ class LatentDecoder(nn.Module):
         modules = list(self.net)
         hidden = [(modules[i], modules[i + 1]) for i in range(0, len(modules) - 1, 3)]
         last = modules[-1]
+        if unit_targets.dtype != last.weight.dtype:
+            raise ValueError(
+                f"unit_targets must have the decoder's dtype {last.weight.dtype}, got "
+                f"{unit_targets.dtype}."
+            )
         width = last.in_features
-        gram, bb = self._last_layer_gram()
+        gram, bound = self._last_layer_gram()
         # [W^T t, b . t] per entry: the prediction's dot with its target is [h, 1] . proj.
         proj = unit_targets @ torch.cat([last.weight, last.bias[:, None]], 1)
         proj_h = proj[:, :width]
         ones = proj.new_ones(n, 1)
         w = weight.reshape(-1, 1).to(proj.dtype)
         w_sum = w.sum()
-        limit = bb + 25.0 * eps * eps
+        eps_sq = proj.new_tensor(eps * eps)
+        tiny = torch.finfo(proj.dtype).tiny
 
         def direct(x: Tensor) -> tuple[Tensor, Tensor]:
             y = torch.addmm(last.bias, x, last.weight.t())
             norm_y = torch.linalg.vector_norm(y, dim=-1, keepdim=True)
-            # Where the norm is clamped, cos is linear in y (as in F.cosine_similarity).
-            clamped = norm_y <= eps
-            norm_y = norm_y.clamp_min_(eps)
-            y_unit = y.div_(norm_y)
-            cos = (y_unit * unit_targets).sum(-1, keepdim=True)
-            # d/dy of -w cos = -(w / |y|) (t - cos * y_unit)
-            grad = y_unit.mul_(cos.masked_fill(clamped, 0.0)).sub_(unit_targets).mul_(w / norm_y)
+            norm_c = norm_y.clamp_min(eps)  # as in F.cosine_similarity
+            cos = (y * unit_targets).sum(-1, keepdim=True).div_(norm_c)
+            # d/dy of -w cos = -(w / max(|y|, eps)) (t - cos * y / |y|), autograd's also where
+            # the norm is clamped (y = 0 gives -w t / eps)
+            grad = y.div_(norm_y.clamp_min_(tiny)).mul_(cos).sub_(unit_targets).mul_(w / norm_c)
             return cos, grad @ last.weight
 
+        @torch.no_grad()
         def objective(latents: Tensor) -> tuple[Tensor, Tensor]:
             if latents.shape != (n, self.in_dim):
                 raise ValueError(
@@ -197,9 +203,11 @@ class LatentDecoder(nn.Module):
             xt = torch.cat([x, ones], 1)  # [h, 1]
             q = xt @ gram  # [W^T W h + W^T b, b . W h + |b|^2]
             sq = (q * xt).sum(-1, keepdim=True)  # |y|^2 = |W h + b|^2
-            # Its rounding error is a few ulp of |W h|^2 + |b|^2 = sq - 2 (q[:, -1] - |b|^2): where
-            # sq is under 2 % of that, or under eps^2 (a clamped norm), take the direct path.
-            if bool(torch.lt(torch.add(q[:, width:], sq, alpha=24.5), limit).any()):
+            # Its rounding error is a few ulp of |xt|^T |gram| |xt| <= 50 * bound * |xt|^2: where
+            # sq is under bound * |xt|^2 (its terms may cancel), or under eps^2 (a clamped norm),
+            # take the direct path.
+            scale = (xt * xt).sum(-1, keepdim=True)
+            if bool(torch.lt(sq, torch.addcmul(eps_sq, scale, bound)).any()):
                 cos, grad = direct(x)
             else:
                 norm_y = sq.sqrt_()
@@ -225,13 +233,20 @@ class LatentDecoder(nn.Module):
         return objective
 
     def _last_layer_gram(self) -> tuple[Tensor, Tensor]:
-        """``[W, b]^T [W, b]`` (``[hidden + 1]^2``) and ``|b|^2`` of the last layer, recomputed when
-        its weights change (compared by value with a cached copy, so no in-place edit goes unseen)."""
+        """``G = [W, b]^T [W, b]`` (``[hidden + 1]^2``) of the last layer, and 2 % of the largest
+        row sum of ``|G|`` (so ``bound * |x|^2 >= |x|^T |G| |x| / 50``). Recomputed when the
+        weights change: compared by value, dtype and device with a cached copy, so no in-place
+        edit or move goes unseen."""
         last = self.net[-1]
         wb = torch.cat([last.weight, last.bias[:, None]], 1).detach()
         cache = getattr(self, "_gram_cache", None)
-        if cache is None or cache[0].shape != wb.shape or not torch.equal(cache[0], wb):
-            cache = (wb, wb.t() @ wb, last.bias.detach() @ last.bias.detach())
+        if (
+            cache is None
+            or (cache[0].shape, cache[0].dtype, cache[0].device) != (wb.shape, wb.dtype, wb.device)
+            or not torch.equal(cache[0], wb)
+        ):
+            gram = wb.t() @ wb
+            cache = (wb, gram, gram.abs().sum(1).max() / 50.0)
             self._gram_cache = cache
         return cache[1], cache[2]
 

@@ -403,9 +403,12 @@ class LatentMapTransform(Transform):
         # capture as soon as its physics is done, so the render overlaps the rest of the step.
         if self._captures_ahead:
             due = (self.tau + 1) % self.update_every == 0
-            if self.pause_while_grasped and self.grasp_key is not None and due.any():
-                grasped = tensordict.get(self.grasp_key, None)  # grasping now: likely paused next
-                if grasped is not None:
+            if self.pause_while_grasped and due.any():
+                key = self.grasp_key
+                if key is None:  # not resolved yet (that happens at the first update step)
+                    key = next((k for k in _GRASP_KEYS if k in tensordict.keys(True)), None)
+                grasped = None if key is None else tensordict.get(key, None)
+                if grasped is not None:  # grasping now: most likely still grasping, so paused
                     due &= ~grasped.reshape(-1).to(due.device).bool()
             if due.any():
                 self.parent.base_env.request_camera_capture()

@@ -81,20 +81,19 @@ def test_cosine_loss_and_grad_equals_autograd(num_layers):
         dec.cosine_loss_and_grad(z[None], targets, weight)
 
 
-def test_cosine_loss_and_grad_where_the_prediction_norm_is_clamped():
+@pytest.mark.parametrize("scale,z_scale", [(1e-8, 0.0), (1e-12, 1.0), (1e-8, 1.0)])
+def test_cosine_loss_and_grad_where_the_prediction_norm_is_clamped(scale, z_scale):
     dec = LatentDecoder(2, 3, num_layers=1).double().requires_grad_(False)
-    with torch.no_grad():  # |D(z)| ~ 1e-12 < eps: cos is linear in the prediction there
-        dec.net[0].weight.copy_(1e-12 * torch.tensor([[1.0, 2.0], [-1.0, 0.5], [3.0, 1.0]]))
+    with torch.no_grad():  # |D(z)| = 0, about 1e-12 or 0.5 eps (<= eps: the norm is clamped)
+        dec.net[0].weight.copy_(scale * torch.tensor([[1.0, 2.0], [-1.0, 0.5], [3.0, 1.0]]))
         dec.net[0].bias.zero_()
-    z = torch.tensor([[0.3, -0.7]], dtype=torch.float64)
-    target = torch.tensor([[1.0, 2.0, 2.0]], dtype=torch.float64)
-    leaf = z.clone().requires_grad_()
-    ref = (1 - F.cosine_similarity(dec(leaf), target, dim=-1)).sum()
-    (ref_grad,) = torch.autograd.grad(ref, leaf)
-    loss, grad = dec.cosine_loss_and_grad(z, F.normalize(target, dim=-1), torch.ones(1))
+    z = z_scale * torch.tensor([[0.3, -0.7], [-0.2, 0.4]], dtype=torch.float64)
+    target = torch.tensor([[1.0, 2.0, 2.0], [0.5, -1.0, 0.0]], dtype=torch.float64)
+    ref, ref_grad = _autograd_loss_and_grad(dec, z, target, torch.ones(2, dtype=torch.float64))
+    loss, grad = dec.cosine_loss_and_grad(z, F.normalize(target, dim=-1), torch.ones(2).double())
     assert_close(loss, ref)
-    assert_close(grad, ref_grad)
-    assert grad.abs().min() > 1e-6  # t / eps @ W: far from zero
+    assert_close(grad, ref_grad, rtol=1e-10, atol=0)
+    assert grad.abs().min() > 1e-6  # about t / eps @ W: far from zero
 
 
 def _autograd_loss_and_grad(dec, z, targets, weight):
@@ -137,6 +136,40 @@ def test_cosine_objective_where_the_last_layer_cancels_in_float32():
     ref, ref_grad = _autograd_loss_and_grad(dec, z, targets, weight)
     assert_close(loss, ref, rtol=1e-5, atol=1e-5)
     assert_close(grad, ref_grad, rtol=1e-4, atol=1e-5)
+
+
+def test_cosine_objective_where_the_hidden_features_lie_near_the_null_space_of_w():
+    # |W h| tiny against |W| |h|: W^T W h is rounding noise there, yet the loss must stay exact.
+    for seed in range(20):
+        torch.manual_seed(seed)
+        dec = LatentDecoder(4, 3, hidden_dim=8, num_layers=2).requires_grad_(False)
+        z = torch.randn(2, 4)
+        h = dec.net[:-1](z)[:1]
+        with torch.no_grad():
+            off_h = torch.eye(8) - torch.linalg.pinv(h) @ h
+            dec.net[-1].weight.copy_(100 * dec.net[-1].weight @ off_h)
+            dec.net[-1].bias.mul_(1e-2)
+        targets, weight = torch.randn(2, 3), torch.ones(2)
+        loss, grad = dec.cosine_loss_and_grad(z, F.normalize(targets, dim=-1), weight)
+        ref, ref_grad = _autograd_loss_and_grad(dec, z, targets, weight)
+        assert_close(loss, ref, rtol=1e-5, atol=1e-5)
+        assert_close(grad, ref_grad, rtol=1e-3, atol=1e-5 * ref_grad.abs().max().item())
+
+
+def test_cosine_objective_after_a_dtype_move():
+    torch.manual_seed(3)
+    dec = LatentDecoder(6, 12, hidden_dim=10).requires_grad_(False)
+    z, targets, weight = torch.randn(4, 6), torch.randn(4, 12), torch.ones(4)
+    for dtype in (torch.float32, torch.float64, torch.float32):
+        dec = dec.to(dtype)
+        z, targets, weight = z.to(dtype), targets.to(dtype), weight.to(dtype)
+        loss, grad = dec.cosine_loss_and_grad(z, F.normalize(targets, dim=-1), weight)
+        ref, ref_grad = _autograd_loss_and_grad(dec, z, targets, weight)
+        assert grad.dtype == dtype
+        assert_close(loss, ref)
+        assert_close(grad, ref_grad)
+    with pytest.raises(ValueError, match="the decoder's dtype torch.float32"):
+        dec.cosine_objective(targets.double(), weight)
 
 
 def test_cosine_objective_follows_in_place_edits_of_the_weights():
