@@ -1,6 +1,6 @@
 """Env frames/s with no map, an offline map and an online map (T = 5, K = 20), for ManiSkillEnv.
 
-    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 600] [--windows 3] [--breakdown]
+    python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 1000] [--windows 5] [--breakdown]
 
 In ``obs_mode="state"`` the online map renders the cameras on demand (one capture per T steps);
 in ``"rgb+depth+segmentation"`` the env renders every step. Ratios are against the state-mode env
@@ -26,24 +26,27 @@ from sbp_rl.transforms import LatentMapTransform
 TABLE = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)
 
 
-def rate(env, frames: int, windows: int = 1) -> float:
-    """Frames/s: the median over ``windows`` consecutive windows of ``frames // windows`` frames
-    (a multiple of T = 5, so that each holds the same updates)."""
-    env.set_seed(0)
-    td = env.reset()
-    spec = env.full_action_spec
-    for _ in range(6):  # warm-up: first render, first update
-        td.update(spec.rand())
-        _, td = env.step_and_maybe_reset(td)
-    per_window = max(5, frames // windows // 5 * 5)
-    rates = []
-    for _ in range(windows):
+class Meter:
+    """Frames/s of one env over consecutive windows (a multiple of T = 5 frames each, so that
+    every window holds the same number of updates), after a warm-up (first render and update)."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+        env.set_seed(0)
+        self.td = env.reset()
+        self.rates: list[float] = []
+        self.window(6)
+        self.rates.clear()
+
+    def window(self, frames: int) -> None:
+        env, td, spec = self.env, self.td, self.env.full_action_spec
+        frames = max(5, frames // 5 * 5)
         start = time.perf_counter()
-        for _ in range(per_window):
+        for _ in range(frames):
             td.update(spec.rand())
             _, td = env.step_and_maybe_reset(td)
-        rates.append(per_window / (time.perf_counter() - start))
-    return statistics.median(rates)
+        self.rates.append(frames / (time.perf_counter() - start))
+        self.td = td
 
 
 def build(
@@ -78,7 +81,7 @@ def breakdown(env: TransformedEnv, frames: int) -> dict[str, float]:
     from torch.profiler import profile
 
     with profile() as prof:
-        rate(env, frames)
+        Meter(env).window(frames)
     times: dict[str, list[float]] = {phase: [] for phase in PHASES}
     for event in prof.events():
         phase = event.name.removeprefix("LatentMapTransform.")
@@ -92,7 +95,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--env-id", default="PickCube-v1")
-    parser.add_argument("--frames", type=int, default=600, help="frames per state-mode measurement")
+    parser.add_argument(
+        "--frames", type=int, default=1000, help="frames per state-mode row (a fifth for rgbd rows)"
+    )
     parser.add_argument("--size", type=int, default=128, help="camera width and height")
     parser.add_argument(
         "--patch", type=int, default=16, help="oracle encoder patch size (pixels; 16: 8x8 patches)"
@@ -112,16 +117,15 @@ def main() -> None:
     parser.add_argument(
         "--windows",
         type=int,
-        default=3,
-        help="report the median over this many windows of each measurement (a VM's CPU share "
-        "moves; one slow stretch then does not set the figure)",
+        default=5,
+        help="report the median over this many windows of each row, interleaved across rows "
+        "(a VM's CPU share moves; one slow stretch then does not set a figure)",
     )
     parser.add_argument(
         "--breakdown", action="store_true", help="also time each phase of an online update"
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rows = []
     configs = [
         ("state", None),
         ("state", "offline"),
@@ -129,20 +133,34 @@ def main() -> None:
         ("rgb+depth+segmentation", None),
         ("rgb+depth+segmentation", "online"),
     ]
-    for obs_mode, mapping in configs:
-        env = build(args.env_id, obs_mode, args.size, mapping, args.patch, args.decoder_hidden)
-        frames = args.frames if obs_mode == "state" else max(30, args.frames // 5)
-        rows.append((obs_mode, mapping or "no map", rate(env, frames, args.windows)))
-        env.close()
-    reference = rows[0][2]
+    meters = [
+        Meter(build(args.env_id, obs_mode, args.size, mapping, args.patch, args.decoder_hidden))
+        for obs_mode, mapping in configs
+    ]
+    # Windows of all configs interleaved: a slow stretch of the VM hits every row alike, and
+    # each ratio compares windows measured one after another.
+    per_window = args.frames // args.windows
+    for _ in range(args.windows):
+        for (obs_mode, _), meter in zip(configs, meters, strict=True):
+            meter.window(per_window if obs_mode == "state" else per_window // 5)
+    for meter in meters:
+        meter.env.close()
+    reference = meters[0].rates
     print(
         f"\n{args.env_id}, {args.size}x{args.size} camera, patch {args.patch}, T=5, K=20, "
-        f"decoder width {args.decoder_hidden}, torch threads={args.threads}"
+        f"decoder width {args.decoder_hidden}, torch threads={args.threads}, "
+        f"median of {args.windows} interleaved windows"
     )
-    print("| obs_mode | map | frames/s | ratio to state, no map |\n|---|---|---|---|")
-    for obs_mode, mapping, fps in rows:
-        print(f"| {obs_mode} | {mapping} | {fps:.1f} | {fps / reference:.3f} |")
-    online = next(fps for m, mp, fps in rows if m == "state" and mp == "online")
+    print(
+        "| obs_mode | map | frames/s | (min to max) | ratio to state, no map |\n|---|---|---|---|---|"
+    )
+    for (obs_mode, mapping), meter in zip(configs, meters, strict=True):
+        ratio = statistics.median(r / ref for r, ref in zip(meter.rates, reference, strict=True))
+        print(
+            f"| {obs_mode} | {mapping or 'no map'} | {statistics.median(meter.rates):.1f} | "
+            f"({min(meter.rates):.1f} to {max(meter.rates):.1f}) | {ratio:.3f} |"
+        )
+    online = statistics.median(meters[2].rates)
     print(f"\nonline mapping with on-demand rendering: {online:.1f} frames/s (goal: >= 80)")
     if args.breakdown:
         env = build(args.env_id, "state", args.size, "online", args.patch, args.decoder_hidden)
