@@ -165,9 +165,9 @@ class LatentDecoder(nn.Module):
                 f"{unit_targets.dtype}."
             )
         width = last.in_features
-        gram, bound = self._last_layer_gram()
+        wb, gram, bound = self._last_layer_gram()
         # [W^T t, b . t] per entry: the prediction's dot with its target is [h, 1] . proj.
-        proj = unit_targets @ torch.cat([last.weight, last.bias[:, None]], 1)
+        proj = unit_targets @ wb
         proj_h = proj[:, :width]
         ones = proj.new_ones(n, 1)
         w = weight.reshape(-1, 1).to(proj.dtype)
@@ -232,11 +232,11 @@ class LatentDecoder(nn.Module):
 
         return objective
 
-    def _last_layer_gram(self) -> tuple[Tensor, Tensor]:
-        """``G = [W, b]^T [W, b]`` (``[hidden + 1]^2``) of the last layer, and 2 % of the largest
-        row sum of ``|G|`` (so ``bound * |x|^2 >= |x|^T |G| |x| / 50``). Recomputed when the
-        weights change: compared by value, dtype and device with a cached copy, so no in-place
-        edit or move goes unseen."""
+    def _last_layer_gram(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The last layer's ``[W, b]`` (``[out_dim, hidden + 1]``, a detached copy), ``G = [W, b]^T
+        [W, b]`` (``[hidden + 1]^2``) and 2 % of the largest row sum of ``|G|`` (so ``bound *
+        |x|^2 >= |x|^T |G| |x| / 50``). Recomputed when the weights change: compared by value,
+        dtype and device with the cached copy, so no in-place edit or move goes unseen."""
         last = self.net[-1]
         wb = torch.cat([last.weight, last.bias[:, None]], 1).detach()
         cache = getattr(self, "_gram_cache", None)
@@ -248,7 +248,7 @@ class LatentDecoder(nn.Module):
             gram = wb.t() @ wb
             cache = (wb, gram, gram.abs().sum(1).max() / 50.0)
             self._gram_cache = cache
-        return cache[1], cache[2]
+        return cache
 
     def fingerprint(self) -> str:
         """16 hex digits of a SHA-256 over the architecture and the weights (name, dtype, bytes).

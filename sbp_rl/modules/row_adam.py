@@ -162,7 +162,7 @@ class RowSparseAdam(torch.optim.Optimizer):
             loss_fn (Callable): maps the gathered rows ``[R, c]`` (a leaf that requires grad) to a
                 scalar loss; with ``returns_grad``, maps the rows (no grad) to the loss and its
                 gradient ``[R, c]`` computed by hand (e.g. with
-                :meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_loss_and_grad`).
+                :meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_objective`).
             num_steps (int): optimiser steps.
 
         Keyword Args:
