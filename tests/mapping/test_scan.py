@@ -5,6 +5,7 @@ import torch
 
 from sbp_rl.geometry import project
 from sbp_rl.mapping import build_dataset, fit_maps, localize, sample_views, scan_scene
+from sbp_rl.mapping.query import vertex_similarity
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
 from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
@@ -148,8 +149,14 @@ def test_oracle_scan_localises_the_cube_within_one_finest_cell(pickcube, one_thr
     error = float((xyz - pickcube["cube"].cpu()).norm())
     assert error < RES[-1], f"cube located {error:.3f} m from its centre (finest cell {RES[-1]} m)"
     assert float(score) > 0.9
-    table_xyz, _ = localize(grid, decoder, encoder.text_encoder.encode(["table"])[0])
-    assert float((table_xyz - pickcube["cube"].cpu()).norm()) > 2 * RES[-1]
+    # The map tells the cube from the table around it: the vertices most like "table" lie away
+    # from the cube (their centroid may not: the table surrounds it), and at the cube's own
+    # vertices "cube" wins.
+    coords, sim = vertex_similarity(grid, decoder, encoder.text_encoder.encode(["cube", "table"]))
+    dist = (coords - pickcube["cube"].cpu()).norm(dim=-1)
+    assert (dist[sim[1].topk(8).indices] > 2 * RES[-1]).all()
+    at_cube = dist < RES[-1]
+    assert at_cube.any() and (sim[0, at_cube] > sim[1, at_cube]).all()
 
 
 @pytest.mark.maniskill
