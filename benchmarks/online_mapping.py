@@ -2,10 +2,13 @@
 
     python benchmarks/online_mapping.py [--env-id PickCube-v1] [--frames 1000] [--windows 5] [--breakdown]
 
-In ``obs_mode="state"`` the online map renders the cameras on demand (one capture per T steps);
-in ``"rgb+depth+segmentation"`` the env renders every step. Ratios are against the state-mode env
-with no map, measured in the same run. Goal on 2 CPU cores: online mapping with on-demand
-rendering at 80 frames/s or more on PickCube-sized scenes (rendering every step gives about 22).
+In ``obs_mode="state"`` the online map renders the cameras on demand (one capture per T steps,
+started right after the update step's physics); in ``"rgb+depth+segmentation"`` the env renders
+every step. The ``delay 5`` row fits each update one period after its frame
+(``update_delay=5``), so that the render runs while the env steps. Ratios are against the
+state-mode env with no map, measured in the same run. Goal on 2 CPU cores: online mapping with
+on-demand rendering at 80 frames/s or more on PickCube-sized scenes (rendering every step gives
+about 22).
 """
 
 from __future__ import annotations
@@ -50,7 +53,13 @@ class Meter:
 
 
 def build(
-    env_id: str, obs_mode: str, size: int, mapping: str | None, patch: int, hidden: int = 240
+    env_id: str,
+    obs_mode: str,
+    size: int,
+    mapping: str | None,
+    patch: int,
+    hidden: int = 240,
+    delay: int = 0,
 ) -> TransformedEnv | ManiSkillEnv:
     base = ManiSkillEnv(
         env_id, obs_mode=obs_mode, sim_backend="cpu", sensor_configs={"width": size, "height": size}
@@ -69,6 +78,7 @@ def build(
         encoder if mapping == "online" else None,
         cameras=base.camera_names,
         mode=mapping,
+        update_delay=delay,
     )
     return TransformedEnv(base, transform)
 
@@ -126,22 +136,23 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    configs = [
-        ("state", None),
-        ("state", "offline"),
-        ("state", "online"),
-        ("rgb+depth+segmentation", None),
-        ("rgb+depth+segmentation", "online"),
+    configs = [  # obs_mode, map, update_delay
+        ("state", None, 0),
+        ("state", "offline", 0),
+        ("state", "online", 0),
+        ("state", "online", 5),
+        ("rgb+depth+segmentation", None, 0),
+        ("rgb+depth+segmentation", "online", 0),
     ]
     meters = [
-        Meter(build(args.env_id, obs_mode, args.size, mapping, args.patch, args.decoder_hidden))
-        for obs_mode, mapping in configs
+        Meter(build(args.env_id, obs, args.size, mapping, args.patch, args.decoder_hidden, delay))
+        for obs, mapping, delay in configs
     ]
     # Windows of all configs interleaved: a slow stretch of the VM hits every row alike, and
     # each ratio compares windows measured one after another.
     per_window = args.frames // args.windows
     for _ in range(args.windows):
-        for (obs_mode, _), meter in zip(configs, meters, strict=True):
+        for (obs_mode, _, _), meter in zip(configs, meters, strict=True):
             meter.window(per_window if obs_mode == "state" else per_window // 5)
     for meter in meters:
         meter.env.close()
@@ -154,14 +165,18 @@ def main() -> None:
     print(
         "| obs_mode | map | frames/s | (min to max) | ratio to state, no map |\n|---|---|---|---|---|"
     )
-    for (obs_mode, mapping), meter in zip(configs, meters, strict=True):
+    for (obs_mode, mapping, delay), meter in zip(configs, meters, strict=True):
         ratio = statistics.median(r / ref for r, ref in zip(meter.rates, reference, strict=True))
+        name = (mapping or "no map") + (f", delay {delay}" if delay else "")
         print(
-            f"| {obs_mode} | {mapping or 'no map'} | {statistics.median(meter.rates):.1f} | "
+            f"| {obs_mode} | {name} | {statistics.median(meter.rates):.1f} | "
             f"({min(meter.rates):.1f} to {max(meter.rates):.1f}) | {ratio:.3f} |"
         )
-    online = statistics.median(meters[2].rates)
-    print(f"\nonline mapping with on-demand rendering: {online:.1f} frames/s (goal: >= 80)")
+    online, delayed = (statistics.median(meters[i].rates) for i in (2, 3))
+    print(
+        f"\nonline mapping with on-demand rendering: {online:.1f} frames/s, with update_delay=5 "
+        f"{delayed:.1f} (goal: >= 80)"
+    )
     if args.breakdown:
         env = build(args.env_id, "state", args.size, "online", args.patch, args.decoder_hidden)
         phases = breakdown(env, args.frames)

@@ -14,6 +14,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from sbp_rl.envs.camera_capture import CameraCapture
 from sbp_rl.modules.patch_encoders import PatchEncoder
 
 CAM = "cam"
@@ -61,6 +62,7 @@ class MockRGBDEnv(EnvBase):
         self.float_depth = float_depth
         self.render_calls = 0
         self.capture_requests: list[list[int]] = []  # the step counter ``t`` at each request
+        self._requested: CameraCapture | None = None
         self.depth_override: torch.Tensor | None = None  # e.g. all-NaN depth, for bad-input tests
         self.box_offset = 0.0  # move the box along +x (metres), e.g. to test a moved object
         self.register_buffer("t", torch.zeros(self.batch_size, dtype=torch.long))
@@ -128,9 +130,15 @@ class MockRGBDEnv(EnvBase):
         self.render_calls += 1
         return TensorDict(self._camera_data(), batch_size=self.batch_size)
 
-    def request_camera_capture(self) -> None:
-        """Record that the next step's capture was asked for ahead (ManiSkillEnv's overlap hook)."""
+    def request_camera_capture(self) -> CameraCapture | None:
+        """The next step's frames, captured at the end of that step (as ManiSkillEnv's is); records
+        the request. ``None`` in ``"rgbd"`` mode, where every observation holds them."""
+        if self.obs_mode == "rgbd":
+            return None
         self.capture_requests.append(self.t.flatten().tolist())
+        if self._requested is None:
+            self._requested = CameraCapture()
+        return self._requested
 
     def _camera_data(self) -> dict:
         s, b = self.size, self.batch_size
@@ -187,6 +195,9 @@ class MockRGBDEnv(EnvBase):
         mask = torch.ones(self.batch_size, dtype=torch.bool)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.batch_size)
+        if self._requested is not None:
+            self._requested.drop()
+            self._requested = None
         self.t[mask] = 0
         self.grasped[mask] = False
         self.scene[mask] = self.episodes[mask] % self.num_scenes
@@ -199,6 +210,11 @@ class MockRGBDEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         self.t += 1
         self.grasped = tensordict.get("action")[..., 0] > 0
+        if self._requested is not None:  # this step's frames, whenever they are collected
+            self.render_calls += 1
+            frames = TensorDict(self._camera_data(), batch_size=self.batch_size)
+            self._requested.start(lambda: frames)
+            self._requested = None
         td = self._obs()
         td.set("reward", torch.zeros(*self.batch_size, 1))
         td.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import difflib
 import os
+import weakref
 from collections.abc import Iterator, Mapping
 from typing import Any, Literal
 
@@ -16,6 +17,7 @@ from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 
 from sbp_rl import _keys
+from sbp_rl.envs.camera_capture import CameraCapture
 
 __all__ = ["ManiSkillEnv", "MissingAssetError", "NoRenderDeviceError"]
 
@@ -211,8 +213,9 @@ class ManiSkillEnv(EnvBase):
         self._sim_device = sim_device
         self._unbatch = backend != "gpu"
         self._pending_seed: int | None = None
-        self._capture_requested = False  # capture right after the next step's physics
-        self._captured = False  # this step's capture is in flight: render_cameras() collects it
+        # request_camera_capture()'s handles, held weakly: one nobody holds is never rendered
+        self._requested: weakref.ref[CameraCapture] | None = None  # for the next step's physics
+        self._in_flight: weakref.ref[CameraCapture] | None = None  # rendering, not collected
         obs, info = self._env.reset()
         self._info_keys = self._select_info_keys(info, info_keys)
         self._make_specs(info)
@@ -331,7 +334,6 @@ class ManiSkillEnv(EnvBase):
         action = tensordict.get("action")
         if action.device != self._sim_device:
             action = action.to(self._sim_device)
-        self._captured = False  # a capture of an earlier step is stale
         obs, reward, terminated, truncated, info = self._env.step(action)
         data = self._to_td(obs, info)
         terminated = terminated.view(self.num_envs, 1)
@@ -349,7 +351,7 @@ class ManiSkillEnv(EnvBase):
             if not mask.all():
                 options["env_idx"] = mask.nonzero().squeeze(-1).to(self._sim_device)
         seed, self._pending_seed = self._pending_seed, None
-        self._capture_requested = self._captured = False
+        self._drop_captures()
         obs, info = self._env.reset(seed=seed, options=options)
         data = self._to_td(obs, info)
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self._sim_device)
@@ -373,54 +375,79 @@ class ManiSkillEnv(EnvBase):
         return [n for n, s in self.unwrapped.scene.sensors.items() if isinstance(s, Camera)]
 
     def render_cameras(self) -> TensorDict:
-        """Capture every sensor camera now, whatever ``obs_mode`` is (e.g. every few steps from ``"state"``),
-        or collect the capture that :meth:`request_camera_capture` started during this step.
+        """Capture every sensor camera now, whatever ``obs_mode`` is (e.g. every few steps from ``"state"``).
 
         Returns the same keys as the ``"rgb+depth+segmentation"`` observation mode:
         ``("sensor_data", CAM, "rgb" | "depth" | "segmentation")`` (uint8 / int16 mm / int16) and
         ``("sensor_param", CAM, "intrinsic_cv" | "extrinsic_cv" | "cam2world_gl")``, with the env's batch size.
         """
-        from mani_skill.sensors.camera import Camera
+        self._settle_in_flight()
+        self._capture()
+        return self._collect(self.unwrapped.get_sensor_params())
 
-        base = self.unwrapped
-        if not self._captured:
-            self._capture()
-        self._captured = False
-        data: dict[str, dict] = {
-            _keys.SENSOR_DATA: {},
-            _keys.SENSOR_PARAM: base.get_sensor_params(),
-        }
-        for name, sensor in base.scene.sensors.items():
-            if isinstance(sensor, Camera):
-                images = sensor.get_obs(rgb=True, depth=True, position=False, segmentation=True)
-                images[_keys.SEGMENTATION] = images[_keys.SEGMENTATION].to(torch.int16)
-                data[_keys.SENSOR_DATA][name] = images
-        return self._finish(data)
-
-    def request_camera_capture(self) -> None:
+    def request_camera_capture(self) -> CameraCapture | None:
         """Capture the sensor cameras as soon as the next step's physics is done.
 
-        The capture runs on the renderer's own thread (lavapipe on a CPU), so it then overlaps the
-        rest of that step: ManiSkill's ``evaluate()``, observation and reward, and this wrapper. The
-        :meth:`render_cameras` call right after the step only collects the picture, the same one it
-        would have taken itself. A capture nobody collects is dropped at the next step or reset.
-        Does nothing on the GPU simulation, or when ``obs_mode`` renders the cameras every step.
+        The capture runs on the renderer's own threads (lavapipe on a CPU), so it overlaps what
+        the caller does next: the rest of that step (ManiSkill's ``evaluate()``, observation and
+        reward, this wrapper) and any later steps. The returned :class:`CameraCapture` collects
+        it: ``frames()`` gives what :meth:`render_cameras` would have given right after that
+        step, camera poses included, however many steps later it is called. The picture stays
+        valid until then (a later capture first collects it) or until the env resets. Only held
+        handles count: a capture nobody holds is never rendered.
+
+        Returns ``None`` on the GPU simulation, or when ``obs_mode`` renders the cameras every
+        step: read the frames from the observation, or call :meth:`render_cameras`.
+
+        For example, from ``obs_mode="state"``::
+
+            capture = env.request_camera_capture()
+            td = env.rand_step()  # the render starts right after this step's physics
+            frames = capture.frames()  # waits for it
         """
         base = self.unwrapped
         if self.sim_backend == "gpu" or base._obs_mode not in ("none", "state", "state_dict"):
-            return
+            return None
         if "_after_control_step" not in vars(base):  # hook in once, after the task's own hook
             task_hook = base._after_control_step
 
             def after_control_step() -> None:
                 task_hook()
-                if self._capture_requested:
-                    self._capture_requested = False
-                    self._capture()
-                    self._captured = True
+                self._start_requested_capture()
 
             base._after_control_step = after_control_step
-        self._capture_requested = True
+        pending = self._requested() if self._requested is not None else None
+        if pending is not None:
+            return pending
+        capture = CameraCapture()
+        self._requested = weakref.ref(capture)
+        return capture
+
+    def _start_requested_capture(self) -> None:
+        capture = self._requested() if self._requested is not None else None
+        self._requested = None
+        if capture is None:
+            return
+        self._settle_in_flight()
+        self._capture()
+        # This step's camera poses: ManiSkill hands out cached matrices that later steps update.
+        params = _clone(self.unwrapped.get_sensor_params())
+        capture.start(lambda: self._collect(params))
+        self._in_flight = weakref.ref(capture)
+
+    def _settle_in_flight(self) -> None:
+        """Collect an uncollected capture before the cameras render again (it would be lost)."""
+        capture = self._in_flight() if self._in_flight is not None else None
+        self._in_flight = None
+        if capture is not None:
+            capture.settle()
+
+    def _drop_captures(self) -> None:
+        for ref in (self._requested, self._in_flight):
+            capture = ref() if ref is not None else None
+            if capture is not None:
+                capture.drop()
+        self._requested = self._in_flight = None
 
     def _capture(self) -> None:
         base = self.unwrapped
@@ -428,6 +455,18 @@ class ManiSkillEnv(EnvBase):
             obj.hide_visual()
         base.scene.update_render(update_sensors=True, update_human_render_cameras=False)
         base.capture_sensor_data()
+
+    def _collect(self, params: dict) -> TensorDict:
+        """The cameras' pictures of the last capture (waits for it), with the given parameters."""
+        from mani_skill.sensors.camera import Camera
+
+        data: dict[str, dict] = {_keys.SENSOR_DATA: {}, _keys.SENSOR_PARAM: params}
+        for name, sensor in self.unwrapped.scene.sensors.items():
+            if isinstance(sensor, Camera):
+                images = sensor.get_obs(rgb=True, depth=True, position=False, segmentation=True)
+                images[_keys.SEGMENTATION] = images[_keys.SEGMENTATION].to(torch.int16)
+                data[_keys.SENSOR_DATA][name] = images
+        return self._finish(data)
 
     @property
     def robot_segmentation_ids(self) -> torch.Tensor:
@@ -446,6 +485,7 @@ class ManiSkillEnv(EnvBase):
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         if getattr(self, "_env", None) is not None:
+            self._drop_captures()
             self._env.close()
             self._env = None
         super().close(raise_if_closed=raise_if_closed)

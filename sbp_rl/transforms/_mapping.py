@@ -17,6 +17,7 @@ from torchrl.envs import EnvBase, Transform
 from torchrl.envs.transforms.utils import _get_reset
 
 from sbp_rl import _keys
+from sbp_rl.envs.camera_capture import CameraCapture
 from sbp_rl.geometry import backproject_patches, depth_to_metres, project
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, RowPlan, SparseMap
@@ -85,6 +86,13 @@ class LatentMapTransform(Transform):
     the step. A batched env renders at the update step instead: for the overlap, give each worker
     its own transform (``ParallelEnv(n, lambda: TransformedEnv(ManiSkillEnv(...), ...))``).
 
+    ``update_delay=d`` fits ``D_tau`` (still built from step ``tau``'s frame) ``d`` steps later,
+    at step ``tau + d``, whose outputs are the first to show it, as a mapping thread beside a
+    robot's control loop would. With captures ahead and ``d = T`` the render of each update's
+    frame runs while the env takes a whole period of steps and fits the previous update, instead
+    of stalling the update step (PickCube on 2 CPU cores: about 1.4x the frames/s,
+    ``benchmarks/online_mapping.py``). An env reset before its pending update lands drops it.
+
     Outputs, for the finest level's ``M`` vertices (``d = L * c``): ``("map", "coords")``
     ``[*B, M, 3]``, ``("map", "latent")`` ``[*B, M, d]`` (detached: the policy objective never
     optimises ``psi``) and ``("map", "mask")`` ``[*B, M]`` (observed and in bounds).
@@ -102,6 +110,8 @@ class LatentMapTransform(Transform):
     Keyword Args:
         update_every (int): ``T``. Defaults to ``5``.
         steps_per_update (int): ``K``. Defaults to ``20``.
+        update_delay (int): ``d`` in ``[0, T]``, steps between a frame and the update it builds.
+            Defaults to ``0`` (Algorithm 1 as published: the update step's outputs show it).
         lr (float): learning rate of the map optimiser. Defaults to ``1e-2``.
         mode (str): ``"online"`` or ``"offline"`` (the prior as it is: no updates, no camera
             work). Defaults to ``"online"``.
@@ -156,6 +166,7 @@ class LatentMapTransform(Transform):
         *,
         update_every: int = 5,
         steps_per_update: int = 20,
+        update_delay: int = 0,
         lr: float = 1e-2,
         mode: Literal["online", "offline"] = "online",
         priors: Priors = None,
@@ -180,6 +191,10 @@ class LatentMapTransform(Transform):
             raise ValueError(
                 f"update_every and steps_per_update must be >= 1, got {update_every} and {steps_per_update}"
             )
+        if not 0 <= update_delay <= update_every:
+            raise ValueError(
+                f"update_delay must be in [0, update_every={update_every}], got {update_delay}"
+            )
         if not isinstance(grid, HashGridMap | GridConfig):
             raise TypeError(
                 f"grid must be a HashGridMap or a GridConfig, got {type(grid).__name__}"
@@ -199,6 +214,7 @@ class LatentMapTransform(Transform):
             int(steps_per_update),
             lr,
         )
+        self.update_delay = int(update_delay)
         self.mode = mode
         self.pause_while_grasped = pause_while_grasped
         self.grasp_key = grasp_key
@@ -220,6 +236,9 @@ class LatentMapTransform(Transform):
         self.decoder.requires_grad_(train_decoder)
         self.num_updates = 0  # map-update rounds run (any env), for tests and logs
         self._captures_ahead: bool | None = None  # set at the first reset
+        self._capture: CameraCapture | None = None  # the coming step's capture, when asked ahead
+        # Updates whose frame is taken but not fitted yet: [steps left, env ids, frames or capture]
+        self._pending: list[list] = []
 
     # ------------------------------------------------------------------ specs
     @property
@@ -390,6 +409,8 @@ class LatentMapTransform(Transform):
             self.grid.reset_maps(ids, values=priors if any(p is not None for p in priors) else None)
             self._optim.reset_state(ids)
             self.tau[ids] = 0
+            for entry in self._pending:  # a frame of the ended episode never reaches the new map
+                entry[1] = entry[1][~torch.isin(entry[1], ids)]
             self._refresh_latents(ids)
         return self._write(tensordict_reset)
 
@@ -411,7 +432,7 @@ class LatentMapTransform(Transform):
                 if grasped is not None:  # grasping now: most likely still grasping, so paused
                     due &= ~grasped.reshape(-1).to(due.device).bool()
             if due.any():
-                self.parent.base_env.request_camera_capture()
+                self._capture = self.parent.base_env.request_camera_capture()
         return tensordict
 
     def set_container(self, container: Transform | EnvBase) -> None:
@@ -434,14 +455,44 @@ class LatentMapTransform(Transform):
         if not self.initialised:
             raise RuntimeError(f"{type(self).__name__}: reset the env before stepping it")
         self.tau += 1
+        capture, self._capture = self._capture, None
         if self.mode == "online":
             due = self.tau % self.update_every == 0
             if self.pause_while_grasped and due.any():
                 key = self._resolve_grasp_key(next_tensordict)
                 due &= ~next_tensordict.get(key).reshape(-1).to(due.device).bool()
             if due.any():
-                self._update(next_tensordict, due.nonzero().flatten())
+                frames = self._frames_now(next_tensordict, capture)
+                self._pending.append([self.update_delay, due.nonzero().flatten(), frames])
+            self._run_pending()
         return self._write(next_tensordict)
+
+    def _frames_now(
+        self, next_tensordict: TensorDictBase, capture: CameraCapture | None
+    ) -> TensorDictBase | CameraCapture:
+        """This step's frames, or the capture that holds them (collected when its update runs)."""
+        keys = next_tensordict.keys(True)
+        if all(k in keys for k in self.in_keys):
+            frames = next_tensordict.select(*self.in_keys)
+            # A delayed update keeps them past this step: batched envs reuse their buffers.
+            return frames.clone() if self.update_delay else frames
+        if capture is not None:
+            return capture
+        with record_function("LatentMapTransform.render"):
+            return self._frames(next_tensordict)
+
+    def _run_pending(self) -> None:
+        """Fit the updates whose delay is over, oldest first."""
+        ready = [entry for entry in self._pending if entry[0] == 0]
+        self._pending = [entry for entry in self._pending if entry[0] > 0]
+        for entry in self._pending:
+            entry[0] -= 1
+        for _, ids, frames in ready:
+            if ids.numel():
+                if isinstance(frames, CameraCapture):
+                    with record_function("LatentMapTransform.render"):  # waits for the render
+                        frames = frames.frames()
+                self._update(frames, ids)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._write(next_tensordict)
@@ -490,11 +541,8 @@ class LatentMapTransform(Transform):
             )
         return value.reshape(-1, *trailing)
 
-    def _dataset(
-        self, next_tensordict: TensorDictBase, ids: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
+    def _dataset(self, frames: TensorDictBase, ids: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``D_tau`` of the envs ``ids``: points ``[u, P, 3]`` (NaN where invalid), targets ``[u, P, k]``, valid."""
-        frames = self._frames(next_tensordict)
         exclude = self._exclude_ids()
         device = self.grid.table.device
         points, targets, valid = [], [], []
@@ -530,10 +578,8 @@ class LatentMapTransform(Transform):
             valid.append(ok)
         return torch.cat(points, 1), torch.cat(targets, 1), torch.cat(valid, 1)
 
-    def _update(self, next_tensordict: TensorDictBase, ids: Tensor) -> None:
+    def _update(self, frames: TensorDictBase, ids: Tensor) -> None:
         # Each phase is a torch.profiler range (e.g. benchmarks/online_mapping.py --breakdown).
-        with record_function("LatentMapTransform.render"):
-            frames = self._frames(next_tensordict)
         with record_function("LatentMapTransform.dataset"):
             points, targets, valid = self._dataset(frames, ids)
         has_points = valid.any(-1)
@@ -667,6 +713,7 @@ class LatentMapTransform(Transform):
                 )
             # Optimizer.load_state_dict keeps the given tensors: copy them, as Module.load_state_dict does.
             self._optim.load_state_dict(copy.deepcopy(state["optim"]))
+            self._pending.clear()  # frames taken before the load are not the loaded maps' to fit
             self._refresh_latents(torch.arange(self.num_maps, device=self.grid.table.device))
         if state["decoder_optim"] is not None and self._decoder_optim is not None:
             self._decoder_optim.load_state_dict(copy.deepcopy(state["decoder_optim"]))

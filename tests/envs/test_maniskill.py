@@ -209,29 +209,60 @@ def test_a_capture_requested_ahead_is_the_frame_render_cameras_would_take():
             env.set_seed(3)
             env.reset()
 
-        def step(*envs):
+        def step(*envs, action=None):
             for env in envs:
-                env.step(TensorDict(action=torch.linspace(-0.5, 0.5, 8)))
+                a = torch.linspace(-0.5, 0.5, 8) if action is None else action
+                env.step(TensorDict(action=a))
 
         def assert_same_frames(a, b):
+            assert set(a.keys(True, True)) == set(b.keys(True, True))
             for key in a.keys(True, True):
                 assert torch.equal(a[key], b[key]), key
 
-        ahead.request_camera_capture()
+        capture = ahead.request_camera_capture()
+        assert capture.status == "requested" and ahead.request_camera_capture() is capture
         captures.clear()
         step(ahead, plain)
-        assert captures == [ahead]  # captured inside the step, right after its physics
-        assert_same_frames(ahead.render_cameras(), plain.render_cameras())
-        assert captures == [ahead, plain]  # ahead only collected its capture
+        assert captures == [ahead] and capture.status == "rendering"  # right after the physics
+        assert_same_frames(capture.frames(), plain.render_cameras())
+        assert captures == [ahead, plain] and capture.status == "done"  # only collected
 
-        ahead.request_camera_capture()  # a capture nobody collects is dropped at the next step
+        # Collected steps later, the frames are still those of the step they were taken at,
+        # however the robot moved since, and a second capture does not overwrite the first.
+        first = ahead.request_camera_capture()
         step(ahead, plain)
+        taken = plain.render_cameras()
+        step(ahead, plain, action=torch.ones(8))
+        second = ahead.request_camera_capture()
+        step(ahead, plain, action=-torch.ones(8))
+        assert first.status == "done"  # collected before the second capture started
+        assert_same_frames(first.frames(), taken)
+        assert_same_frames(second.frames(), plain.render_cameras())
+        assert not torch.equal(
+            first.frames()["sensor_data", CAM, "rgb"], second.frames()["sensor_data", CAM, "rgb"]
+        )
+
+        # An uncollected capture survives a render_cameras() call; a reset drops it.
+        kept = ahead.request_camera_capture()
         step(ahead, plain)
+        taken = plain.render_cameras()
+        ahead.render_cameras()
+        assert_same_frames(kept.frames(), taken)
+        dropped = ahead.request_camera_capture()
+        step(ahead)
+        ahead.reset()
+        assert dropped.status == "dropped"
+        with pytest.raises(RuntimeError, match="reset or closed"):
+            dropped.frames()
+        with pytest.raises(RuntimeError, match="has not run the step"):
+            ahead.request_camera_capture().frames()
+
         captures.clear()
-        assert_same_frames(ahead.render_cameras(), plain.render_cameras())
-        assert captures == [ahead, plain]
+        ahead.request_camera_capture()  # nobody holds it: never rendered
+        step(ahead)
+        assert captures == []
 
-        rgbd.request_camera_capture()  # it renders every step anyway: no second capture
+        assert rgbd.request_camera_capture() is None  # it renders every step anyway
         captures.clear()
         step(rgbd)
         assert captures == [rgbd]

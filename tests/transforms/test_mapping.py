@@ -51,8 +51,9 @@ def steps_of(t: LatentMapTransform) -> torch.Tensor:
     return state["step"].flatten(1).max(1).values.long()
 
 
-def run(env, actions):
-    td = env.reset()
+def run(env, actions, td=None):
+    """Step ``env`` with ``actions`` from a reset, or on from ``td``."""
+    td = env.reset() if td is None else td
     out = []
     for a in actions:
         td["action"] = a.expand(*env.batch_size, 2)
@@ -367,6 +368,34 @@ def test_state_mode_asks_ahead_for_each_update_steps_capture():
         assert other.base_env.capture_requests == []  # frames in the observation, or no updates
 
 
+@pytest.mark.parametrize("obs_mode", ["rgbd", "state"])
+@pytest.mark.parametrize("delay", [2, T])
+def test_a_delayed_update_is_the_same_update_fitted_later(obs_mode, delay):
+    exact, delayed = make_env(obs_mode), make_env(obs_mode, update_delay=delay)
+    steps = 4 * T
+    now, late = run(exact, [NO_GRASP] * steps), run(delayed, [NO_GRASP] * steps)
+    # Step s + delay of the delayed map shows what step s of the exact one showed: the same
+    # frames (the camera moves every step) built the same updates, in the same order.
+    for s in range(delay, steps):
+        for key in (("map", "latent"), ("map", "mask")):
+            assert torch.equal(late[s][key], now[s - delay][key]), (s, key)
+    assert late[delay - 1]["map", "mask"].sum() == 0 < late[T + delay - 1]["map", "mask"].sum()
+    assert delayed.transform.num_updates == exact.transform.num_updates - 1  # one still pending
+    if obs_mode == "state":  # one capture per update, each asked for ahead
+        assert delayed.base_env.render_calls == exact.base_env.render_calls == 4
+        assert delayed.base_env.capture_requests == exact.base_env.capture_requests
+
+
+def test_a_reset_drops_the_pending_update_of_that_env_only():
+    env = make_env("state", batch_size=(2,), update_delay=T)
+    td = run(env, [NO_GRASP.expand(2, 2)] * T)[-1]  # both updates of step T pending
+    td["_reset"] = torch.tensor([[True], [False]])
+    env.reset(td)
+    out = run(env, [NO_GRASP] * T, td)
+    assert steps_of(env.transform).tolist() == [0, K]  # env 1's update landed at step 2T
+    assert not out[-1]["map", "mask"][0].any() and out[-1]["map", "mask"][1].any()
+
+
 def test_state_dict_round_trip_and_continuation():
     a = make_env()
     run(a, [NO_GRASP] * (T + 2))
@@ -445,7 +474,7 @@ def test_only_the_env_with_valid_points_updates():
 
 def test_missing_camera_keys_and_wrong_shapes_fail_clearly():
     class NoCameraEnv(MockRGBDEnv):
-        render_cameras = None
+        render_cameras = request_camera_capture = None
 
     env = TransformedEnv(NoCameraEnv(obs_mode="state"), make_transform())
     with pytest.raises(KeyError, match="sensor_data"):
@@ -474,6 +503,9 @@ def test_bad_arguments_fail_clearly():
         LatentMapTransform(CONFIG, make_decoder(), None, cameras=[CAM])
     with pytest.raises(ValueError, match="mode"):
         make_transform(mode="sometimes")
+    for delay in (-1, T + 1):
+        with pytest.raises(ValueError, match=r"update_delay must be in \[0, update_every=5\]"):
+            make_transform(update_delay=delay)
     with pytest.raises(TypeError, match="GridConfig"):
         LatentMapTransform({"bounds": 1}, make_decoder(), SegmentationPatchEncoder())
     env = TransformedEnv(

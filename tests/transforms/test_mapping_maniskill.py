@@ -16,7 +16,7 @@ pytestmark = pytest.mark.maniskill
 GRID = GridConfig((-0.6, -0.6, -0.05), (0.6, 0.6, 0.6), (0.2, 0.1), 8, False, None)
 
 
-def make(obs_mode: str) -> TransformedEnv:
+def make(obs_mode: str, **kwargs) -> TransformedEnv:
     base = ManiSkillEnv(
         "PickCube-v1",
         obs_mode=obs_mode,
@@ -29,7 +29,13 @@ def make(obs_mode: str) -> TransformedEnv:
     torch.manual_seed(0)
     decoder = LatentDecoder(16, encoder.embed_dim, hidden_dim=32)
     transform = LatentMapTransform(
-        GRID, decoder, encoder, cameras=["base_camera"], update_every=2, steps_per_update=3
+        GRID,
+        decoder,
+        encoder,
+        cameras=["base_camera"],
+        update_every=2,
+        steps_per_update=3,
+        **kwargs,
     )
     return TransformedEnv(base, transform)
 
@@ -37,9 +43,10 @@ def make(obs_mode: str) -> TransformedEnv:
 def test_state_mode_renders_on_demand_and_maps_the_scene():
     env = make("state")
     try:
-        calls = []
-        render = env.base_env.render_cameras
-        env.base_env.render_cameras = lambda: calls.append(1) or render()
+        calls = []  # the renders (ahead of an update step, or on demand)
+        u = env.base_env.unwrapped
+        capture = u.capture_sensor_data
+        u.capture_sensor_data = lambda: calls.append(1) or capture()
         check_env_specs(env, seed=0)
         calls.clear()
         env.set_seed(0)
@@ -74,3 +81,22 @@ def test_rgbd_mode_uses_observed_frames_and_leaves_the_robot_out():
         assert td["map", "mask"].any() and env.transform.num_updates == 1
     finally:
         env.close()
+
+
+def test_a_delayed_update_maps_the_frame_of_its_own_step():
+    exact, delayed = make("state"), make("state", update_delay=2)
+    try:
+        out = {}
+        for name, env in (("exact", exact), ("delayed", delayed)):
+            env.set_seed(0)
+            td, out[name] = env.reset(), []
+            for step in range(8):  # the arm moves: every frame differs
+                td["action"] = torch.full((8,), 0.3 if step < 4 else -0.3)
+                td = env.step(td)["next"]
+                out[name].append(td["map", "latent"])
+        for step in range(2, 8):  # the frame of step s, fitted at step s + 2
+            assert torch.equal(out["delayed"][step], out["exact"][step - 2]), step
+        assert not torch.equal(out["exact"][3], out["exact"][5])
+    finally:
+        exact.close()
+        delayed.close()
