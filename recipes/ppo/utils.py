@@ -155,6 +155,11 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError("mapping.mode=offline reads prior maps: set mapping.map_dir")
     if m.update_every < 1 or m.steps_per_update < 1:
         raise ConfigError("mapping.update_every and mapping.steps_per_update must be >= 1")
+    if not 0 <= m.update_delay <= m.update_every:
+        raise ConfigError(
+            f"mapping.update_delay must be in [0, mapping.update_every={m.update_every}], got "
+            f"{m.update_delay}"
+        )
     if c.backend not in BACKENDS:
         raise ConfigError(f"collector.backend must be one of {BACKENDS}, got {c.backend!r}")
     if c.backend == "multi":
@@ -331,6 +336,7 @@ def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
         cameras=base.camera_names,
         update_every=cfg_mapping["update_every"],
         steps_per_update=cfg_mapping["steps_per_update"],
+        update_delay=cfg_mapping.get("update_delay", 0),  # configs saved before it existed: 0
         lr=cfg_mapping["lr"],
         mode=cfg_mapping["mode"],
         priors=priors,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import shutil
 import subprocess
 import tempfile
@@ -338,10 +339,11 @@ def test_config_errors_name_the_problem(tmp_path):
         "loss.mini_batch_size": ["loss.mini_batch_size=30"],
         "collector.num_workers": ["collector.backend=multi", "collector.num_workers=3"],
         "mapping.mode must be": ["mapping.mode=sometimes"],
+        "mapping.update_delay must be in [0, mapping.update_every=5]": ["mapping.update_delay=6"],
         "collector.backend must be": ["collector.backend=spark"],
         "split evenly": ["collector.backend=ray", "collector.num_workers=3"],
         "collector.ray.num_cpus": ["collector.backend=ray", "collector.ray.num_cpus=0"],
     }
     for needle, overrides in cases.items():
-        with pytest.raises(utils.ConfigError, match=needle.replace(".", r"\.")):
+        with pytest.raises(utils.ConfigError, match=re.escape(needle)):
             utils.check_config(tiny_cfg(*overrides))

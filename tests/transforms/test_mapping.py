@@ -368,10 +368,19 @@ def test_state_mode_asks_ahead_for_each_update_steps_capture():
         assert other.base_env.capture_requests == []  # frames in the observation, or no updates
 
 
-@pytest.mark.parametrize("obs_mode", ["rgbd", "state"])
+def make_serial_env(obs_mode, **kwargs):
+    """A transform over a SerialEnv of two mock envs: frames rendered at the update step."""
+    return TransformedEnv(
+        SerialEnv(2, lambda: MockRGBDEnv(obs_mode=obs_mode)), make_transform(**kwargs)
+    )
+
+
+@pytest.mark.parametrize("obs_mode", ["rgbd", "state", "serial state"])
 @pytest.mark.parametrize("delay", [2, T])
 def test_a_delayed_update_is_the_same_update_fitted_later(obs_mode, delay):
-    exact, delayed = make_env(obs_mode), make_env(obs_mode, update_delay=delay)
+    build = make_serial_env if obs_mode.startswith("serial") else make_env
+    mode = obs_mode.split()[-1]
+    exact, delayed = build(mode), build(mode, update_delay=delay)
     steps = 4 * T
     now, late = run(exact, [NO_GRASP] * steps), run(delayed, [NO_GRASP] * steps)
     # Step s + delay of the delayed map shows what step s of the exact one showed: the same
@@ -419,6 +428,15 @@ def test_state_dict_round_trip_and_continuation():
     fresh = make_transform()
     with pytest.raises(RuntimeError):
         fresh.load_state_dict(sd)
+
+
+def test_load_state_dict_drops_updates_still_pending():
+    env = make_env("state", update_delay=T)
+    td = run(env, [NO_GRASP] * T)[-1]  # step T's update pending
+    saved = env.transform.state_dict()
+    env.transform.load_state_dict(saved)  # the loaded maps are not the pending frame's to fit
+    run(env, [NO_GRASP] * T, td)
+    assert steps_of(env.transform).tolist() == [0]  # step 2T's update is pending in turn
 
 
 def policy(td):
