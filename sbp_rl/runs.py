@@ -125,6 +125,7 @@ def config_differences(
     now: Mapping[str, Any],
     groups: Sequence[str],
     ignore: Sequence[str] = (),
+    added: Mapping[str, Any] | None = None,
 ) -> list[str]:
     """Every leaf of the config ``groups`` that differs between two plain config dicts.
 
@@ -134,6 +135,9 @@ def config_differences(
         groups (sequence of str): the top-level groups compared.
         ignore (sequence of str): dotted keys left out (e.g. ``"optim.total_steps"``). Defaults
             to none.
+        added (Mapping, optional): dotted keys added to the config since some checkpoints were
+            written, each with the value those runs had in effect; where ``saved`` lacks one, it
+            counts as that value. Defaults to none.
 
     Returns:
         ``"key: checkpoint <old>, now <new>"`` per difference, in key order.
@@ -143,8 +147,12 @@ def config_differences(
         >>> new = {"optim": {"lr": 0.2, "total_steps": 20}, "seed": 1}
         >>> config_differences(old, new, ["seed", "optim"], ignore=["optim.total_steps"])
         ['optim.lr: checkpoint 0.1, now 0.2']
+        >>> new = {"optim": {"lr": 0.1, "total_steps": 10, "warmup": 0}, "seed": 1}
+        >>> config_differences(old, new, ["optim"]), config_differences(
+        ...     old, new, ["optim"], added={"optim.warmup": 0})
+        (['optim.warmup: checkpoint None, now 0'], [])
     """
-    skipped = set(ignore)
+    skipped, added = set(ignore), dict(added or {})
     diffs: list[str] = []
 
     def walk(a: Any, b: Any, prefix: str) -> None:
@@ -152,7 +160,8 @@ def config_differences(
             return
         if isinstance(a, Mapping) and isinstance(b, Mapping):
             for k in sorted(set(a) | set(b)):
-                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+                key = f"{prefix}.{k}" if prefix else k
+                walk(a[k] if k in a else added.get(key), b.get(k), key)
         elif a != b:
             diffs.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
 
@@ -167,6 +176,7 @@ def check_resume(
     path: str | os.PathLike,
     groups: Sequence[str],
     ignore: Sequence[str] = (),
+    added: Mapping[str, Any] | None = None,
 ) -> None:
     """Refuse to resume from a checkpoint written with another config where it matters.
 
@@ -176,6 +186,8 @@ def check_resume(
         path (str or PathLike): the checkpoint file (named in the error).
         groups (sequence of str): the config groups that must not change.
         ignore (sequence of str): dotted keys that may change (see :func:`config_differences`).
+        added (Mapping, optional): keys newer than some checkpoints, with the value those
+            runs had in effect (see :func:`config_differences`).
 
     Raises:
         ConfigError: listing every difference.
@@ -189,7 +201,7 @@ def check_resume(
         checkpoint.resume=true: 'ckpt.pt' was written with another config: seed: checkpoint 1, now 2
     """
     now = OmegaConf.to_container(cfg, resolve=True)
-    diffs = config_differences(saved["config"], now, groups, ignore)
+    diffs = config_differences(saved["config"], now, groups, ignore, added)
     if diffs:
         raise ConfigError(
             f"checkpoint.resume=true: {str(path)!r} was written with another config: "

@@ -63,6 +63,9 @@ class MockRGBDEnv(EnvBase):
         self.render_calls = 0
         self.capture_requests: list[list[int]] = []  # the step counter ``t`` at each request
         self._requested: CameraCapture | None = None
+        self._in_flight: CameraCapture | None = None
+        self.reuse_frame_buffers = False  # write each step's frames into the same tensors
+        self._frame_buffers: TensorDict | None = None
         self.depth_override: torch.Tensor | None = None  # e.g. all-NaN depth, for bad-input tests
         self.box_offset = 0.0  # move the box along +x (metres), e.g. to test a moved object
         self.register_buffer("t", torch.zeros(self.batch_size, dtype=torch.long))
@@ -187,17 +190,24 @@ class MockRGBDEnv(EnvBase):
             "agent": {"qpos": torch.stack([self.camera_x, self.grasped.float()], -1)},
             "extra": {"is_grasped": self.grasped.clone(), "scene_id": self.scene.clone()},
         }
+        td = TensorDict(data, batch_size=self.batch_size)
         if self.obs_mode == "rgbd":
-            data.update(self._camera_data())
-        return TensorDict(data, batch_size=self.batch_size)
+            frames = TensorDict(self._camera_data(), batch_size=self.batch_size)
+            if self.reuse_frame_buffers:  # as a batched env's shared buffers
+                if self._frame_buffers is None:
+                    self._frame_buffers = frames
+                frames = self._frame_buffers.update_(frames)
+            td.update(frames)
+        return td
 
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
         mask = torch.ones(self.batch_size, dtype=torch.bool)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.batch_size)
-        if self._requested is not None:
-            self._requested.drop()
-            self._requested = None
+        for capture in (self._requested, self._in_flight):  # any reset drops them, as ManiSkill's
+            if capture is not None:
+                capture.drop()
+        self._requested = self._in_flight = None
         self.t[mask] = 0
         self.grasped[mask] = False
         self.scene[mask] = self.episodes[mask] % self.num_scenes
@@ -214,7 +224,7 @@ class MockRGBDEnv(EnvBase):
             self.render_calls += 1
             frames = TensorDict(self._camera_data(), batch_size=self.batch_size)
             self._requested.start(lambda: frames)
-            self._requested = None
+            self._requested, self._in_flight = None, self._requested
         td = self._obs()
         td.set("reward", torch.zeros(*self.batch_size, 1))
         td.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))

@@ -32,7 +32,7 @@ mapping:
   update_every: 5              # T: steps between online updates (renders on demand in obs_mode state)
   steps_per_update: 20         # K: map optimiser steps per update
   update_delay: 0              # fit each update this many steps (0 to T) after its frame; T lets the
-                               # render run while the env steps (~1.4x frames/s on CPU), the map lagging T
+                               # render run while the env steps (~1.7x frames/s on CPU), the map lagging T
   lr: 0.01                     # learning rate of the map optimiser
   pause_while_grasped: true    # no online updates while the robot holds an object
   grid:                        # the map geometry (sbp_rl.modules.hash_grid.GridConfig); keep M small on CPU

@@ -34,6 +34,7 @@ def main(cfg: DictConfig) -> None:
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
     from utils import (
+        ADDED_KEYS,
         RESUME_GROUPS,
         behaviour_log_ratio,
         check_config,
@@ -92,7 +93,7 @@ def main(cfg: DictConfig) -> None:
     resume_from = latest_checkpoint(cfg.checkpoint.dir) if resume else None
     saved = load_checkpoint(resume_from) if resume_from is not None else None
     if saved is not None:
-        check_resume(cfg, saved, resume_from, RESUME_GROUPS)
+        check_resume(cfg, saved, resume_from, RESUME_GROUPS, added=ADDED_KEYS)
     elif resume:
         torchrl_logger.info(
             f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, starting afresh"

@@ -58,6 +58,8 @@ MAP_MODES = ("none", "offline", "online")
 BACKENDS = ("single", "multi", "ray")
 RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim")
 """Config groups that must not change when a run resumes (the total frame count may)."""
+ADDED_KEYS = {"mapping.update_delay": 0}
+"""Keys newer than some checkpoints, with the value those runs had in effect."""
 
 
 def _scene_ids_of_task(env_id: str, split: str) -> list[int] | None:

@@ -1,5 +1,6 @@
 """Environments: ManiSkill3 as TorchRL envs, and sbp-rl's own ManiSkill tasks."""
 
+from sbp_rl.envs.camera_capture import CameraCapture
 from sbp_rl.envs.maniskill import ManiSkillEnv, MissingAssetError, NoRenderDeviceError
 
-__all__ = ["ManiSkillEnv", "MissingAssetError", "NoRenderDeviceError"]
+__all__ = ["CameraCapture", "ManiSkillEnv", "MissingAssetError", "NoRenderDeviceError"]

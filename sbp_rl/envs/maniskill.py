@@ -380,8 +380,10 @@ class ManiSkillEnv(EnvBase):
         Returns the same keys as the ``"rgb+depth+segmentation"`` observation mode:
         ``("sensor_data", CAM, "rgb" | "depth" | "segmentation")`` (uint8 / int16 mm / int16) and
         ``("sensor_param", CAM, "intrinsic_cv" | "extrinsic_cv" | "cam2world_gl")``, with the env's batch size.
+
+        A capture from :meth:`request_camera_capture` that is still uncollected is collected into
+        its handle first (waiting for its render), so that this one does not overwrite it.
         """
-        self._settle_in_flight()
         self._capture()
         return self._collect(self.unwrapped.get_sensor_params())
 
@@ -408,14 +410,7 @@ class ManiSkillEnv(EnvBase):
         base = self.unwrapped
         if self.sim_backend == "gpu" or base._obs_mode not in ("none", "state", "state_dict"):
             return None
-        if "_after_control_step" not in vars(base):  # hook in once, after the task's own hook
-            task_hook = base._after_control_step
-
-            def after_control_step() -> None:
-                task_hook()
-                self._start_requested_capture()
-
-            base._after_control_step = after_control_step
+        self._install_capture_hooks()
         pending = self._requested() if self._requested is not None else None
         if pending is not None:
             return pending
@@ -423,12 +418,34 @@ class ManiSkillEnv(EnvBase):
         self._requested = weakref.ref(capture)
         return capture
 
+    def _install_capture_hooks(self) -> None:
+        """Hook ManiSkill's env (once per instance, and again on a new scene): start a requested
+        capture right after the step's physics, and collect an uncollected one before anything
+        renders the scene again (ManiSkill's own sensor renders, videos, ``render()``)."""
+        base = self.unwrapped
+        if "_after_control_step" not in vars(base):  # after the task's own hook
+            task_hook = base._after_control_step
+
+            def after_control_step() -> None:
+                task_hook()
+                self._start_requested_capture()
+
+            base._after_control_step = after_control_step
+        for owner, name in ((base, "capture_sensor_data"), (base.scene, "update_render")):
+            if name not in vars(owner):
+                render = getattr(owner, name)
+
+                def settled(*args: Any, _render: Any = render, **kwargs: Any) -> Any:
+                    self._settle_in_flight()
+                    return _render(*args, **kwargs)
+
+                setattr(owner, name, settled)
+
     def _start_requested_capture(self) -> None:
         capture = self._requested() if self._requested is not None else None
         self._requested = None
         if capture is None:
             return
-        self._settle_in_flight()
         self._capture()
         # This step's camera poses: ManiSkill hands out cached matrices that later steps update.
         params = _clone(self.unwrapped.get_sensor_params())
@@ -450,6 +467,7 @@ class ManiSkillEnv(EnvBase):
         self._requested = self._in_flight = None
 
     def _capture(self) -> None:
+        self._settle_in_flight()  # before the scene changes for this render
         base = self.unwrapped
         for obj in base._hidden_objects:
             obj.hide_visual()

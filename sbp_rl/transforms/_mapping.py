@@ -70,8 +70,8 @@ class LatentMapTransform(Transform):
     ``tau_i = T, 2T, ...`` (``T = update_every``) the transform builds ``D_tau`` from that step's
     RGB-D frames (patch embeddings from ``encoder``, back-projected patch centres) and runs
     exactly ``K = steps_per_update`` :class:`~sbp_rl.modules.RowSparseAdam` steps on ``psi`` only,
-    minimising ``1 - cos(D_theta(F_psi(x)), y)`` with the decoder frozen. No update happens for an
-    env while it grasps (``pause_while_grasped``) or when its frame has no valid point, and no
+    minimising ``1 - cos(D_theta(F_psi(x)), y)`` with the decoder frozen. No update is built from
+    a frame taken while the env grasps (``pause_while_grasped``) or with no valid point, and no
     pixel with an excluded segmentation id (the robot's links by default) enters ``D_tau``.
     All updating envs take their optimiser steps together; each map's loss is the mean over its
     own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
@@ -90,7 +90,7 @@ class LatentMapTransform(Transform):
     at step ``tau + d``, whose outputs are the first to show it, as a mapping thread beside a
     robot's control loop would. With captures ahead and ``d = T`` the render of each update's
     frame runs while the env takes a whole period of steps and fits the previous update, instead
-    of stalling the update step (PickCube on 2 CPU cores: about 1.4x the frames/s,
+    of stalling the update step (PickCube on 2 CPU cores: 110 frames/s instead of 65,
     ``benchmarks/online_mapping.py``). An env reset before its pending update lands drops it.
 
     Outputs, for the finest level's ``M`` vertices (``d = L * c``): ``("map", "coords")``
@@ -119,7 +119,8 @@ class LatentMapTransform(Transform):
             file for every env, or a mapping / sequence from scene id to map (file).
         exclude_ids: ``"robot"`` (the env's ``robot_segmentation_ids``), a 1-D tensor of ids, or
             ``None``. Defaults to ``"robot"``.
-        pause_while_grasped (bool): no updates while ``grasp_key`` is true. Defaults to ``True``.
+        pause_while_grasped (bool): no update from a frame taken while ``grasp_key`` is true.
+            Defaults to ``True``.
         grasp_key (NestedKey, optional): defaults to the first of ``("extra", "is_grasped")``
             and ``"is_grasped"`` that the env provides.
         scene_key (NestedKey, optional): selects the prior of each env; defaults to the first of
@@ -437,6 +438,7 @@ class LatentMapTransform(Transform):
 
     def set_container(self, container: Transform | EnvBase) -> None:
         self._captures_ahead = None  # found again at the next reset, for the new parent
+        self._capture, self._pending = None, []  # the old parent's frames
         super().set_container(container)
 
     def _find_captures_ahead(self, tensordict_reset: TensorDictBase) -> bool:
@@ -471,15 +473,17 @@ class LatentMapTransform(Transform):
         self, next_tensordict: TensorDictBase, capture: CameraCapture | None
     ) -> TensorDictBase | CameraCapture:
         """This step's frames, or the capture that holds them (collected when its update runs)."""
+        if capture is not None:
+            return capture
         keys = next_tensordict.keys(True)
         if all(k in keys for k in self.in_keys):
             frames = next_tensordict.select(*self.in_keys)
-            # A delayed update keeps them past this step: batched envs reuse their buffers.
-            return frames.clone() if self.update_delay else frames
-        if capture is not None:
-            return capture
-        with record_function("LatentMapTransform.render"):
-            return self._frames(next_tensordict)
+        else:
+            with record_function("LatentMapTransform.render"):
+                frames = self._frames(next_tensordict)
+        # A delayed update keeps them past this step: batched envs reuse their observation
+        # buffers, and a GPU renderer hands out views of its own.
+        return frames.clone() if self.update_delay else frames
 
     def _run_pending(self) -> None:
         """Fit the updates whose delay is over, oldest first."""
@@ -488,10 +492,13 @@ class LatentMapTransform(Transform):
         for entry in self._pending:
             entry[0] -= 1
         for _, ids, frames in ready:
-            if ids.numel():
-                if isinstance(frames, CameraCapture):
+            if isinstance(frames, CameraCapture):
+                if frames.status == "dropped":  # a batched env's reset dropped it for all its envs
+                    continue
+                if ids.numel():
                     with record_function("LatentMapTransform.render"):  # waits for the render
                         frames = frames.frames()
+            if ids.numel():
                 self._update(frames, ids)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+import sapien
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -228,16 +229,24 @@ def test_a_capture_requested_ahead_is_the_frame_render_cameras_would_take():
         assert captures == [ahead, plain] and capture.status == "done"  # only collected
 
         # Collected steps later, the frames are still those of the step they were taken at,
-        # however the robot moved since, and a second capture does not overwrite the first.
+        # however the robot and the camera moved since, and a second capture does not
+        # overwrite the first.
         first = ahead.request_camera_capture()
         step(ahead, plain)
         taken = plain.render_cameras()
+        for env in (ahead, plain):
+            camera = env.unwrapped.scene.sensors[CAM].camera
+            pose = camera.get_local_pose()
+            camera.set_local_pose(sapien.Pose(pose.sp.p + [0.05, 0.0, 0.02], pose.sp.q))
         step(ahead, plain, action=torch.ones(8))
         second = ahead.request_camera_capture()
         step(ahead, plain, action=-torch.ones(8))
         assert first.status == "done"  # collected before the second capture started
         assert_same_frames(first.frames(), taken)
         assert_same_frames(second.frames(), plain.render_cameras())
+        for name in ("extrinsic_cv", "cam2world_gl"):  # the poses of each capture's own step
+            a = first.frames()["sensor_param", CAM, name]
+            assert not torch.equal(a, second.frames()["sensor_param", CAM, name])
         assert not torch.equal(
             first.frames()["sensor_data", CAM, "rgb"], second.frames()["sensor_data", CAM, "rgb"]
         )

@@ -375,12 +375,14 @@ def make_serial_env(obs_mode, **kwargs):
     )
 
 
-@pytest.mark.parametrize("obs_mode", ["rgbd", "state", "serial state"])
+@pytest.mark.parametrize("obs_mode", ["rgbd", "rgbd reused", "state", "serial state"])
 @pytest.mark.parametrize("delay", [2, T])
 def test_a_delayed_update_is_the_same_update_fitted_later(obs_mode, delay):
     build = make_serial_env if obs_mode.startswith("serial") else make_env
-    mode = obs_mode.split()[-1]
+    mode = "state" if obs_mode.endswith("state") else "rgbd"
     exact, delayed = build(mode), build(mode, update_delay=delay)
+    if obs_mode == "rgbd reused":  # each step's frames overwrite the last ones' tensors
+        exact.base_env.reuse_frame_buffers = delayed.base_env.reuse_frame_buffers = True
     steps = 4 * T
     now, late = run(exact, [NO_GRASP] * steps), run(delayed, [NO_GRASP] * steps)
     # Step s + delay of the delayed map shows what step s of the exact one showed: the same
@@ -396,10 +398,11 @@ def test_a_delayed_update_is_the_same_update_fitted_later(obs_mode, delay):
 
 
 def test_a_reset_drops_the_pending_update_of_that_env_only():
-    env = make_env("state", batch_size=(2,), update_delay=T)
+    # Frames from the observation: a batched env's capture would be dropped for all its envs.
+    env = make_env("rgbd", batch_size=(2,), update_delay=T)
     td = run(env, [NO_GRASP.expand(2, 2)] * T)[-1]  # both updates of step T pending
     td["_reset"] = torch.tensor([[True], [False]])
-    env.reset(td)
+    td = env.reset(td)
     out = run(env, [NO_GRASP] * T, td)
     assert steps_of(env.transform).tolist() == [0, K]  # env 1's update landed at step 2T
     assert not out[-1]["map", "mask"][0].any() and out[-1]["map", "mask"][1].any()
