@@ -492,14 +492,14 @@ class LatentMapTransform(Transform):
         for entry in self._pending:
             entry[0] -= 1
         for _, ids, frames in ready:
+            if not ids.numel():  # every env of it was reset
+                continue
             if isinstance(frames, CameraCapture):
                 if frames.status == "dropped":  # a batched env's reset dropped it for all its envs
                     continue
-                if ids.numel():
-                    with record_function("LatentMapTransform.render"):  # waits for the render
-                        frames = frames.frames()
-            if ids.numel():
-                self._update(frames, ids)
+                with record_function("LatentMapTransform.render"):  # waits for the render
+                    frames = frames.frames()
+            self._update(frames, ids)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._write(next_tensordict)
