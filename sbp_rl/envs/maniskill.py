@@ -138,6 +138,11 @@ def _clone(data: Mapping[str, Any]) -> dict:
     return {k: _clone(v) if isinstance(v, Mapping) else v.clone() for k, v in data.items()}
 
 
+def _alive(ref: weakref.ref[CameraCapture] | None) -> CameraCapture | None:
+    """The capture a weak reference holds, if any is still alive."""
+    return ref() if ref is not None else None
+
+
 def _info_spec(value: torch.Tensor, batch: torch.Size, device: torch.device) -> TensorSpec:
     shape = batch + value.shape[1:]
     if value.dtype == torch.bool:
@@ -411,7 +416,7 @@ class ManiSkillEnv(EnvBase):
         if self.sim_backend == "gpu" or base._obs_mode not in ("none", "state", "state_dict"):
             return None
         self._install_capture_hooks()
-        pending = self._requested() if self._requested is not None else None
+        pending = _alive(self._requested)
         if pending is not None:
             return pending
         capture = CameraCapture()
@@ -442,8 +447,7 @@ class ManiSkillEnv(EnvBase):
                 setattr(owner, name, settled)
 
     def _start_requested_capture(self) -> None:
-        capture = self._requested() if self._requested is not None else None
-        self._requested = None
+        capture, self._requested = _alive(self._requested), None
         if capture is None:
             return
         self._capture()
@@ -454,14 +458,12 @@ class ManiSkillEnv(EnvBase):
 
     def _settle_in_flight(self) -> None:
         """Collect an uncollected capture before the cameras render again (it would be lost)."""
-        capture = self._in_flight() if self._in_flight is not None else None
-        self._in_flight = None
+        capture, self._in_flight = _alive(self._in_flight), None
         if capture is not None:
             capture.settle()
 
     def _drop_captures(self) -> None:
-        for ref in (self._requested, self._in_flight):
-            capture = ref() if ref is not None else None
+        for capture in (_alive(self._requested), _alive(self._in_flight)):
             if capture is not None:
                 capture.drop()
         self._requested = self._in_flight = None

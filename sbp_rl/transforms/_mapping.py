@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import os
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -59,6 +60,15 @@ def _load_prior(prior: PriorLike) -> SparseMap:
     from sbp_rl.mapping.map_file import load_map
 
     return load_map(prior)
+
+
+@dataclass
+class _PendingUpdate:
+    """An update whose frame is taken but not fitted yet."""
+
+    steps_left: int
+    ids: Tensor  # the envs it updates
+    frames: TensorDictBase | CameraCapture
 
 
 class LatentMapTransform(Transform):
@@ -238,8 +248,7 @@ class LatentMapTransform(Transform):
         self.num_updates = 0  # map-update rounds run (any env), for tests and logs
         self._captures_ahead: bool | None = None  # set at the first reset
         self._capture: CameraCapture | None = None  # the coming step's capture, when asked ahead
-        # Updates whose frame is taken but not fitted yet: [steps left, env ids, frames or capture]
-        self._pending: list[list] = []
+        self._pending: list[_PendingUpdate] = []
 
     # ------------------------------------------------------------------ specs
     @property
@@ -410,8 +419,8 @@ class LatentMapTransform(Transform):
             self.grid.reset_maps(ids, values=priors if any(p is not None for p in priors) else None)
             self._optim.reset_state(ids)
             self.tau[ids] = 0
-            for entry in self._pending:  # a frame of the ended episode never reaches the new map
-                entry[1] = entry[1][~torch.isin(entry[1], ids)]
+            for update in self._pending:  # a frame of the ended episode never reaches the new map
+                update.ids = update.ids[~torch.isin(update.ids, ids)]
             self._refresh_latents(ids)
         return self._write(tensordict_reset)
 
@@ -465,7 +474,9 @@ class LatentMapTransform(Transform):
                 due &= ~next_tensordict.get(key).reshape(-1).to(due.device).bool()
             if due.any():
                 frames = self._frames_now(next_tensordict, capture)
-                self._pending.append([self.update_delay, due.nonzero().flatten(), frames])
+                self._pending.append(
+                    _PendingUpdate(self.update_delay, due.nonzero().flatten(), frames)
+                )
             self._run_pending()
         return self._write(next_tensordict)
 
@@ -475,31 +486,28 @@ class LatentMapTransform(Transform):
         """This step's frames, or the capture that holds them (collected when its update runs)."""
         if capture is not None:
             return capture
-        keys = next_tensordict.keys(True)
-        if all(k in keys for k in self.in_keys):
-            frames = next_tensordict.select(*self.in_keys)
-        else:
-            with record_function("LatentMapTransform.render"):
-                frames = self._frames(next_tensordict)
+        with record_function("LatentMapTransform.render"):
+            frames = self._frames(next_tensordict)
         # A delayed update keeps them past this step: batched envs reuse their observation
         # buffers, and a GPU renderer hands out views of its own.
         return frames.clone() if self.update_delay else frames
 
     def _run_pending(self) -> None:
         """Fit the updates whose delay is over, oldest first."""
-        ready = [entry for entry in self._pending if entry[0] == 0]
-        self._pending = [entry for entry in self._pending if entry[0] > 0]
-        for entry in self._pending:
-            entry[0] -= 1
-        for _, ids, frames in ready:
-            if not ids.numel():  # every env of it was reset
+        ready = [update for update in self._pending if update.steps_left == 0]
+        self._pending = [update for update in self._pending if update.steps_left > 0]
+        for update in self._pending:
+            update.steps_left -= 1
+        for update in ready:
+            frames = update.frames
+            if not update.ids.numel():  # every env of it was reset
                 continue
             if isinstance(frames, CameraCapture):
                 if frames.status == "dropped":  # a batched env's reset dropped it for all its envs
                     continue
                 with record_function("LatentMapTransform.render"):  # waits for the render
                     frames = frames.frames()
-            self._update(frames, ids)
+            self._update(frames, update.ids)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._write(next_tensordict)
@@ -512,9 +520,10 @@ class LatentMapTransform(Transform):
 
     # ------------------------------------------------------------------ mapping
     def _frames(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        """The camera entries of the step's observation, or a render of the env's cameras."""
         keys = next_tensordict.keys(True)
         if all(k in keys for k in self.in_keys):
-            return next_tensordict
+            return next_tensordict.select(*self.in_keys)
         base = self.parent.base_env if self.parent is not None else None
         render = getattr(base, "render_cameras", None)
         if render is None:
