@@ -29,6 +29,7 @@ __all__ = [
     "ROOM_HALF_EXTENT",
     "ROOM_SPLITS",
     "TABLETOP_NUM_SCENES",
+    "TABLETOP_TASKS",
     "FurnitureSpec",
     "RoomLayout",
     "TabletopSceneSet",
@@ -44,6 +45,9 @@ __all__ = [
 # --------------------------------------------------------------------------------------------- #
 TABLETOP_NUM_SCENES = {"train": 100, "ood": 20}
 """Number of arrangements per split of ``SequentialPickPlace-v1``."""
+
+TABLETOP_TASKS = ("SequentialPickPlace-v1", "TabletopReach-v1")
+"""The tasks played in the tabletop arrangements (they share scene ids, and so offline maps)."""
 
 CLUTTER_HALF_SIZES = ((0.03, 0.05, 0.05), (0.045, 0.03, 0.04), (0.025, 0.025, 0.07))
 """Half sizes (x, y, z) of the three clutter boxes (m)."""
@@ -430,7 +434,7 @@ def room_split_ids(split: str) -> tuple[int, ...]:
 def task_splits(env_id: str) -> dict[str, tuple[int, ...]] | None:
     """Split name -> scene ids of one of sbp-rl's scene tasks; ``None`` for any other task.
 
-    ``SequentialPickPlace-v1`` numbers the arrangements of each split from 0; ``OutOfViewPick-v1``
+    ``SequentialPickPlace-v1`` and ``TabletopReach-v1`` number the arrangements of each split from 0; ``OutOfViewPick-v1``
     uses global layout ids (train: 0, ood: 1, pretrain: 2..17).
 
     Args:
@@ -444,7 +448,7 @@ def task_splits(env_id: str) -> dict[str, tuple[int, ...]] | None:
         >>> task_splits("PickCube-v1") is None
         True
     """
-    if env_id == "SequentialPickPlace-v1":
+    if env_id in TABLETOP_TASKS:
         return {s: tuple(range(n)) for s, n in TABLETOP_NUM_SCENES.items()}
     if env_id == "OutOfViewPick-v1":
         return {s: tuple(ids) for s, ids in ROOM_SPLITS.items()}
