@@ -30,6 +30,7 @@ MAP_TOKEN = "map_token"
 IMAGE_FEATURES = "image_features"
 TASK_EMBEDDING = "task_embedding"
 PROPRIO = "proprio"
+PROPRIO_NORMALIZED = "proprio_normalized"  # "proprio" standardised by the policy (InputNorm)
 EMBEDDING = "embedding"
 POINTCLOUD_EMBEDDING = ("pointcloud", "embedding")  # the Point Cloud baseline's token
 UPLIFT_TOKENS = ("uplift", "tokens")  # the Uplifted baseline: image-patch tokens [N, E]

@@ -31,6 +31,7 @@ __all__ = [
     "eval_table",
     "make_logger",
     "nested_key",
+    "ppo_method_name",
     "resolve_checkpoint",
     "resolve_device",
     "resolve_path",
@@ -71,6 +72,50 @@ def nested_key(name: str) -> NestedKey:
     if not parts:
         raise ConfigError(f"empty observation key {name!r}")
     return parts[0] if len(parts) == 1 else parts
+
+
+PROPRIOCEPTIVE_KEYS = ("extra/tcp_pose", "extra/is_grasped")
+"""State entries outside ``agent/`` that a robot measures itself (with ``agent/*``, proprioception)."""
+
+
+def ppo_method_name(config: Mapping[str, Any]) -> str | None:
+    """The method a PPO run's config trains, named by what its policy observes.
+
+    Stage 2 reads the map token: ``Map-RL (offline)`` or ``Map-RL (online)``. Stage 1 does not:
+    ``Image-RL`` when the policy reads images (``model.use_image``), ``Privileged state`` when
+    its state holds more than proprioception (``agent/*``, :data:`PROPRIOCEPTIVE_KEYS`; a
+    ``null`` ``model.state_keys`` in ``obs_mode=state`` is the whole flat state, object poses
+    included), else ``No map``. ``None`` for a config that is not a PPO run's.
+
+    Examples:
+        >>> ppo_method_name({"curriculum": {"stage": 2}, "mapping": {"mode": "online"}})
+        'Map-RL (online)'
+        >>> model = {"use_image": False, "state_keys": ["agent/qpos", "extra/tcp_pose"]}
+        >>> ppo_method_name({"curriculum": {"stage": 1}, "model": model})
+        'No map'
+        >>> model["state_keys"].append("extra/red_cube_pose")
+        >>> ppo_method_name({"curriculum": {"stage": 1}, "model": model})
+        'Privileged state'
+        >>> ppo_method_name({"curriculum": {"stage": 1}, "model": {"use_image": True}})
+        'Image-RL'
+    """
+    if not config or "curriculum" not in config:
+        return None
+    stage = config["curriculum"].get("stage")
+    if stage == 2:
+        mode = (config.get("mapping") or {}).get("mode")
+        return f"Map-RL ({mode})" if mode in ("offline", "online") else None
+    if stage != 1:
+        return None
+    model = config.get("model") or {}
+    if model.get("use_image"):
+        return "Image-RL"
+    keys = model.get("state_keys")
+    if keys is None:
+        obs_mode = (config.get("env") or {}).get("obs_mode", "state")
+        return "Privileged state" if obs_mode == "state" else "No map"
+    own = [k for k in keys if k.startswith("agent/") or k in PROPRIOCEPTIVE_KEYS]
+    return "No map" if len(own) == len(keys) else "Privileged state"
 
 
 def resolve_path(path: str | os.PathLike) -> Path:
@@ -312,10 +357,16 @@ EVAL_OVERRIDES = ("eval", "logger", "seed")
 
 
 def eval_only_config(
-    cfg: DictConfig, saved_config: Mapping[str, Any], overrides: Sequence[str], checkpoint: Path
+    cfg: DictConfig,
+    saved_config: Mapping[str, Any],
+    overrides: Sequence[str],
+    checkpoint: Path,
+    conditions: Sequence[str] = (),
 ) -> DictConfig:
     """The config of an evaluation-only run (``eval.checkpoint``): the checkpoint's own config,
-    with the command line's ``eval.*``, ``logger.*`` and ``seed`` overrides on top.
+    with the command line's ``eval.*``, ``logger.*`` and ``seed`` overrides on top, and those of
+    the keys in ``conditions`` (the recipe's conditions of evaluation that leave the weights'
+    inputs as trained, e.g. ``env.kwargs`` or ``mapping.mode``: a key and all keys below it).
 
     Keys added to ``config.yaml`` after the checkpoint was written take their defaults, so older
     checkpoints stay readable. ``hydra.*`` overrides never reach the job's config (Hydra applies
@@ -330,20 +381,25 @@ def eval_only_config(
         checkpoint (Path): the checkpoint file; ``eval.checkpoint`` is set to it.
 
     Raises:
-        ConfigError: for an override outside ``eval.*``, ``logger.*`` and ``seed``.
+        ConfigError: for an override outside ``eval.*``, ``logger.*``, ``seed`` and ``conditions``.
     """
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     parsed = OverridesParser.create().parse_overrides(list(overrides))
     keys = [o.key_or_group for o in parsed]
-    refused = [
-        o for o, k in zip(overrides, keys, strict=True) if k.split(".")[0] not in EVAL_OVERRIDES
-    ]
+
+    def allowed(key: str) -> bool:
+        return key.split(".")[0] in EVAL_OVERRIDES or any(
+            key == c or key.startswith(c + ".") for c in conditions
+        )
+
+    refused = [o for o, k in zip(overrides, keys, strict=True) if not allowed(k)]
     if refused:
+        also = "".join(f", {c}" for c in conditions)
         raise ConfigError(
             f"eval.checkpoint: the env and the model are rebuilt from the config saved in "
-            f"{str(checkpoint)!r}; only eval.*, logger.*, seed and hydra.* overrides apply, "
-            f"not {refused}"
+            f"{str(checkpoint)!r}; only eval.*, logger.*, seed{also} and hydra.* overrides "
+            f"apply, not {refused}"
         )
     merged = OmegaConf.to_container(cfg, resolve=True)
 

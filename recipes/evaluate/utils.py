@@ -23,7 +23,13 @@ ROOT = Path(__file__).resolve().parents[2]
 
 TABLES: dict[str, tuple[str, ...]] = {
     "Table I: behaviour cloning": ("Map-BC", "Image-BC", "Point Cloud", "Uplifted"),
-    "Table II: reinforcement learning": ("Image-RL", "Map-RL (offline)", "Map-RL (online)"),
+    "Table II: reinforcement learning": (
+        "Privileged state",
+        "No map",
+        "Image-RL",
+        "Map-RL (offline)",
+        "Map-RL (online)",
+    ),
 }
 """The paper's tables and their method rows, in the paper's order."""
 
@@ -316,7 +322,8 @@ class Result:
 
 
 def method_from_config(config: Mapping[str, Any] | None) -> str | None:
-    """The table row of a PPO run from its config (stage 1: Image-RL; stage 2: Map-RL + map mode).
+    """The table row of a PPO run from its config, named by what its policy observes
+    (:func:`sbp_rl.runs.ppo_method_name`).
 
     Examples:
         >>> method_from_config({"curriculum": {"stage": 2}, "mapping": {"mode": "offline"}})
@@ -324,15 +331,9 @@ def method_from_config(config: Mapping[str, Any] | None) -> str | None:
         >>> method_from_config({"data": {}}) is None
         True
     """
-    if not config or "curriculum" not in config:
-        return None
-    stage = config["curriculum"].get("stage")
-    mode = config.get("mapping", {}).get("mode")
-    if stage == 1:
-        return "Image-RL"
-    if stage == 2 and mode in ("offline", "online"):
-        return f"Map-RL ({mode})"
-    return None
+    from sbp_rl.runs import ppo_method_name
+
+    return ppo_method_name(config) if config else None
 
 
 def read_eval_json(

@@ -3,6 +3,7 @@
 #   python recipes/ppo/ppo.py curriculum.stage=2 mapping.mode=online \
 #       curriculum.init_from=/path/to/stage1/run/checkpoints    # stage 2: map token through the gate
 #   python recipes/ppo/ppo.py eval.checkpoint=/path/to/run/checkpoints  # evaluate a checkpoint only
+#   (with eval.*, logger.*, seed, env.kwargs.* and mapping.mode / update settings as overrides)
 # Every run writes its resolved config to <run dir>/.hydra/config.yaml.
 
 seed: 0                        # base seed: torch/numpy/python, envs, per-batch reseeding
@@ -35,6 +36,8 @@ mapping:
                                # render run while the env steps (~1.7x frames/s on CPU), the map lagging T
   lr: 0.01                     # learning rate of the map optimiser
   pause_while_grasped: true    # no online updates while the robot holds an object
+  clear_free_space: false      # online updates also push the space between the camera and each
+                               # observed surface towards "nothing" (a moved object leaves its old place)
   grid:                        # the map geometry (sbp_rl.modules.hash_grid.GridConfig); keep M small on CPU
     bounds_min: [-0.5, -0.5, 0.0]   # lower corner of the mapped box (m)
     bounds_max: [0.5, 0.5, 0.5]     # upper corner (m)
@@ -76,9 +79,22 @@ model:
       num_neighbors: 8         # kNN neighbourhood
     num_heads: 4               # attention-pool heads
     gate_bias: -4.0            # initial gate logit (sigmoid(-4) = 0.018: nearly closed)
+    normalize: false           # LayerNorm on the token (its scale then matches the other inputs)
+    centroids: 0               # semantic heads whose vertex centroids end the token (3 values each, part
+                               # of dim): where the map's embeddings match a learnt query, in units of
+                               # the grid's half extent from its centre; 0: the paper's token
+    centroid_scale: 10.0       # initial softmax scale of those heads (over cosine similarities)
+    queries: []                # names whose oracle text embeddings start the first heads' queries (the
+                               # map queried with the task's words); the other heads start at clusters
+                               # of the training maps' embeddings
   hidden_dim: 256              # actor and critic MLP width
   num_layers: 3                # actor and critic hidden layers
   distribution: tanh_normal    # tanh_normal (bounded actions) or normal
+  normalize_state: true        # standardise "proprio" with statistics of random-policy steps, fitted at the
+                               # start of stage 1 and kept in the checkpoint (stage 2 reads them)
+  state_norm_steps: 400        # random-policy steps of that fit
+  init_scale: 1.0              # the action distribution's scale at a zero actor output (before the
+                               # tanh): smaller starts with less exploration noise
 
 curriculum:
   stage: 1                     # 1: image-only policy with a zero map token; 2: Map-RL, the map token gated

@@ -35,6 +35,7 @@ def main(cfg: DictConfig) -> None:
     from torchrl.objectives.value import GAE
     from utils import (
         ADDED_KEYS,
+        EVAL_CONDITIONS,
         RESUME_GROUPS,
         behaviour_log_ratio,
         check_config,
@@ -42,6 +43,8 @@ def main(cfg: DictConfig) -> None:
         episode_stats,
         eval_splits,
         evaluate,
+        fit_state_norm,
+        init_map_queries,
         load_eval_checkpoint,
         load_stage1,
         make_collector,
@@ -50,10 +53,12 @@ def main(cfg: DictConfig) -> None:
         ray_session,
         reseed,
         shared_text_encoder,
+        token_effect,
         trainable,
         write_eval_json,
     )
 
+    from sbp_rl import _keys
     from sbp_rl._io import atomic_write
     from sbp_rl.checkpoint import (
         checkpoint_path,
@@ -78,7 +83,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.eval.checkpoint is not None:
         eval_from, evaluated = load_eval_checkpoint(cfg.eval.checkpoint)
         cfg = eval_only_config(
-            cfg, evaluated["config"], HydraConfig.get().overrides.task, eval_from
+            cfg, evaluated["config"], HydraConfig.get().overrides.task, eval_from, EVAL_CONDITIONS
         )
         # The run dir's resolved config is the one evaluated (the command line: overrides.yaml).
         subdir = HydraConfig.get().output_subdir
@@ -116,6 +121,9 @@ def main(cfg: DictConfig) -> None:
     parts, actor, critic = make_ppo_models(cfg, spec_env, device)
     if cfg.curriculum.stage == 2 and saved is None and evaluated is None:
         load_stage1(parts, resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from"))
+        init_map_queries(cfg, parts)
+    elif saved is None and evaluated is None:  # a fresh stage 1: the state statistics
+        fit_state_norm(parts, spec_env, cfg.model.state_norm_steps, cfg.seed)
     params = trainable(parts)
     optim = torch.optim.Adam(
         params, lr=cfg.optim.lr, eps=cfg.optim.eps, weight_decay=cfg.optim.weight_decay
@@ -171,7 +179,10 @@ def main(cfg: DictConfig) -> None:
     def run_eval() -> dict[str, float]:
         actor.eval()
         out: dict[str, float] = {}
+        bank = parts["map_token"] if cfg.mapping.mode == "offline" else None
         for name, env in eval_envs.items():
+            if bank is not None:
+                bank.use(name)  # this split's offline maps
             args = (env, list(cfg.eval.seeds), cfg.eval.episodes_per_seed, cfg.eval.max_steps)
             with timeit(f"eval/{name}"):
                 stats = evaluate(actor, *args)
@@ -181,6 +192,8 @@ def main(cfg: DictConfig) -> None:
                     stats = evaluate(random_policy(env), *args)
                     random_stats.update({f"eval/{name}/random/{k}": v for k, v in stats.items()})
                 out.update({k: v for k, v in random_stats.items() if k.startswith(f"eval/{name}/")})
+        if bank is not None:
+            bank.use("id")
         actor.train()
         return out
 
@@ -285,7 +298,10 @@ def main(cfg: DictConfig) -> None:
                 log["train/clip_epsilon"] = float(loss_module.clip_epsilon)
                 if "map_token" in parts:
                     log["train/map_gate"] = parts["fusion"].gate.mean().item()
-                    log["train/map_observed"] = data["next", "map", "mask"].float().mean().item()
+                    log["train/map_token_effect"] = token_effect(parts, data.reshape(-1)[:500])
+                    mask_key = ("next", *_keys.MAP_MASK)
+                    if mask_key in data.keys(True):
+                        log["train/map_observed"] = data[mask_key].float().mean().item()
                 log["time/fps"] = run_frames / (time.perf_counter() - start)
                 log["time/collect_fps"] = frames / collect_time
 

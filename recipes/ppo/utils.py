@@ -58,7 +58,28 @@ MAP_MODES = ("none", "offline", "online")
 BACKENDS = ("single", "multi", "ray")
 RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim")
 """Config groups that must not change when a run resumes (the total frame count may)."""
-ADDED_KEYS = {"mapping.update_delay": 0}
+EVAL_CONDITIONS = (
+    "env.kwargs",
+    "mapping.mode",
+    "mapping.update_every",
+    "mapping.steps_per_update",
+    "mapping.update_delay",
+    "mapping.lr",
+    "mapping.clear_free_space",
+)
+"""Keys an evaluation-only run may change: the task's world (``env.kwargs``, e.g. displaced
+objects) and how the map is kept (a stage-2 policy reads offline and online maps alike)."""
+ADDED_KEYS = {
+    "mapping.update_delay": 0,
+    "model.init_scale": 1.0,
+    "model.normalize_state": False,
+    "model.state_norm_steps": 400,
+    "mapping.clear_free_space": False,
+    "model.map_token.normalize": False,
+    "model.map_token.centroids": 0,
+    "model.map_token.centroid_scale": 10.0,
+    "model.map_token.queries": [],
+}
 """Keys newer than some checkpoints, with the value those runs had in effect."""
 
 
@@ -273,9 +294,11 @@ def make_env(
     of the oracle patch encoder; it pickles without its weights, so each worker loads its own.
 
     Transforms, in order: :class:`~torchrl.envs.StepCounter`, :class:`~torchrl.envs.RewardSum`,
-    :class:`~torchrl.envs.CatTensors` of the state keys into ``"proprio"``, then (map modes
-    offline / online) :class:`~sbp_rl.transforms.LatentMapTransform` and an
+    :class:`~torchrl.envs.CatTensors` of the state keys into ``"proprio"``, then (online
+    mapping) :class:`~sbp_rl.transforms.LatentMapTransform` and an
     :class:`~torchrl.envs.ExcludeTransform` of the depth and segmentation images it consumed.
+    Offline maps are static per scene, so the env only passes the scene id on: the policy's
+    :class:`~sbp_rl.modules.map_bank.MapBankToken` holds the maps and encodes each scene once.
     """
     from sbp_rl.envs.config import make_env as make_maniskill_env
 
@@ -294,7 +317,14 @@ def make_env(
         RewardSum(),
         CatTensors(in_keys=keys, out_key=_keys.PROPRIO, del_keys=False, sort=False),
     ]
-    if cfg_mapping["mode"] != "none":
+    if cfg_mapping["mode"] == "offline" and isinstance(priors, dict):
+        if _keys.SCENE_ID not in observation_keys:
+            base.close()
+            raise ConfigError(
+                f"per-scene prior maps need the scene id, which {cfg_env['env_id']} with obs_mode="
+                f"{cfg_env['obs_mode']!r} does not expose: use env.obs_mode=state_dict (or an image mode)"
+            )
+    if cfg_mapping["mode"] == "online":
         transforms.append(_map_transform(base, cfg_mapping, priors, observation_keys, text_encoder))
         drop = [
             k
@@ -343,6 +373,7 @@ def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
         mode=cfg_mapping["mode"],
         priors=priors,
         pause_while_grasped=cfg_mapping["pause_while_grasped"],
+        clear_free_space=cfg_mapping.get("clear_free_space", False),
         scene_key=scene_key,
     )
 
@@ -372,13 +403,20 @@ def env_factory(
 def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
     """The policy's named parts plus the actor (policy operator) and critic (value operator).
 
-    ``parts`` is an :class:`~torch.nn.ModuleDict` (``image``, ``task``, ``map_token`` in stage 2,
-    ``fusion``, ``actor``, ``critic``) whose state-dict names do not depend on the stage, so a
+    ``parts`` is an :class:`~torch.nn.ModuleDict` (``image``, ``state_norm`` with
+    ``model.normalize_state``, ``task``, ``map_token`` in stage 2, ``fusion``, ``actor``, ``critic``) whose state-dict names do not depend on the stage, so a
     stage-1 checkpoint loads into a stage-2 model (only ``map_token.*`` is new there).
+
+    The stage-2 ``map_token`` is a :class:`~sbp_rl.modules.map_bank.MapBankToken`: with offline
+    maps it holds every evaluated split's maps (banks ``id`` and ``ood``, see
+    :func:`load_map_banks`) and encodes each scene once per weight update; with online maps it
+    encodes the map each sample carries. Both read the same weights, so a policy trained on
+    offline maps is evaluated on online ones unchanged.
     """
     from sbp_rl.modules.fusion import GatedMapFusion
     from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
-    from sbp_rl.modules.map_token import make_map_token_module
+    from sbp_rl.modules.input_norm import InputNorm
+    from sbp_rl.modules.map_bank import MapBankToken
     from sbp_rl.modules.ppo_heads import make_ppo_actor_critic
     from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
 
@@ -400,8 +438,13 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
         parts["image"] = make_image_encoder_module(cnn, camera)
         feature_keys.append(_keys.IMAGE_FEATURES)
         feature_dims.append(cnn.get_out_dim())
-    feature_keys.append(_keys.PROPRIO)
-    feature_dims.append(spec[_keys.PROPRIO].shape[-1])
+    proprio_dim = spec[_keys.PROPRIO].shape[-1]
+    if mc.get("normalize_state", False):  # configs saved before it existed: false
+        parts["state_norm"] = InputNorm(proprio_dim).to(device)
+        feature_keys.append(_keys.PROPRIO_NORMALIZED)
+    else:
+        feature_keys.append(_keys.PROPRIO)
+    feature_dims.append(proprio_dim)
     if mc.task_embedding.dim > 0:
         task_key = nested_key(mc.task_embedding.key)
         if task_key not in keys:
@@ -415,7 +458,10 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
         feature_dims.append(emb.get_out_dim())
     token = mc.map_token
     if cfg.curriculum.stage == 2:
-        parts["map_token"] = make_map_token_module(_map_token_encoder(cfg, device))
+        online = cfg.mapping.mode == "online"  # the env carries each sample's map
+        parts["map_token"] = MapBankToken(_map_token_encoder(cfg, device), read_maps=online)
+        if cfg.mapping.mode == "offline":
+            load_map_banks(cfg, parts["map_token"])
     parts["fusion"] = GatedMapFusion(
         token.dim,
         feature_dims,
@@ -432,6 +478,7 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
         hidden_dim=mc.hidden_dim,
         num_layers=mc.num_layers,
         distribution=mc.distribution,
+        init_scale=mc.get("init_scale", 1.0),  # configs saved before it existed: 1.0
         device=device,
     )
     parts["actor"] = avo.get_policy_head()
@@ -439,21 +486,78 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
     return parts, avo.get_policy_operator(), avo.get_value_operator()
 
 
+def fit_state_norm(parts: nn.ModuleDict, env: EnvBase, steps: int, seed: int) -> None:
+    """Fit ``parts["state_norm"]`` (if any) on ``"proprio"`` of ``steps`` random-policy steps of
+    ``env``, seeded with ``seed`` (the global RNG is restored afterwards)."""
+    if "state_norm" not in parts:
+        return
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
+        env.set_seed(seed)
+        td = env.rollout(steps, random_policy(env), break_when_any_done=False)
+    parts["state_norm"].fit(td[_keys.PROPRIO].reshape(-1, td[_keys.PROPRIO].shape[-1]))
+
+
+def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
+    """Start the map token's semantic heads (``model.map_token.centroids``): the first at the
+    names of ``model.map_token.queries`` embedded by the oracle encoder's text model (the map's
+    own space), the others at clusters of the training maps' decoded vertices (offline maps)."""
+    token = cfg.model.map_token
+    if "map_token" not in parts or not token.centroids:
+        return
+    bank = parts["map_token"]
+    queries = None
+    if token.queries:
+        from sbp_rl.modules.text import TextEncoder
+
+        queries = TextEncoder()(list(token.queries))
+    latent = None
+    if bank.names:
+        rows = bank.banks[bank.active + "_maps"]
+        latent = rows.latent[rows.mask]
+    bank.encoder.init_semantic_queries(latent, queries)
+
+
+def load_map_banks(cfg: DictConfig, bank: nn.Module) -> None:
+    """Load each evaluated split's offline maps into ``bank`` (named as :func:`eval_splits`: ``id``,
+    ``ood``), then read ``id``, the training split. Every file is checked first (grid, encoder,
+    decoder), and the banks are filled before any collector copies the policy."""
+    from sbp_rl.mapping.map_file import load_map
+
+    expect = map_expect(cfg.mapping, bank.encoder.decoder)
+    for name, split in eval_splits(cfg).items():
+        priors = map_priors(cfg, split)
+        if priors is None:
+            raise ConfigError("mapping.mode=offline reads prior maps: set mapping.map_dir")
+        files = {0: priors} if isinstance(priors, str) else priors
+        maps = {i: load_map(path, expect=expect) for i, path in files.items()}
+        bank.load(maps, grid_config(cfg.mapping), name=name)
+    bank.use("id")
+
+
 def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
+    """The map-token encoder of ``model.map_token``; its centroids (if any) are in units of the
+    grid's half extent, from the grid's centre."""
     from sbp_rl.modules.map_token import make_map_token_encoder
 
     decoder = make_decoder(cfg.mapping).to(device)
-    return make_map_token_encoder(decoder, cfg.model.map_token, device=device)
+    token = OmegaConf.to_container(cfg.model.map_token, resolve=True)
+    lo, hi = np.array(cfg.mapping.grid.bounds_min), np.array(cfg.mapping.grid.bounds_max)
+    token["coord_center"] = ((lo + hi) / 2).tolist()
+    token["coord_scale"] = float(2 / (hi - lo).max())
+    return make_map_token_encoder(decoder, token, device=device)
 
 
 def load_stage1(parts: nn.ModuleDict, path: Path) -> None:
-    """Load a stage-1 checkpoint's policy into a stage-2 model: all but the new map-token module."""
+    """Load a stage-1 checkpoint's policy into a stage-2 model: all but the new map-token module
+    and the gate, which keeps this model's initial value."""
     state = load_checkpoint(path)
     if state.get("stage") != 1:
         warnings.warn(
             f"curriculum.init_from {str(path)!r} is a stage-{state.get('stage')} checkpoint, not stage 1",
             stacklevel=2,
         )
+    gate = parts["fusion"].gate_logit.detach().clone()
     try:
         result = parts.load_state_dict(state["model"], strict=False)
     except RuntimeError as err:
@@ -467,6 +571,9 @@ def load_stage1(parts: nn.ModuleDict, path: Path) -> None:
             f"curriculum.init_from {str(path)!r} does not fit this model: missing {missing}, "
             f"unexpected {result.unexpected_keys}"
         )
+    # Stage 1 never reads the token, so its gate logit is its untrained initial value: the
+    # stage-2 model keeps its own (model.map_token.gate_bias of this run).
+    parts["fusion"].gate_logit.data.copy_(gate)
 
 
 def trainable(parts: nn.Module) -> list[nn.Parameter]:
@@ -612,6 +719,26 @@ def behaviour_log_ratio(actor: nn.Module, batch: TensorDictBase) -> float:
     return (log_prob - batch["action_log_prob"]).abs().mean().item()
 
 
+def token_effect(parts: nn.ModuleDict, batch: TensorDictBase) -> float:
+    """How much the map token moves the actor: mean ``|loc - loc_0|`` over ``batch`` and action
+    dimensions, ``loc_0`` the actor's mean (before any squashing) with the gated token zeroed.
+
+    0 means the policy ignores the map, whatever the gate; it is the measure of whether stage 2
+    learnt to read it.
+    """
+    with torch.no_grad():
+        td = batch.copy()
+        for name, module in parts.items():
+            if name not in ("actor", "critic"):
+                td = module(td)
+        head = parts["actor"]
+        loc = head(td.copy())["loc"]
+        embedding = td[_keys.EMBEDDING].clone()
+        embedding[..., -parts["fusion"].token_dim :] = 0.0
+        loc_0 = head(td.set(_keys.EMBEDDING, embedding))["loc"]
+    return (loc - loc_0).abs().mean().item()
+
+
 def reseed(collector, seed: int, backend: str) -> None:
     """Reseed every env of the collector and the exploration noise, then reset the envs."""
     torch.manual_seed(seed)
@@ -686,10 +813,8 @@ EVAL_METRICS = ("success_once", "success_at_end", "reward", "episodes")
 
 
 def method_name(cfg: DictConfig) -> str:
-    """The method of the paper's Table II that the run trains: Image-RL or Map-RL (offline/online)."""
-    if cfg.curriculum.stage == 1:
-        return "Image-RL"
-    return f"Map-RL ({cfg.mapping.mode})"
+    """The method the run trains, named by what its policy observes (:func:`sbp_rl.runs.ppo_method_name`)."""
+    return runs.ppo_method_name(OmegaConf.to_container(cfg, resolve=True))
 
 
 def write_eval_json(

@@ -30,6 +30,7 @@ _EXPORTS = {
     "make_image_encoder_module": "sbp_rl.modules.image_encoders",
     "SmallCNN": "sbp_rl.modules.image_encoders",
     "make_map_token_module": "sbp_rl.modules.map_token",
+    "InputNorm": "sbp_rl.modules.input_norm",
     "MapBankToken": "sbp_rl.modules.map_bank",
     "MapTokenEncoder": "sbp_rl.modules.map_token",
     "OracleSemanticEncoder": "sbp_rl.modules.patch_encoders",

@@ -16,7 +16,7 @@ __all__ = ["MapBankToken"]
 
 
 class MapBankToken(TensorDictModuleBase):
-    """The map token of each sample's scene, from a bank of the offline maps of one split.
+    """The map token of each sample's scene, from banks of the offline maps of one or more splits.
 
     Offline maps are static per episode, so samples (demonstration steps, or env steps with
     offline priors) need to carry only ``("extra", "scene_id")``; this module holds the
@@ -25,16 +25,30 @@ class MapBankToken(TensorDictModuleBase):
     once per distinct scene of a batch, then gathers the tokens to the samples: the same tokens as
     encoding each sample's map, at the cost of the scenes.
 
-    The bank is a set of non-persistent buffers: checkpoints leave it out (the maps come from
-    their files) and :meth:`load` swaps in another split's maps (OOD evaluation). A sample without
-    a scene id reads scene 0 (a task without scenes has one map). In eval mode without gradients
-    (rollouts) each scene's token is computed once and kept until the next :meth:`load` or
-    ``train()``/``eval()`` call.
+    A sample that carries its own map (``("map", "latent" | "coords" | "mask")``, as
+    :class:`~sbp_rl.transforms.LatentMapTransform` writes in online mode) is encoded from it
+    instead, so one policy (one state dict) reads offline maps through the bank and online maps
+    from the env.
+
+    The banks are non-persistent buffers: checkpoints leave them out (the maps come from their
+    files). :meth:`load` fills a named bank (``"default"``) and :meth:`use` picks the one read,
+    so that, say, the training and the OOD split's maps are both loaded before a policy is copied
+    into collector workers, and evaluation switches between them. A sample without a scene id
+    reads scene 0 (a task without scenes has one map).
+
+    Without gradients (rollouts, collection) each scene's token is computed once and kept while
+    the encoder's trainable weights stay the same: the cache compares them with a copy on each
+    call, so weights written in place (a collector's shared-memory weight sync) are seen too.
 
     Args:
         encoder (MapTokenEncoder): the map-token encoder
             (:class:`~sbp_rl.modules.map_token.MapTokenEncoder`), whose ``decoder`` reads the
             maps' latents.
+
+    Keyword Args:
+        read_maps (bool): list the map entries among :attr:`in_keys` (online maps), so that
+            modules that select a policy's inputs (a value estimator, a loss) pass them on.
+            Defaults to ``False`` (``in_keys`` is the scene id alone).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -52,30 +66,60 @@ class MapBankToken(TensorDictModuleBase):
         >>> td = bank(TensorDict({"extra": {"scene_id": torch.tensor([3, 0, 3])}}, [3]))
         >>> td["map_token"].shape, torch.equal(td["map_token"][0], td["map_token"][2])
         (torch.Size([3, 12]), True)
+        >>> _ = bank.load({0: grid.export_sparse(1)}, grid.config, name="ood")
+        >>> bank.use("ood").active, sorted(bank.names)
+        ('ood', ['default', 'ood'])
     """
 
-    in_keys = [_keys.SCENE_ID]
     out_keys = [_keys.MAP_TOKEN]
 
-    def __init__(self, encoder: nn.Module) -> None:
+    def __init__(self, encoder: nn.Module, *, read_maps: bool = False) -> None:
         super().__init__()
         self.encoder = encoder
-        for name in ("latent", "coords", "mask", "rows"):
-            self.register_buffer(name, torch.zeros(0), persistent=False)
-        self._tokens: dict[int, torch.Tensor] = {}
+        self.in_keys = [_keys.SCENE_ID] + (
+            [_keys.MAP_LATENT, _keys.MAP_COORDS, _keys.MAP_MASK] if read_maps else []
+        )
+        self.banks = nn.ModuleDict()
+        self.active: str | None = None
+        self._tokens: dict[tuple[str, int], torch.Tensor] = {}
+        self._weights: list[torch.Tensor] = []
+
+    @property
+    def names(self) -> list[str]:
+        """The names of the loaded banks."""
+        return [key.removesuffix(_SUFFIX) for key in self.banks]
+
+    def _bank(self) -> _Bank:
+        if self.active is None:
+            raise KeyError(
+                "MapBankToken: no maps loaded (call load()), and the input carries no "
+                f"{_keys.MAP_LATENT} entries to encode instead"
+            )
+        return self.banks[self.active + _SUFFIX]
+
+    def use(self, name: str) -> MapBankToken:
+        """Read the bank ``name`` from now on; returns ``self``."""
+        if name + _SUFFIX not in self.banks:
+            raise KeyError(f"MapBankToken: no bank named {name!r} (loaded: {self.names})")
+        self.active = name
+        return self
 
     def train(self, mode: bool = True) -> MapBankToken:
-        """Set the mode and forget the cached evaluation tokens (the weights may change)."""
+        """Set the mode and forget the cached tokens."""
         self._tokens.clear()
         return super().train(mode)
 
     @torch.no_grad()
-    def load(self, maps: Mapping[int, SparseMap], grid_config: GridConfig) -> MapBankToken:
-        """Fill the bank with ``{scene_id: map}`` (e.g. :func:`sbp_rl.mapping.load_map` results).
+    def load(
+        self, maps: Mapping[int, SparseMap], grid_config: GridConfig, name: str = "default"
+    ) -> MapBankToken:
+        """Fill the bank ``name`` with ``{scene_id: map}`` (e.g. :func:`sbp_rl.mapping.load_map`
+        results) and read it from now on.
 
         Args:
             maps (Mapping[int, SparseMap]): one map per scene id (non-negative ints).
             grid_config (GridConfig): the grid the maps were fitted on.
+            name (str): the bank's name (see :meth:`use`). Defaults to ``"default"``.
 
         Returns:
             MapBankToken: ``self``.
@@ -84,7 +128,84 @@ class MapBankToken(TensorDictModuleBase):
             raise ValueError("MapBankToken.load: maps is empty, expected one map per scene id")
         if min(int(i) for i in maps) < 0:
             raise ValueError(f"MapBankToken.load: scene ids must be >= 0, got {sorted(maps)}")
-        self._tokens.clear()
+        device = next(self.encoder.parameters(), torch.zeros(0)).device
+        bank = _Bank(maps, grid_config).to(device)
+        bank.features = self.encoder.decode(bank.latent, bank.coords)  # frozen: decoded once
+        self.banks[name + _SUFFIX] = bank
+        self._tokens = {k: v for k, v in self._tokens.items() if k[0] != name}
+        self.active = name
+        return self
+
+    def lookup(self, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Latents ``[..., M, d]``, coords ``[..., M, 3]`` and mask ``[..., M]`` of scene ids,
+        from the bank in use.
+
+        Raises:
+            KeyError: for a scene id the bank holds no map of.
+        """
+        return self._bank().lookup(scene)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        latent = tensordict.get(_keys.MAP_LATENT, None)
+        if latent is not None:  # the sample's own map (online mapping)
+            token = self.encoder(
+                latent, tensordict.get(_keys.MAP_COORDS), tensordict.get(_keys.MAP_MASK)
+            )
+            tensordict.set(_keys.MAP_TOKEN, token)
+            return tensordict
+        bank = self._bank()
+        scene = tensordict.get(_keys.SCENE_ID, None)
+        if scene is None:  # a task without scenes: only a bank of one map can answer
+            held = torch.nonzero(bank.rows >= 0).flatten()
+            if held.numel() != 1:
+                raise KeyError(
+                    f"MapBankToken: the input has no {_keys.SCENE_ID} entry, so which of the "
+                    f"bank's {held.numel()} maps to read is unknown"
+                )
+            scene = held.expand(tensordict.shape)
+        unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
+        encode = self.encoder.encode_features
+        if torch.is_grad_enabled():
+            tokens = encode(*bank.lookup(unique, decoded=True))  # [U, D]: once per distinct scene
+        else:
+            self._forget_if_weights_changed()
+            ids = unique.tolist()
+            missing = [i for i in ids if (self.active, i) not in self._tokens]
+            if missing:
+                new = encode(
+                    *bank.lookup(torch.tensor(missing, device=unique.device), decoded=True)
+                )
+                self._tokens.update(
+                    ((self.active, i), t) for i, t in zip(missing, new, strict=True)
+                )
+            tokens = torch.stack([self._tokens[self.active, i] for i in ids])
+        tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
+        return tensordict
+
+    def _forget_if_weights_changed(self) -> None:
+        weights = [p for p in self.encoder.parameters() if p.requires_grad]
+        same = len(weights) == len(self._weights) and all(
+            a.shape == b.shape and torch.equal(a, b)
+            for a, b in zip(weights, self._weights, strict=True)
+        )
+        if not same:
+            self._tokens.clear()
+            self._weights = [p.detach().clone() for p in weights]
+
+
+_SUFFIX = "_maps"  # module names of the banks: "train" or "eval" alone would shadow nn.Module's
+
+
+class _Bank(nn.Module):
+    """The finest-level vertices of a set of scene maps: padded latents, their decoded
+    embeddings (``features``, set by the owner), coords, mask, and rows.
+
+    ``rows[scene_id]`` is the scene's row, -1 for a scene without a map. Buffers are
+    non-persistent: a checkpoint never holds the maps.
+    """
+
+    def __init__(self, maps: Mapping[int, SparseMap], grid_config: GridConfig) -> None:
+        super().__init__()
         grid = HashGridMap.from_config(grid_config, num_maps=1)
         coords = grid.vertex_coords(-1)
         latents, points = [], []
@@ -94,25 +215,23 @@ class MapBankToken(TensorDictModuleBase):
             latents.append(features[0, mask[0]])
             points.append(coords[mask[0]])
         size = max(1, *(len(p) for p in points))
-        device = self.latent.device
-        self.latent = torch.zeros(len(maps), size, latents[0].shape[-1], device=device)
-        self.coords = torch.zeros(len(maps), size, 3, device=device)
-        self.mask = torch.zeros(len(maps), size, dtype=torch.bool, device=device)
+        latent = torch.zeros(len(maps), size, latents[0].shape[-1])
+        xyz = torch.zeros(len(maps), size, 3)
+        valid = torch.zeros(len(maps), size, dtype=torch.bool)
         for row, (lat, pts) in enumerate(zip(latents, points, strict=True)):
-            self.latent[row, : len(lat)] = lat
-            self.coords[row, : len(pts)] = pts
-            self.mask[row, : len(pts)] = True
+            latent[row, : len(lat)] = lat
+            xyz[row, : len(pts)] = pts
+            valid[row, : len(pts)] = True
         ids = [int(i) for i in maps]
-        self.rows = torch.full((max(ids) + 1,), -1, dtype=torch.long, device=device)
-        self.rows[torch.tensor(ids, device=device)] = torch.arange(len(ids), device=device)
-        return self
+        rows = torch.full((max(ids) + 1,), -1, dtype=torch.long)
+        rows[torch.tensor(ids)] = torch.arange(len(ids))
+        for name, value in (("latent", latent), ("coords", xyz), ("mask", valid), ("rows", rows)):
+            self.register_buffer(name, value, persistent=False)
+        self.register_buffer("features", torch.zeros(0), persistent=False)
 
-    def lookup(self, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Latents ``[..., M, d]``, coords ``[..., M, 3]`` and mask ``[..., M]`` of scene ids.
-
-        Raises:
-            KeyError: for a scene id the bank holds no map of.
-        """
+    def lookup(
+        self, scene: torch.Tensor, decoded: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ids = scene.long().to(self.rows.device)
         known = (ids >= 0) & (ids < len(self.rows))
         row = self.rows[ids.clamp(0, len(self.rows) - 1)]
@@ -121,27 +240,5 @@ class MapBankToken(TensorDictModuleBase):
             held = torch.nonzero(self.rows >= 0).flatten().tolist()
             shown = held[:10] + (["..."] if len(held) > 10 else [])
             raise KeyError(f"MapBankToken: no map for scene ids {bad} (the bank holds {shown})")
-        return self.latent[row], self.coords[row], self.mask[row]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        scene = tensordict.get(_keys.SCENE_ID, None)
-        if scene is None:  # a task without scenes: only a bank of one map can answer
-            held = torch.nonzero(self.rows >= 0).flatten()
-            if held.numel() != 1:
-                raise KeyError(
-                    f"MapBankToken: the input has no {_keys.SCENE_ID} entry, so which of the "
-                    f"bank's {held.numel()} maps to read is unknown"
-                )
-            scene = held.expand(tensordict.shape)
-        unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
-        if self.training or torch.is_grad_enabled():
-            tokens = self.encoder(*self.lookup(unique))  # [U, D]: one encoding per distinct scene
-        else:
-            ids = unique.tolist()
-            missing = [i for i in ids if i not in self._tokens]
-            if missing:
-                new = self.encoder(*self.lookup(torch.tensor(missing, device=unique.device)))
-                self._tokens.update(zip(missing, new, strict=True))
-            tokens = torch.stack([self._tokens[i] for i in ids])
-        tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
-        return tensordict
+        values = self.features if decoded else self.latent
+        return values[row], self.coords[row], self.mask[row]

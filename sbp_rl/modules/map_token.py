@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -37,6 +38,25 @@ class MapTokenEncoder(nn.Module):
             :class:`~sbp_rl.modules.point_transformer.PointTransformerAggregator`).
         pool (AttentionPool): pools the aggregated set into the token.
 
+    Keyword Args:
+        normalize (bool): a LayerNorm on the pooled token, so that it enters the policy at the
+            scale of its other (standardised) inputs whatever the pool's output scale; an empty
+            map still gives a zero token. Defaults to ``False``.
+        centroids (int): also append the centroids of that many semantic heads,
+            ``(c - coord_center) * coord_scale`` (``3 * centroids`` more values). Head ``h``
+            attends to the vertices whose decoded embedding is close to a learnt query ``q_h``
+            in the encoder's own space (softmax of ``s * cos(D(z_v), q_h)``, the scale ``s``
+            learnt too) and returns their weighted centroid: where the map holds something
+            like ``q_h``, as coordinates the policy reads linearly (a spatial soft-argmax, as in
+            Levine et al. 2016's visuomotor policies, over the map's semantics). Defaults to
+            ``0`` (the token of the paper).
+        coord_center (Sequence[float]): the centroids' origin, e.g. the map's centre. Defaults
+            to ``(0, 0, 0)``.
+        coord_scale (float): the centroids' scale, e.g. 2 / the map's largest extent. Defaults
+            to ``1.0``.
+        centroid_scale (float): the initial softmax scale ``s`` of the semantic heads. Defaults
+            to ``10.0``.
+
     Examples:
         >>> import torch
         >>> from sbp_rl.modules.aggregators import PointNetAggregator
@@ -51,14 +71,35 @@ class MapTokenEncoder(nn.Module):
         (torch.Size([2, 12]), 0.0)
     """
 
-    def __init__(self, decoder: nn.Module, aggregator: nn.Module, pool: AttentionPool) -> None:
+    def __init__(
+        self,
+        decoder: nn.Module,
+        aggregator: nn.Module,
+        pool: AttentionPool,
+        *,
+        normalize: bool = False,
+        centroids: int = 0,
+        centroid_scale: float = 10.0,
+        coord_center: Sequence[float] = (0.0, 0.0, 0.0),
+        coord_scale: float = 1.0,
+    ) -> None:
         super().__init__()
         self.decoder = decoder
         self.aggregator = aggregator
         self.pool = pool
+        self.norm = nn.LayerNorm(pool.get_out_dim()) if normalize else None
+        self.centroids = int(centroids)
+        self.coord_scale = float(coord_scale)
+        self.register_buffer("coord_center", torch.tensor([float(c) for c in coord_center]))
+        if self.centroids:
+            width = getattr(decoder, "out_dim", None)
+            if width is None:
+                raise ValueError("centroids need a decoder with an out_dim (the embedding size)")
+            self.semantic_query = nn.Parameter(torch.randn(self.centroids, width))
+            self.semantic_log_scale = nn.Parameter(torch.tensor(math.log(centroid_scale)))
         self.decoder.requires_grad_(False)
         self.decoder.eval()
-        self.out_dim = pool.get_out_dim()
+        self.out_dim = pool.get_out_dim() + 3 * self.centroids
 
     def get_out_dim(self) -> int:
         """Size of the map token."""
@@ -70,16 +111,19 @@ class MapTokenEncoder(nn.Module):
         self.decoder.eval()
         return self
 
-    def aggregate(self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor) -> PointSet:
-        """Decode (frozen, no grad) and aggregate the vertices; returns the aggregated set."""
+    def decode(self, latent: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        """The frozen decoder's embeddings ``[..., M, k]`` of the vertices (no grad)."""
         if latent.shape[:-1] != coords.shape[:-1]:
             raise ValueError(
                 f"MapTokenEncoder: latent [..., M, d] and coords [..., M, 3] must share leading "
                 f"dimensions, got {list(latent.shape)} and {list(coords.shape)}."
             )
         with torch.no_grad():
-            features = self.decoder(latent.detach())
-        return self.aggregator(coords.detach(), features, mask)
+            return self.decoder(latent.detach())
+
+    def aggregate(self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor) -> PointSet:
+        """Decode (frozen, no grad) and aggregate the vertices; returns the aggregated set."""
+        return self.aggregator(coords.detach(), self.decode(latent, coords), mask)
 
     def forward(
         self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
@@ -103,8 +147,73 @@ class MapTokenEncoder(nn.Module):
     def _token(
         self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        points = self.aggregate(latent, coords, mask)
-        return self.pool(points.features, points.mask)
+        return self.encode_features(self.decode(latent, coords), coords, mask)
+
+    def encode_features(
+        self, features: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """The token from already decoded vertex embeddings ``features [..., M, k]`` (the frozen
+        decoder's output, e.g. kept by a bank of static maps)."""
+        points = self.aggregator(coords.detach(), features, mask)
+        token = self.pool(points.features, points.mask)
+        if self.norm is not None:
+            token = self.norm(token) * points.mask.any(-1, keepdim=True).to(token.dtype)
+        if self.centroids:
+            token = torch.cat([token, self._centroids(features, coords.detach(), mask)], dim=-1)
+        return token
+
+    @torch.no_grad()
+    def init_semantic_queries(
+        self,
+        latent: torch.Tensor | None = None,
+        queries: torch.Tensor | None = None,
+        iterations: int = 10,
+    ) -> None:
+        """Start the semantic heads' queries: the first at ``queries`` ``[n, k]`` (embeddings in
+        the map's own space, e.g. the task's object names embedded by the map encoder's text
+        model: the map queried with the task's words), the others at clusters of the decoded
+        embeddings of ``latent`` ``[N, d]`` (e.g. every observed vertex of the training maps):
+        farthest-point seeds, then spherical k-means (a data-dependent start, like a k-means
+        codebook's). Without either, the queries keep their random start.
+        """
+        if not self.centroids:
+            return
+        given = 0 if queries is None else min(len(queries), self.centroids)
+        if given:
+            self.semantic_query[:given] = queries[:given].to(self.semantic_query)
+        rest = self.centroids - given
+        if rest == 0 or latent is None:
+            return
+        x = nn.functional.normalize(self.decoder(latent.reshape(-1, latent.shape[-1])), dim=-1)
+        if len(x) < rest:
+            raise ValueError(f"init_semantic_queries: {len(x)} embeddings for {rest} heads")
+        chosen = [int((x @ x.mean(0)).argmax())]
+        nearest = x @ x[chosen[0]]
+        for _ in range(rest - 1):
+            chosen.append(int(nearest.argmin()))
+            nearest = torch.maximum(nearest, x @ x[chosen[-1]])
+        centres = x[chosen].clone()
+        for _ in range(iterations):
+            assign = (x @ centres.T).argmax(-1)
+            for c in range(rest):
+                members = x[assign == c]
+                if len(members):
+                    centres[c] = nn.functional.normalize(members.mean(0), dim=-1)
+        self.semantic_query[given:] = centres.to(self.semantic_query)
+
+    def _centroids(
+        self, features: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """``[..., 3 * C]``: each semantic head's softmax-weighted vertex centroid (zero for an
+        empty map)."""
+        keys = nn.functional.normalize(features, dim=-1)
+        queries = nn.functional.normalize(self.semantic_query, dim=-1)
+        logits = torch.einsum("...nk,hk->...hn", keys, queries) * self.semantic_log_scale.exp()
+        valid = mask.unsqueeze(-2)
+        logits = logits.masked_fill(~valid, torch.finfo(logits.dtype).min)
+        weights = torch.softmax(logits, dim=-1) * valid.to(logits.dtype)
+        centre = torch.einsum("...hn,...nc->...hc", weights, coords - self.coord_center)
+        return (centre * self.coord_scale).flatten(-2)
 
     @torch.no_grad()
     def attention_map(
@@ -208,7 +317,9 @@ def make_map_token_encoder(
     Args:
         decoder (nn.Module): the frozen decoder ``D_theta`` (its ``out_dim`` is the point feature size).
         token (Mapping): ``dim`` (token size), ``aggregator`` (``"pointnet"`` or
-            ``"point_transformer"``), ``num_heads`` (attention-pool heads), and the chosen
+            ``"point_transformer"``), ``num_heads`` (attention-pool heads), optionally
+            ``normalize``, ``centroids`` (heads), ``coord_center`` and ``coord_scale`` (see
+            :class:`MapTokenEncoder`; ``dim`` counts the centroids' coordinates), and the chosen
             aggregator's group: ``pointnet`` (``hidden_dims``, ``out_dim``) or ``point_transformer``
             (``dims``, ``num_samples``, ``num_neighbors``).
 
@@ -244,5 +355,22 @@ def make_map_token_encoder(
             f"map_token.aggregator must be 'pointnet' or 'point_transformer', got "
             f"{token['aggregator']!r}."
         )
-    pool = AttentionPool(width, token["num_heads"], out_dim=token["dim"], device=device)
-    return MapTokenEncoder(decoder, aggregator, pool)
+    centroids = int(token.get("centroids") or 0)
+    pooled = token["dim"] - 3 * centroids
+    if pooled < 1:
+        raise ValueError(
+            f"map_token.dim={token['dim']} leaves no pooled features next to the "
+            f"3 * centroids = {3 * centroids} centroid coordinates"
+        )
+    pool = AttentionPool(width, token["num_heads"], out_dim=pooled, device=device)
+    encoder = MapTokenEncoder(
+        decoder,
+        aggregator,
+        pool,
+        normalize=token.get("normalize", False),
+        centroids=centroids,
+        centroid_scale=token.get("centroid_scale") or 10.0,
+        coord_center=token.get("coord_center") or (0.0, 0.0, 0.0),
+        coord_scale=token.get("coord_scale") or 1.0,
+    )
+    return encoder.to(device)

@@ -172,6 +172,7 @@ def make_ppo_actor_critic(
     hidden_dim: int = 256,
     num_layers: int = 2,
     distribution: Literal["tanh_normal", "normal"] = "tanh_normal",
+    init_scale: float = 1.0,
     in_key: NestedKey = EMBEDDING,
     device: torch.device | str | None = None,
 ) -> ActorValueOperator:
@@ -189,6 +190,8 @@ def make_ppo_actor_critic(
 
     Keyword Args:
         hidden_dim, num_layers, distribution, in_key, device: as in :func:`make_ppo_actor`.
+        init_scale (float): the actor's scale for a zero network output
+            (``scale_mapping="biased_softplus_{init_scale}"``). Defaults to ``1.0``.
 
     Examples:
         >>> import torch
@@ -208,6 +211,7 @@ def make_ppo_actor_critic(
         num_layers=num_layers,
         distribution=distribution,
         in_key=in_key,
+        scale_mapping=f"biased_softplus_{float(init_scale)}",
         device=device,
     )
     critic = make_ppo_critic(

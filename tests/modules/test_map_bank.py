@@ -51,7 +51,7 @@ def test_tokens_equal_per_sample_encoding_and_cache_in_rollouts():
         for _ in range(2):
             cached = bank(TensorDict({"extra": {"scene_id": scenes}}, [2, 2]))["map_token"]
             torch.testing.assert_close(cached, tokens)
-    assert sorted(bank._tokens) == [0, 2, 7]
+    assert sorted(i for _, i in bank._tokens) == [0, 2, 7]
     bank.train()
     assert not bank._tokens
 
@@ -77,3 +77,39 @@ def test_without_a_scene_id_only_a_one_map_bank_answers():
     alone = bank(TensorDict({}, [2]))["map_token"]
     tagged = bank(TensorDict({"extra": {"scene_id": torch.tensor([4, 4])}}, [2]))["map_token"]
     torch.testing.assert_close(alone, tagged)
+
+
+def test_cached_tokens_follow_weights_written_in_place():
+    """Collection runs without gradients in train mode: tokens are cached per scene, and a weight
+    update written in place (a collector's shared-memory sync) is seen, so cached and uncached
+    tokens always agree."""
+    bank, _, _ = make_bank_and_grid()
+    td = TensorDict({"extra": {"scene_id": torch.tensor([7, 2, 7])}}, [3])
+    with torch.no_grad():
+        first = bank(td.clone())["map_token"]
+        assert sorted(i for _, i in bank._tokens) == [2, 7]
+        for p in bank.encoder.parameters():
+            if p.requires_grad:
+                p.add_(0.1)  # in place: no new tensor, no train()/eval() call
+        cached = bank(td.clone())["map_token"]
+    uncached = bank(td.clone())["map_token"]  # with gradients: never from the cache
+    torch.testing.assert_close(cached, uncached.detach())
+    assert not torch.allclose(cached, first)
+
+
+def test_named_banks_and_samples_that_carry_their_own_map():
+    bank, grid, _ = make_bank_and_grid()
+    bank.load({0: grid.export_sparse(2)}, grid.config, name="ood")
+    assert bank.names == ["default", "ood"] and bank.active == "ood"
+    scene0 = TensorDict({"extra": {"scene_id": torch.tensor([0])}}, [1])
+    ood = bank(scene0.clone())["map_token"]
+    default = bank.use("default")(scene0.clone())["map_token"]
+    latent, coords, mask = bank.use("ood").lookup(torch.tensor([0]))
+    own = TensorDict({"map": {"latent": latent, "coords": coords, "mask": mask}}, [1])
+    torch.testing.assert_close(bank(own)["map_token"], ood)  # its own map, not the bank's
+    assert not torch.allclose(ood, default)
+    with pytest.raises(KeyError, match="no bank named 'val'"):
+        bank.use("val")
+    empty = MapBankToken(bank.encoder)
+    with pytest.raises(KeyError, match="no maps loaded"):
+        empty(scene0.clone())

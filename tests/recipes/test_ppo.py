@@ -113,7 +113,7 @@ def test_stage1_run_writes_config_logs_and_checkpoints(stage1):
 
 def test_training_writes_eval_json(stage1):
     result = json.loads((stage1 / "eval.json").read_text())
-    assert result["method"] == "Image-RL" and result["task"] == "SequentialPickPlace-v1"
+    assert result["method"] == "No map" and result["task"] == "SequentialPickPlace-v1"
     assert result["collected_frames"] == 80
     assert result["checkpoint"] == str(latest_checkpoint(stage1 / "checkpoints").resolve())
     metrics = {f"eval/{s}/{m}" for s in ("id", "ood") for m in load_utils().EVAL_METRICS}
