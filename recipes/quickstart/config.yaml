@@ -1,22 +1,26 @@
-# The main job, end to end on CPU: offline maps of a few SequentialPickPlace-v1 scenes (oracle
-# encoder), a short two-stage Map-RL PPO run on one training scene, evaluation on that scene (ID)
-# and on a novel scene (OOD) next to a random policy, and the paper-style table.
+# The main job: offline maps of every TabletopReach-v1 scene (oracle encoder), then PPO without the
+# map (No map) and with it (Map-RL, offline maps) from the same stage-1 run, evaluated on the 100
+# training scenes (ID) and the 20 novel ones (OOD), and the table. A small version of the RL study
+# (rl_study.yaml, which adds seeds and methods; docs/results/rl).
 #   python recipes/quickstart/quickstart.py                 # about 15 minutes on 2 CPU cores
 #   python recipes/quickstart/quickstart.py                 # again: finished stages are skipped
-#   python recipes/quickstart/quickstart.py ppo.stage1.frames=60000 hydra.run.dir=outputs/qs_long
+#   python recipes/quickstart/quickstart.py ppo.stage2_frames=60000 hydra.run.dir=outputs/qs_long
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.
 
-seed: 0                        # seed of every stage (maps, both PPO stages)
+seed: 0                        # seed of the maps
+seeds: [0]                     # PPO seeds (env and model): every method runs once per seed
+methods: [no_map, map_offline] # of: privileged (object poses in the state, first seed only), no_map,
+                               # map_offline, map_online (that policy with online mapping), displaced
+                               # (both, with the objects moved away from their mapped place), image_rl
 python: null                   # interpreter of the stages; null: the one running this script
-task: SequentialPickPlace-v1   # the task (it has train / ood scene splits)
-scene_id: 0                    # the scene of each split the policy meets: train scene N (training, ID)
-                               # and ood scene N (OOD); the task then never draws other scenes.
-                               # null: every scene (100 train, 20 OOD), all mapped: slower, but the
-                               # policy must find the objects from the map
+task: TabletopReach-v1         # the task (it has train / ood scene splits)
+scene_id: null                 # null: every scene of each split (the policy must find the objects
+                               # from the map); N: train scene N and ood scene N only
+report_dir: null               # also copy results.json, tables.md and curves.png here
 
-maps:                          # recipes/build_maps, once per split (the OOD map reuses the decoder)
-  pretrain_ids: [0, 1, 2]      # training scenes fitted jointly with the shared decoder (holds scene_id;
-                               # with scene_id null, the other training scenes are fitted afterwards)
+maps:                          # recipes/build_maps, once per split (the OOD maps reuse the decoder)
+  pretrain_ids: [0, 1, 2]      # training scenes fitted jointly with the shared decoder (the other
+                               # training scenes are fitted afterwards, decoder frozen)
   num_views: 12                # camera poses per scene (about 35 ms of rendering each)
   held_out_views: 2            # of those, views kept out of the fit to score the maps
   image_size: 128              # scan image width = height, pixels
@@ -24,44 +28,62 @@ maps:                          # recipes/build_maps, once per split (the OOD map
   new_steps: 200               # optimiser steps fitting the other scenes with the decoder frozen
   grid:                        # the map geometry; PPO's mapping.grid gets the same values
     bounds_min: [-0.4, -0.4, -0.02]  # lower corner of the mapped box (m): the tabletop workspace
-    bounds_max: [0.2, 0.4, 0.18]     # upper corner (m)
-    resolutions: [0.2, 0.1]    # voxel size per level, coarse to fine (m): 189 finest vertices
+    bounds_max: [0.3, 0.4, 0.18]     # upper corner (m)
+    resolutions: [0.2, 0.1]    # voxel size per level, coarse to fine (m): 216 finest vertices
     features_per_level: 8      # latent features per level (d = 16)
   decoder:
-    hidden_dim: 32             # decoder width: the policy decodes every vertex each step, keep it small
+    hidden_dim: 32             # decoder width
     num_layers: 2              # decoder linear layers
   overrides: []                # more build_maps overrides, e.g. ['fit.batch_size=2048']
 
-ppo:                           # recipes/ppo: stage 1 (zero map token), then stage 2 (Map-RL, offline maps)
-  max_episode_steps: 50        # episode length (the task's own is 400): short episodes, many resets
-  state_keys: [agent/qpos, agent/qvel, extra/tcp_pose]  # proprioception only: where the objects are
-                               # is not in the state (the map holds it)
-  task_embedding_dim: 16       # per-task-id embedding (which object to move now)
+ppo:                           # recipes/ppo, the same for every method
+  control_mode: pd_ee_target_delta_pos  # the TCP moves towards a target shifted by each action
+  max_episode_steps: 20        # the task's episode length; SR is success at the last step
+  state_keys: [agent/qpos, agent/qvel, extra/tcp_pose]  # proprioception: where the objects are is
+                               # not in the state (the map, or an image, holds it)
+  privileged_keys: [extra/red_cube_pose, extra/blue_cylinder_pose]  # added for Privileged state
+  normalize_state: true        # state standardised with random-policy statistics (fitted in stage 1)
+  task_embedding_dim: 16       # per-task-id embedding (which object to reach)
   hidden_dim: 256              # actor and critic width
   num_layers: 3                # actor and critic hidden layers
+  init_scale: 0.5              # the action distribution's initial scale (before the tanh)
   lr: 3.0e-4                   # Adam learning rate
-  gamma: 0.8                   # discount
-  frames_per_batch: 2000       # frames per PPO iteration (40 episodes)
-  mini_batch_size: 400         # frames per gradient step
-  num_workers: 2               # collector processes (collector.backend=multi)
+  gamma: 0.9                   # discount
+  frames_per_batch: 2000       # frames per PPO iteration (100 episodes)
+  mini_batch_size: 250         # frames per gradient step
+  ppo_epochs: 10               # passes over each batch
+  num_workers: 2               # collector processes
+  stage1_frames: 30000         # stage 1 (no map): shared by No map and Map-RL
+  stage2_frames: 40000         # then each: No map continued, Map-RL through the gated token
   map_token:
-    pointnet_hidden: [16]      # per-vertex MLP widths of the map token's PointNet
-    pointnet_out: 16           # per-vertex output size
-  stage1:
-    frames: 30000              # frames of stage 1 (no map: cheap, most of the learning)
-    ppo_epochs: 4              # passes over each batch
-    overrides: []              # more ppo overrides for stage 1 only
-  stage2:
-    frames: 4000               # frames of stage 2 (every frame decodes the map: costly on CPU)
-    ppo_epochs: 4              # passes over each batch
-    overrides: []              # more ppo overrides for stage 2 only, e.g. ['mapping.mode=online']
-  overrides: []                # more ppo overrides for both stages, e.g. ['loss.entropy_coeff=0.01']
-                               # (they come after the quickstart's own, so they win)
+    dim: 64                    # token size D
+    num_heads: 4               # attention-pool heads
+    pointnet_hidden: [64]      # per-vertex MLP widths of the token's PointNet
+    pointnet_out: 64           # per-vertex output size
+    gate_bias: 0.0             # initial gate logit: sigmoid(0) = 0.5 (the paper's nearly closed
+                               # -4 never opens within this budget: docs/ppo.md)
+    normalize: true            # LayerNorm on the pooled token
+    centroids: 2               # semantic heads whose vertex centroids end the token (docs/ppo.md)
+    centroid_scale: 100.0      # their initial softmax scale
+    queries: [red cube, blue cylinder]  # their start: the task's object names in the map's text space
+  overrides: []                # more ppo overrides for every run, e.g. ['loss.entropy_coeff=0.01']
 
-eval:                          # the evaluation that ends each PPO stage
-  seeds: [1000, 1001, 1002, 1003, 1004]  # env seeds
-  episodes_per_seed: 2         # deterministic-policy episodes per seed and split
+image_rl:                      # Image-RL: the wrist camera every step (about 35 ms a frame on CPU)
+  frames: 10000                # frames of the run (rendering: about the wall-clock time of Map-RL)
+  camera_size: 64              # camera width = height (pixels)
+  eval_interval_frames: 10000  # evaluations during the run
+
+online:
+  clear_free_space: true       # online updates clear the space in front of observed surfaces (a moved
+                               # object leaves its mapped place)
+displacement: [0.05, 0.15]     # objects moved at reset by this many metres (method displaced)
+
+eval:                          # every run's evaluation, on the training scenes (ID) and the OOD ones
+  seeds: [1000, 1001, 1002, 1003, 1004, 1005, 1006, 1007, 1008, 1009]  # env seeds
+  episodes_per_seed: 5         # deterministic-policy episodes per seed and split (50 in all)
+  interval_frames: 10000       # also evaluate every this many frames (the curves)
   random_baseline: true        # the same episodes with a uniform random policy
+  sr_metric: success_at_end    # SR: success on the episode's last step
 
 hydra:
   job:

@@ -1,33 +1,48 @@
-"""The main job, end to end: maps, two-stage Map-RL PPO, ID / OOD evaluation, paper-style table.
+"""The main job and the RL study: maps, PPO with and without the map, evaluation, tables and curves.
 
-Stages, each a recipe run in a subprocess with Hydra overrides, all under this run's folder:
+One pipeline, two configs: ``config.yaml`` is the main job (one seed, No map against Map-RL
+with offline maps, about 15 minutes on 2 CPU cores) and ``rl_study.yaml`` the whole study
+(every method, three seeds). Each stage is a recipe run in a subprocess with Hydra overrides,
+all under this run's folder:
 
-1. ``maps_train``: recipes/build_maps on the training scenes (decoder pre-training + their maps);
-2. ``maps_ood``: recipes/build_maps on the OOD scene with that decoder frozen;
-3. ``ppo_stage1``: recipes/ppo stage 1 (zero map token) on training scene ``scene_id``;
-4. ``ppo_stage2``: recipes/ppo stage 2 (Map-RL, offline maps) from the stage-1 weights;
-   both PPO stages end with a deterministic evaluation on the training scene (ID) and the OOD
-   scene, next to a uniform random policy (``eval.json``);
-5. ``evaluate``: recipes/evaluate prints Table II and draws the bar chart.
+1. ``maps_train`` / ``maps_ood``: recipes/build_maps on the training scenes (decoder
+   pre-training, then the other scenes with it frozen) and on the OOD scenes;
+2. per seed ``s`` (``seed_<s>/``), each a recipes/ppo run ending with an ID / OOD evaluation:
 
-A finished stage leaves a marker with the key of its command (and of the stages before it); a
-rerun skips the stages whose key still matches, resumes an interrupted PPO stage from its newest
-checkpoint, and redoes (from scratch) a stage whose settings changed.
+   - ``stage1``: stage 1 (proprioception and task id, zero map token), ``ppo.stage1_frames``;
+   - ``map_offline``: Map-RL, stage 2 from that checkpoint over the offline maps,
+     ``ppo.stage2_frames`` more;
+   - ``no_map``: the same stage-1 run continued for those frames (the map-less policy at the
+     same budget);
+   - ``map_online``: the Map-RL policy evaluated with online mapping (Algorithm 1);
+   - ``displaced_offline`` / ``displaced_online``: both evaluated with the objects moved
+     away from where the offline maps show them (``displacement``);
+   - ``image_rl``: stage 1 reading the wrist camera's image every step, for
+     ``image_rl.frames`` frames;
 
-    python recipes/quickstart/quickstart.py
-    python recipes/quickstart/quickstart.py hydra.run.dir=outputs/qs2 ppo.stage1.frames=60000
+3. ``privileged``: stage 1 with the object poses in the state, the whole budget (one seed);
+4. the report: ``results.json``, ``tables.md`` (mean and 95 % confidence interval per cell) and
+   ``curves.png`` (SR and ER against frames), in the run dir and in ``report_dir``.
+
+``methods`` picks the stages. A finished stage leaves a marker with the key of its command (and
+of the stages it depends on); a rerun skips the stages whose key still matches, resumes an
+interrupted PPO stage from its newest checkpoint, and redoes a stage whose settings changed.
+
+    python recipes/quickstart/quickstart.py                       # the main job
+    python recipes/quickstart/quickstart.py --config-name rl_study  # the study (docs/results/rl)
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +53,32 @@ from sbp_rl.mapping.config import MAP_FILE
 
 ROOT = Path(__file__).resolve().parents[2]
 MARKER = ".quickstart_stage.json"
+METHODS = (
+    "privileged",
+    "no_map",
+    "map_offline",
+    "map_online",
+    "displaced",
+    "image_rl",
+)
+"""What ``methods`` may hold (``map_online`` and ``displaced`` need ``map_offline``)."""
+NAMES = {
+    "privileged": "Privileged state",
+    "no_map": "No map",
+    "map_offline": "Map-RL (offline)",
+    "map_online": "Map-RL (online)",
+    "displaced_offline": "Map-RL (offline), objects displaced",
+    "displaced_online": "Map-RL (online), objects displaced",
+    "image_rl": "Image-RL",
+    "random": "Random policy",
+}
+"""Row names of the report, by run (what each policy observes)."""
+PAPER_TABLE_II = {"Map-RL (offline)": (0.94, 0.95), "Map-RL (online)": (0.97, 1.00)}
+"""SR (ID, OOD) of the paper's Table II (its own tasks and budget), for reference."""
 
 
 class StageError(RuntimeError):
-    """A stage of the main job failed; the message names the stage, its log and its last lines."""
+    """A stage of the job failed; the message names the stage, its log and its last lines."""
 
 
 @dataclass(frozen=True)
@@ -49,12 +86,15 @@ class Stage:
     """One step of the job: a subprocess command, the folder it owns and the files it must leave.
 
     Attributes:
-        name (str): short name (``maps_train``, ``ppo_stage1`` ...), used in messages.
+        name (str): short name (``maps_train``, ``seed_0/stage1`` ...), used in messages.
         what (str): one line saying what it does.
         command (tuple[str, ...]): the command line (interpreter first).
         run_dir (Path): the folder the stage writes (its Hydra run dir).
         outputs (tuple[Path, ...]): files that must exist once the stage has finished.
         resumable (bool): an interrupted run continues in its folder instead of starting afresh.
+        after (tuple[str, ...]): names of the stages it reads the outputs of.
+        seed_checkpoint (Path | None): a checkpoint folder whose newest file is copied into
+            ``run_dir/checkpoints`` before a fresh start (a run that continues another).
     """
 
     name: str
@@ -63,6 +103,8 @@ class Stage:
     run_dir: Path
     outputs: tuple[Path, ...]
     resumable: bool = False
+    after: tuple[str, ...] = ()
+    seed_checkpoint: Path | None = None
 
     def key(self, upstream: str = "") -> str:
         """Digest of the command (interpreter left out) and of the stages it depends on."""
@@ -104,6 +146,22 @@ def recipe(name: str) -> str:
     return str(ROOT / "recipes" / name / f"{name}.py")
 
 
+def check_methods(cfg: DictConfig) -> list[str]:
+    """The configured ``methods``, checked: known names, and what each needs."""
+    methods = list(cfg.methods)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; known: {list(METHODS)}")
+    for needs_map in ("map_online", "displaced"):
+        if needs_map in methods and "map_offline" not in methods:
+            raise ValueError(
+                f"methods: {needs_map} evaluates the map_offline policy: add map_offline"
+            )
+    if not cfg.seeds:
+        raise ValueError("seeds: give at least one PPO seed")
+    return methods
+
+
 # --------------------------------------------------------------------------------------------- #
 # The stages
 # --------------------------------------------------------------------------------------------- #
@@ -112,13 +170,14 @@ def scene_ids(cfg: DictConfig) -> dict[str, list[int]]:
     every scene of the task's train and ood splits."""
     if cfg.scene_id is not None:
         return {"train": [int(cfg.scene_id)], "ood": [int(cfg.scene_id)]}
-    from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES
+    from sbp_rl.envs.tasks.scene_splits import task_splits
 
-    if cfg.task != "SequentialPickPlace-v1":
+    splits = task_splits(cfg.task)
+    if splits is None or not {"train", "ood"} <= set(splits):
         raise ValueError(
-            f"scene_id=null (every scene) is only known for SequentialPickPlace-v1, not {cfg.task}"
+            f"scene_id=null (every scene) needs a task with train and ood scenes, not {cfg.task}"
         )
-    return {split: list(range(TABLETOP_NUM_SCENES[split])) for split in ("train", "ood")}
+    return {split: list(splits[split]) for split in ("train", "ood")}
 
 
 def map_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
@@ -179,6 +238,7 @@ def map_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
         ),
         ood_dir,
         (ood_dir / "summary.json",),
+        after=("maps_train",),
     )
     return [train, ood]
 
@@ -193,22 +253,21 @@ def map_file_pattern(maps_dir: Path, scenes: dict[str, Sequence[int]]) -> str:
         if not (maps_dir / MAP_FILE.format(split=split, scene_id=i)).is_file()
     ]
     if missing:
-        raise StageError(f"maps: missing map files {missing}")
+        raise StageError(
+            f"maps: missing map files {missing[:5]}{' ...' if len(missing) > 5 else ''}"
+        )
     return MAP_FILE
 
 
-def ppo_stages(cfg: DictConfig, out: Path, python: str, map_file: str | None) -> list[Stage]:
-    """recipes/ppo stage 1 (no map), then stage 2 (offline maps) from the stage-1 checkpoints.
-
-    ``map_file`` is the map-file pattern (from :func:`map_file_pattern`; ``None`` while the maps
-    are not built yet, which only affects the stage-2 command).
-    """
+def _ppo_common(cfg: DictConfig, out: Path, seed: int) -> list[str]:
+    """The overrides every PPO run of the job shares (task, observation, PPO, evaluation)."""
     p, e = cfg.ppo, cfg.eval
     grid = [override(f"mapping.grid.{k}", _plain(v)) for k, v in cfg.maps.grid.items()]
-    common = [
-        override("seed", cfg.seed),
+    return [
+        override("seed", seed),
         override("env.env_id", cfg.task),
         override("env.obs_mode", "state_dict"),
+        override("env.control_mode", p.control_mode),
         override("env.split", "train"),
         *([override("+env.kwargs.scene_id", cfg.scene_id)] if cfg.scene_id is not None else []),
         override("env.max_episode_steps", p.max_episode_steps),
@@ -216,82 +275,183 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str, map_file: str | None) ->
         override("model.task_embedding.dim", p.task_embedding_dim),
         override("model.hidden_dim", p.hidden_dim),
         override("model.num_layers", p.num_layers),
+        override("model.init_scale", p.init_scale),
+        override("model.normalize_state", p.normalize_state),
+        override("model.map_token.dim", p.map_token.dim),
+        override("model.map_token.num_heads", p.map_token.num_heads),
+        override("model.map_token.gate_bias", p.map_token.gate_bias),
+        override("model.map_token.normalize", p.map_token.normalize),
+        override("model.map_token.centroids", p.map_token.centroids),
+        override("model.map_token.centroid_scale", p.map_token.centroid_scale),
+        override("model.map_token.queries", list(p.map_token.queries)),
         override("model.map_token.pointnet.hidden_dims", list(p.map_token.pointnet_hidden)),
         override("model.map_token.pointnet.out_dim", p.map_token.pointnet_out),
         override("optim.lr", p.lr),
         override("loss.gamma", p.gamma),
+        override("loss.ppo_epochs", p.ppo_epochs),
         override("loss.mini_batch_size", p.mini_batch_size),
         override("collector.backend", "multi"),
         override("collector.num_workers", p.num_workers),
         override("collector.frames_per_batch", p.frames_per_batch),
         override("eval.seeds", list(e.seeds)),
         override("eval.episodes_per_seed", e.episodes_per_seed),
+        override("eval.interval_frames", e.interval_frames),
         override("eval.random_baseline", e.random_baseline),
         override("eval.ood_split", "ood"),
         override("logger.progress_bar", False),
         override("checkpoint.resume", True),
+        override("mapping.map_dir", out / "maps"),
+        override("mapping.map_file", MAP_FILE),
+        override("mapping.decoder.path", out / "build_maps_train" / "decoder.pt"),
         *grid,
-        *p.overrides,
     ]
-    s1_dir, s2_dir = out / "ppo_stage1", out / "ppo_stage2"
-    stage1 = Stage(
-        "ppo_stage1",
-        f"PPO stage 1 (zero map token), {p.stage1.frames} frames, then ID/OOD evaluation",
-        (
-            python,
-            recipe("ppo"),
-            override("hydra.run.dir", s1_dir),
-            override("curriculum.stage", 1),
-            override("collector.total_frames", p.stage1.frames),
-            override("loss.ppo_epochs", p.stage1.ppo_epochs),
-            *common,
-            *p.stage1.overrides,
-        ),
-        s1_dir,
-        (s1_dir / "eval.json",),
-        resumable=True,
-    )
-    stage2 = Stage(
-        "ppo_stage2",
-        f"PPO stage 2 (Map-RL, offline maps), {p.stage2.frames} frames, then ID/OOD evaluation",
-        (
-            python,
-            recipe("ppo"),
-            override("hydra.run.dir", s2_dir),
-            override("curriculum.stage", 2),
-            override("curriculum.init_from", s1_dir / "checkpoints"),
-            override("mapping.mode", "offline"),
-            override("mapping.map_dir", out / "maps"),
-            override("mapping.map_file", map_file or MAP_FILE),
-            override("mapping.decoder.path", out / "build_maps_train" / "decoder.pt"),
-            override("collector.total_frames", p.stage2.frames),
-            override("loss.ppo_epochs", p.stage2.ppo_epochs),
-            *common,
-            *p.stage2.overrides,
-        ),
-        s2_dir,
-        (s2_dir / "eval.json",),
-        resumable=True,
-    )
-    return [stage1, stage2]
 
 
-def evaluate_stage(cfg: DictConfig, out: Path, python: str, runs: Sequence[Path]) -> Stage:
-    """recipes/evaluate on the PPO runs: the table, results.json and the bar chart."""
-    run_dir = out / "evaluate"
+def _ppo(
+    name: str,
+    what: str,
+    run_dir: Path,
+    args: Sequence[str],
+    python: str,
+    after: Sequence[str] = (),
+    seed_checkpoint: Path | None = None,
+) -> Stage:
+    """A recipes/ppo stage; every one reads the maps (and the decoder), so it follows them."""
     return Stage(
-        "evaluate",
-        "paper-style table and bar chart of the PPO runs",
-        (
-            python,
-            recipe("evaluate"),
-            override("hydra.run.dir", run_dir),
-            override("runs", [str(r) for r in runs]),
-            override("tasks", [cfg.task]),
-        ),
+        name,
+        what,
+        (python, recipe("ppo"), override("hydra.run.dir", run_dir), *args),
         run_dir,
-        (run_dir / "tables.md", run_dir / "results.json", run_dir / "bars.png"),
+        (run_dir / "eval.json",),
+        resumable=True,
+        after=("maps_ood", *after),
+        seed_checkpoint=seed_checkpoint,
     )
+
+
+def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
+    """The PPO runs and evaluations of ``methods``, per seed (see the module docstring)."""
+    methods = check_methods(cfg)
+    p = cfg.ppo
+    n1, n2 = p.stage1_frames, p.stage2_frames
+    stages: list[Stage] = []
+    if "privileged" in methods:
+        run_dir = out / "privileged"
+        args = [
+            *_ppo_common(cfg, out, cfg.seeds[0]),
+            override("model.state_keys", [*p.state_keys, *p.privileged_keys]),
+            override("curriculum.stage", 1),
+            override("collector.total_frames", n1 + n2),
+            *p.overrides,
+        ]
+        what = f"Privileged state (object poses in the state), {n1 + n2} frames"
+        stages.append(_ppo("privileged", what, run_dir, args, python))
+    for seed in cfg.seeds:
+        seed_dir = out / f"seed_{seed}"
+        common = _ppo_common(cfg, out, seed)
+        s1 = seed_dir / "stage1"
+        stage1 = f"seed_{seed}/stage1"
+        needs_stage1 = {"no_map", "map_offline"} & set(methods)
+        if needs_stage1:
+            args = [
+                *common,
+                override("curriculum.stage", 1),
+                override("collector.total_frames", n1),
+                *p.overrides,
+            ]
+            what = f"stage 1 (proprioception and task id), {n1} frames"
+            stages.append(_ppo(stage1, what, s1, args, python))
+        if "map_offline" in methods:
+            args = [
+                *common,
+                override("curriculum.stage", 2),
+                override("curriculum.init_from", s1 / "checkpoints"),
+                override("mapping.mode", "offline"),
+                override("collector.total_frames", n2),
+                *p.overrides,
+            ]
+            what = f"Map-RL (offline maps), stage 2 from stage 1, {n2} frames"
+            stages.append(
+                _ppo(
+                    f"seed_{seed}/map_offline",
+                    what,
+                    seed_dir / "map_offline",
+                    args,
+                    python,
+                    after=(stage1,),
+                )
+            )
+        if "no_map" in methods:
+            args = [
+                *common,
+                override("curriculum.stage", 1),
+                override("collector.total_frames", n1 + n2),
+                *p.overrides,
+            ]
+            what = f"No map: stage 1 continued to {n1 + n2} frames"
+            stages.append(
+                _ppo(
+                    f"seed_{seed}/no_map",
+                    what,
+                    seed_dir / "no_map",
+                    args,
+                    python,
+                    after=(stage1,),
+                    seed_checkpoint=s1 / "checkpoints",
+                )
+            )
+        checkpoint = seed_dir / "map_offline" / "checkpoints"
+        evals = []
+        if "map_online" in methods:
+            evals.append(("map_online", "online", []))
+        if "displaced" in methods:
+            moved = override("+env.kwargs.displacement", list(cfg.displacement))
+            evals += [
+                ("displaced_offline", "offline", [moved]),
+                ("displaced_online", "online", [moved]),
+            ]
+        for name, mode, extra in evals:
+            run_dir = seed_dir / name
+            online = (
+                [override("mapping.clear_free_space", cfg.online.clear_free_space)]
+                if mode == "online"
+                else []
+            )
+            args = [
+                override("eval.checkpoint", checkpoint),
+                override("mapping.mode", mode),
+                *online,
+                *extra,
+                override("eval.seeds", list(cfg.eval.seeds)),
+                override("eval.episodes_per_seed", cfg.eval.episodes_per_seed),
+                override("logger.progress_bar", False),
+            ]
+            what = f"{NAMES[name]}: the Map-RL policy evaluated"
+            stages.append(
+                _ppo(
+                    f"seed_{seed}/{name}",
+                    what,
+                    run_dir,
+                    args,
+                    python,
+                    after=(f"seed_{seed}/map_offline",),
+                )
+            )
+        if "image_rl" in methods:
+            i = cfg.image_rl
+            args = [
+                *common,
+                override("env.obs_mode", "rgb"),
+                override("env.camera_size", i.camera_size),
+                override("model.use_image", True),
+                override("curriculum.stage", 1),
+                override("collector.total_frames", i.frames),
+                override("eval.interval_frames", i.eval_interval_frames),
+                *p.overrides,
+            ]
+            what = f"Image-RL (the wrist camera every step), {i.frames} frames"
+            stages.append(_ppo(f"seed_{seed}/image_rl", what, seed_dir / "image_rl", args, python))
+    return stages
 
 
 # --------------------------------------------------------------------------------------------- #
@@ -325,6 +485,17 @@ def _write_marker(stage: Stage, key: str, done: bool, seconds: float | None = No
     atomic_write(stage.run_dir / MARKER, lambda tmp: Path(tmp).write_text(text))
 
 
+def _copy_newest_checkpoint(source: Path, run_dir: Path) -> None:
+    from sbp_rl.checkpoint import latest_checkpoint
+
+    newest = latest_checkpoint(source)
+    if newest is None:
+        raise StageError(f"no checkpoint in {source} to continue from")
+    target = run_dir / "checkpoints"
+    target.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(newest, target / newest.name)
+
+
 def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> float:
     """Run ``stage`` unless it is done with ``key``; return its seconds (0.0 when skipped).
 
@@ -337,9 +508,13 @@ def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> flo
     marker = read_marker(stage)
     if marker is not None and (marker.get("key") != key or not stage.resumable):
         shutil.rmtree(stage.run_dir)
+        marker = None
     stage.run_dir.mkdir(parents=True, exist_ok=True)
+    if marker is None and stage.seed_checkpoint is not None:
+        _copy_newest_checkpoint(stage.seed_checkpoint, stage.run_dir)
     _write_marker(stage, key, done=False)
     start = time.perf_counter()
+    log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as f:  # a resumed stage keeps the output of its interrupted run
         f.write(f"==== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(stage.command)}\n")
         f.flush()
@@ -356,20 +531,262 @@ def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> flo
     return seconds
 
 
-def summarize(eval_json: Path) -> dict[str, float]:
-    """ER / SR of the policy and of the random policy, ID and OOD, from one eval.json."""
-    data = json.loads(eval_json.read_text())
-    out = {}
-    for split in ("id", "ood"):
-        for who, prefix in (("policy", f"eval/{split}/"), ("random", f"eval/{split}/random/")):
-            for short, metric in (("ER", "reward"), ("SR", "success_once")):
-                if prefix + metric in data:
-                    out[f"{short} {split.upper()} {who}"] = float(data[prefix + metric])
-    return out
+# --------------------------------------------------------------------------------------------- #
+# The report
+# --------------------------------------------------------------------------------------------- #
+T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+"""Two-sided 95 % quantiles of Student's t by degrees of freedom (n - 1)."""
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and half-width of its 95 % confidence interval (Student's t; 0 for one value).
+
+    Examples:
+        >>> m, h = mean_ci([0.8, 0.9, 1.0])
+        >>> round(m, 3), round(h, 3)
+        (0.9, 0.248)
+    """
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, 0.0
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, T_95.get(n - 1, 1.96) * std / math.sqrt(n)
+
+
+@dataclass
+class MethodResult:
+    """Per-seed results of one method (the shape of ``results.json``'s entries)."""
+
+    seeds: list[int] = field(default_factory=list)
+    sr_id: list[float] = field(default_factory=list)
+    sr_ood: list[float] = field(default_factory=list)
+    er_id: list[float] = field(default_factory=list)
+    er_ood: list[float] = field(default_factory=list)
+
+    def add(self, seed: int, metrics: Mapping[str, float], sr: str, prefix: str = "") -> None:
+        self.seeds.append(int(seed))
+        for split in ("id", "ood"):
+            getattr(self, f"sr_{split}").append(float(metrics[f"eval/{split}/{prefix}{sr}"]))
+            getattr(self, f"er_{split}").append(float(metrics[f"eval/{split}/{prefix}reward"]))
+
+
+def collect_results(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, MethodResult]:
+    """Row name -> per-seed results, from each finished run's ``eval.json``; the random policy's
+    from the No-map runs (or any run that evaluated it)."""
+    sr = cfg.eval.sr_metric
+    results: dict[str, MethodResult] = {}
+    for stage in stages:
+        if not stage.name.startswith(("seed_", "privileged")) or stage.name.endswith("/stage1"):
+            continue
+        run = stage.name.rsplit("/", 1)[-1]
+        data = json.loads((stage.run_dir / "eval.json").read_text())
+        seed = cfg.seeds[0] if run == "privileged" else int(stage.name.split("/")[0][5:])
+        results.setdefault(NAMES[run], MethodResult()).add(seed, data, sr)
+        if f"eval/id/random/{sr}" in data and run == "no_map":
+            results.setdefault(NAMES["random"], MethodResult()).add(seed, data, sr, "random/")
+    order = [n for n in NAMES.values() if n in results]
+    return {n: results[n] for n in order}
+
+
+def results_json(
+    cfg: DictConfig, results: Mapping[str, MethodResult], wall_s: float, command: str
+) -> dict:
+    """The study's ``results.json``: task, frames, commit, command, wall time and per-method lists."""
+    return {
+        "task": cfg.task,
+        "frames": int(cfg.ppo.stage1_frames + cfg.ppo.stage2_frames),
+        "commit": _commit(),
+        "command": command,
+        "wall_s": round(float(wall_s), 1),
+        "methods": {name: vars(r) for name, r in results.items()},
+    }
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def format_table(results: Mapping[str, MethodResult], sr_metric: str) -> str:
+    """Markdown: SR (percent) and ER per method and split, mean ± 95 % CI half-width over seeds,
+    and the paper's Table II SR beside (its own tasks and budget)."""
+
+    def cell(values: Sequence[float], scale: float, digits: int) -> str:
+        m, h = mean_ci(values)
+        return f"{m * scale:.{digits}f}" + (f" ± {h * scale:.{digits}f}" if len(values) > 1 else "")
+
+    lines = [
+        "| Method | seeds | SR ID (%) | SR OOD (%) | ER ID | ER OOD | paper SR ID / OOD |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        paper = PAPER_TABLE_II.get(name)
+        ref = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "-"
+        lines.append(
+            f"| {name} | {len(r.seeds)} | {cell(r.sr_id, 100, 1)} | {cell(r.sr_ood, 100, 1)} | "
+            f"{cell(r.er_id, 1, 2)} | {cell(r.er_ood, 1, 2)} | {ref} |"
+        )
+    lines.append("")
+    lines.append(
+        f"SR: `{sr_metric}` (success on an episode's last step), ER: episode return of the normalised "
+        "dense reward; mean ± half-width of the 95 % confidence interval over seeds (Student's t)."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def read_curve(run_dir: Path, metric: str) -> list[tuple[int, float]]:
+    """``(frames, value)`` rows of a run's CSV log of ``metric`` (``eval/id/reward`` ...)."""
+    rows: list[tuple[int, float]] = []
+    for path in sorted(run_dir.glob(f"ppo_logging/*/scalars/{metric}.csv")):
+        for line in path.read_text().splitlines():
+            frames, value = line.split(",")[:2]
+            rows.append((int(float(frames)), float(value)))
+    return sorted(dict(rows).items())
+
+
+def curves(
+    cfg: DictConfig, out: Path, stages: Sequence[Stage]
+) -> dict[str, list[list[tuple[int, float]]]]:
+    """Per method and metric (``sr_id`` ...), one ``(frames, value)`` curve per seed. Map-RL's
+    curves continue its stage-1 run's (stage-2 frames are counted after the stage-1 ones)."""
+    sr = cfg.eval.sr_metric
+    metrics = {
+        "sr_id": f"eval/id/{sr}",
+        "sr_ood": f"eval/ood/{sr}",
+        "er_id": "eval/id/reward",
+        "er_ood": "eval/ood/reward",
+    }
+    out_curves: dict[str, list[list[tuple[int, float]]]] = {}
+    for stage in stages:
+        run = stage.name.rsplit("/", 1)[-1]
+        if run not in ("privileged", "no_map", "map_offline", "image_rl"):
+            continue
+        stage1 = stage.run_dir.parent / "stage1"
+        for key, metric in metrics.items():
+            points = read_curve(stage.run_dir, metric)
+            if run in ("no_map", "map_offline"):
+                head = read_curve(stage1, metric)
+                offset = 0 if run == "no_map" else int(cfg.ppo.stage1_frames)
+                points = head + [
+                    (f + offset, v) for f, v in points if f + offset > (head[-1][0] if head else -1)
+                ]
+            out_curves.setdefault(f"{NAMES[run]}|{key}", []).append(points)
+    return out_curves
+
+
+def plot_curves(data: Mapping[str, list[list[tuple[int, float]]]], path: Path) -> None:
+    """SR and ER (rows) on ID and OOD scenes (columns) against frames: the seeds' mean per
+    method, their range shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    panels = {"sr_id": (0, 0), "sr_ood": (0, 1), "er_id": (1, 0), "er_ood": (1, 1)}
+    methods = list(dict.fromkeys(k.split("|")[0] for k in data))
+    for i, method in enumerate(methods):
+        for key, (r, c) in panels.items():
+            seeds = [s for s in data.get(f"{method}|{key}", []) if s]
+            if not seeds:
+                continue
+            frames = sorted(set.intersection(*({f for f, _ in s} for s in seeds)))
+            if not frames:
+                continue
+            values = np.array([[dict(s)[f] for f in frames] for s in seeds])
+            scale = 100.0 if key.startswith("sr") else 1.0
+            ax = axes[r, c]
+            ax.plot(frames, values.mean(0) * scale, color=f"C{i}", label=method)
+            if len(seeds) > 1:
+                ax.fill_between(
+                    frames, values.min(0) * scale, values.max(0) * scale, color=f"C{i}", alpha=0.2
+                )
+    for key, (r, c) in panels.items():
+        ax = axes[r, c]
+        ax.set_title(
+            ("SR (%)" if key.startswith("sr") else "ER") + (" ID" if key.endswith("id") else " OOD")
+        )
+        ax.grid(alpha=0.3)
+        if r == 1:
+            ax.set_xlabel("frames")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(
+    cfg: DictConfig, out: Path, stages: Sequence[Stage], wall_s: float, command: str
+) -> str:
+    """``results.json``, ``tables.md`` and ``curves.png`` in ``out`` (and ``report_dir``); returns
+    the table."""
+    from sbp_rl._io import atomic_write
+
+    results = collect_results(cfg, out, stages)
+    table = format_table(results, cfg.eval.sr_metric)
+    data = results_json(cfg, results, wall_s, command)
+    targets = [out] + (
+        [Path(hydra.utils.to_absolute_path(cfg.report_dir))] if cfg.report_dir else []
+    )
+    for folder in targets:
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write(
+            folder / "results.json",
+            lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2) + "\n"),
+        )
+        atomic_write(folder / "tables.md", lambda tmp: Path(tmp).write_text(table))
+        plot_curves(curves(cfg, out, stages), folder / "curves.png")
+    return table
+
+
+# --------------------------------------------------------------------------------------------- #
+# The job
+# --------------------------------------------------------------------------------------------- #
+def run_all(
+    stages: Sequence[Stage],
+    out: Path,
+    base: Path,
+    keys: dict[str, str],
+    report: Callable[[str], None],
+) -> dict[str, float]:
+    """Run (or skip) every stage in order; each stage's key includes those of the stages it reads."""
+    timings: dict[str, float] = {}
+    for index, stage in enumerate(stages, 1):
+        upstream = "|".join(keys[name] for name in stage.after)
+        key = keys[stage.name] = stage.key(upstream)
+        log = out / "logs" / f"{stage.name.replace('/', '_')}.log"
+        head = f"[{index}/{len(stages)}] {stage.name}: {stage.what}"
+        if is_done(stage, key):
+            timings[stage.name] = float((read_marker(stage) or {}).get("seconds") or 0.0)
+            report(f"{head}: done already ({timings[stage.name]:.0f} s), skipped")
+        else:
+            report(f"{head} (log: {log})")
+            timings[stage.name] = run_stage(stage, key, log, cwd=base)
+            report(f"    {timings[stage.name]:.0f} s")
+    return timings
 
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
     from hydra.utils import get_original_cwd
 
     from sbp_rl._io import atomic_write
@@ -377,59 +794,37 @@ def main(cfg: DictConfig) -> None:
     out = Path.cwd()
     python = cfg.python or sys.executable
     base = Path(get_original_cwd())
-    timings: dict[str, float] = {}
-    skipped: list[str] = []
-    upstream = ""
+    check_methods(cfg)
+    keys: dict[str, str] = {}
 
-    def execute(stage: Stage, index: int, total: int) -> None:
-        nonlocal upstream
-        key = stage.key(upstream)
-        log = out / f"{stage.name}.log"
-        head = f"[{index}/{total}] {stage.name}: {stage.what}"
-        if is_done(stage, key):
-            timings[stage.name] = float((read_marker(stage) or {}).get("seconds") or 0.0)
-            skipped.append(stage.name)
-            print(f"{head}: done already ({timings[stage.name]:.0f} s), skipped", flush=True)
-        else:
-            print(f"{head} (log: {log})", flush=True)
-            timings[stage.name] = run_stage(stage, key, log, cwd=base)
-            print(f"    {timings[stage.name]:.0f} s", flush=True)
-        upstream = key
+    def say(line: str) -> None:
+        print(line, flush=True)
 
     maps = map_stages(cfg, out, python)
-    total = len(maps) + 3
-    for i, stage in enumerate(maps, 1):
-        execute(stage, i, total)
-    pattern = map_file_pattern(out / "maps", scene_ids(cfg))
-    stages = ppo_stages(cfg, out, python, pattern)
-    for i, stage in enumerate(stages, len(maps) + 1):
-        execute(stage, i, total)
-    report = evaluate_stage(cfg, out, python, [s.run_dir for s in stages])
-    execute(report, total, total)
+    timings = run_all(maps, out, base, keys, say)
+    map_file_pattern(out / "maps", scene_ids(cfg))
+    stages = ppo_stages(cfg, out, python)
+    timings |= run_all(stages, out, base, keys, say)
 
-    figures = summarize(stages[-1].outputs[0])
-    summary = {
-        "timings_s": timings,
-        "total_s": sum(timings.values()),
-        "skipped": skipped,
-        "map_rl": figures,
-    }
+    wall = sum(timings.values())
+    hydra_cfg = HydraConfig.get()
+    command = " ".join(
+        ["python recipes/quickstart/quickstart.py"]
+        + (
+            [f"--config-name {hydra_cfg.job.config_name}"]
+            if hydra_cfg.job.config_name != "config"
+            else []
+        )
+        + list(hydra_cfg.overrides.task)
+    )
+    table = write_report(cfg, out, stages, wall, command)
+    summary = {"timings_s": timings, "total_s": wall}
     atomic_write(out / "quickstart.json", lambda tmp: Path(tmp).write_text(json.dumps(summary)))
     print()
-    print((report.run_dir / "tables.md").read_text())
+    print(table)
+    print(f"compute: {wall / 60:.1f} min over {len(timings)} stages")
     print(
-        "time per stage: "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
-        + (f" (skipped this time: {', '.join(skipped)})" if skipped else "")
-    )
-    er = {k: v for k, v in figures.items() if k.startswith("ER")}
-    print("Map-RL vs random policy: " + ", ".join(f"{k} {v:.2f}" for k, v in er.items()))
-    print(
-        f"run dir: {out}\n"
-        f"  table: {report.run_dir / 'tables.md'}  results: {report.run_dir / 'results.json'}\n"
-        f"  bar chart: {report.run_dir / 'bars.png'}\n"
-        f"  map pictures: {out / 'build_maps_train' / 'figures'}, {out / 'build_maps_ood' / 'figures'}\n"
-        f"  PPO logs (CSV) and checkpoints: {stages[0].run_dir}, {stages[1].run_dir}"
+        f"run dir: {out}\n  table: {out / 'tables.md'}  results: {out / 'results.json'}  curves: {out / 'curves.png'}"
     )
 
 

@@ -9,7 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "recipes"
@@ -34,36 +36,81 @@ def config(*overrides: str):
 
 
 def all_stages(cfg, out: Path):
-    maps = Q.map_stages(cfg, out, "python")
-    ppo = Q.ppo_stages(cfg, out, "python", "{split}/scene_{scene_id:03d}.pt")
-    return [*maps, *ppo, Q.evaluate_stage(cfg, out, "python", [s.run_dir for s in ppo])]
+    return [*Q.map_stages(cfg, out, "python"), *Q.ppo_stages(cfg, out, "python")]
+
+
+def compose_stage(stage):
+    script = Path(stage.command[1])
+    assert script.is_file(), script
+    overrides = [o for o in stage.command[2:] if not o.startswith("hydra.")]
+    with initialize_config_dir(str(script.parent), version_base="1.3"):
+        return compose("config", overrides=overrides)  # an unknown key would raise here
 
 
 def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
     stages = all_stages(config(), tmp_path)
-    assert [s.name for s in stages] == [
+    names = [s.name for s in stages]
+    assert names == [
         "maps_train",
         "maps_ood",
-        "ppo_stage1",
-        "ppo_stage2",
-        "evaluate",
+        "seed_0/stage1",
+        "seed_0/map_offline",
+        "seed_0/no_map",
     ]
     for stage in stages:
-        script = Path(stage.command[1])
-        assert script.is_file(), script
-        overrides = [o for o in stage.command[2:] if not o.startswith("hydra.")]
-        with initialize_config_dir(str(script.parent), version_base="1.3"):
-            cfg = compose("config", overrides=overrides)  # an unknown key would raise here
+        cfg = compose_stage(stage)
         assert all(Path(p).is_relative_to(tmp_path) for p in stage.outputs)
-        if stage.name == "ppo_stage2":
-            assert cfg.mapping.map_file == "{split}/scene_{scene_id:03d}.pt"
+        if stage.name == "seed_0/map_offline":
+            assert cfg.mapping.mode == "offline" and cfg.curriculum.stage == 2
             assert cfg.mapping.map_dir == str(tmp_path / "maps")
             assert list(cfg.mapping.grid.resolutions) == [0.2, 0.1]
-            assert cfg.curriculum.init_from == str(tmp_path / "ppo_stage1" / "checkpoints")
-            assert cfg.env.kwargs.scene_id == 0 and cfg.eval.random_baseline
+            assert cfg.curriculum.init_from == str(tmp_path / "seed_0" / "stage1" / "checkpoints")
+            assert cfg.env.env_id == "TabletopReach-v1" and cfg.eval.random_baseline
+            assert stage.after == ("maps_ood", "seed_0/stage1")
+        if stage.name == "seed_0/no_map":  # stage 1 continued from its newest checkpoint
+            assert stage.seed_checkpoint == tmp_path / "seed_0" / "stage1" / "checkpoints"
+            assert cfg.collector.total_frames == 70_000 and cfg.checkpoint.resume
         if stage.name == "maps_ood":
             assert cfg.decoder.load == str(tmp_path / "build_maps_train" / "decoder.pt")
-            assert list(cfg.scenes.new_ids) == [0] and cfg.env.split == "ood"
+            assert list(cfg.scenes.new_ids) == list(range(20)) and cfg.env.split == "ood"
+
+
+def test_the_study_runs_every_method_per_seed_with_the_same_ppo(tmp_path):
+    with initialize_config_dir(str(RECIPES / "quickstart"), version_base="1.3"):
+        cfg = compose("rl_study")
+    stages = all_stages(cfg, tmp_path)
+    per_seed = [s.name.split("/", 1)[1] for s in stages if s.name.startswith("seed_1/")]
+    assert per_seed == [
+        "stage1",
+        "map_offline",
+        "no_map",
+        "map_online",
+        "displaced_offline",
+        "displaced_online",
+        "image_rl",
+    ]
+    assert [s.name for s in stages].count("privileged") == 1
+    ppo = stages[2:]
+    trained = {s.name: compose_stage(s) for s in ppo if "eval.checkpoint" not in str(s.command)}
+    shared = ("optim", "loss", "env.control_mode", "model.hidden_dim", "model.num_layers")
+    first = next(iter(trained.values()))
+    for cfg_run in trained.values():
+        for key in shared:
+            assert OmegaConf.select(cfg_run, key) == OmegaConf.select(first, key), key
+    assert "extra/red_cube_pose" in trained["privileged"].model.state_keys
+    assert "extra/red_cube_pose" not in trained["seed_1/no_map"].model.state_keys
+    assert trained["seed_1/image_rl"].model.use_image
+    online = next(s for s in stages if s.name == "seed_2/displaced_online")
+    assert "+env.kwargs.displacement=[0.05,0.15]" in online.command
+    assert "mapping.mode=online" in online.command
+    assert online.after == ("maps_ood", "seed_2/map_offline")
+
+
+def test_methods_are_checked(tmp_path):
+    with pytest.raises(ValueError, match="unknown \\['mapless'\\]"):
+        Q.ppo_stages(config("methods=[mapless]"), tmp_path, "python")
+    with pytest.raises(ValueError, match="map_online evaluates the map_offline policy"):
+        Q.ppo_stages(config("methods=[no_map,map_online]"), tmp_path, "python")
 
 
 def test_scene_must_be_mapped(tmp_path):
@@ -71,24 +118,10 @@ def test_scene_must_be_mapped(tmp_path):
         Q.map_stages(config("scene_id=5"), tmp_path, "python")
 
 
-def test_every_scene_variant(tmp_path):
-    cfg = config("scene_id=null", "maps.pretrain_ids=[0,1]")
-    assert Q.scene_ids(cfg) == {"train": list(range(100)), "ood": list(range(20))}
-    train, ood = Q.map_stages(cfg, tmp_path, "python")
-    assert f"scenes.new_ids=[{','.join(map(str, range(2, 100)))}]" in train.command
-    assert f"scenes.new_ids=[{','.join(map(str, range(20)))}]" in ood.command
-    stage1, _ = Q.ppo_stages(cfg, tmp_path, "python", None)
-    assert not any("scene_id" in o for o in stage1.command)
-
-
-def test_user_overrides_come_last_and_per_stage(tmp_path):
-    cfg = config(
-        "ppo.overrides=['collector.backend=single']", "ppo.stage2.overrides=['mapping.mode=online']"
-    )
-    stage1, stage2 = Q.ppo_stages(cfg, tmp_path, "python", None)
-    assert stage1.command[-1] == "collector.backend=single"
-    assert "mapping.mode=online" not in stage1.command
-    assert stage2.command[-2:] == ("collector.backend=single", "mapping.mode=online")
+def test_user_overrides_come_last(tmp_path):
+    cfg = config("ppo.overrides=['collector.backend=single']")
+    for stage in Q.ppo_stages(cfg, tmp_path, "python"):
+        assert stage.command[-1] == "collector.backend=single"
 
 
 def test_map_files_are_found_or_named(tmp_path):
@@ -148,14 +181,50 @@ def test_failing_stage_is_named_with_its_log(tmp_path):
         Q.run_stage(quiet, quiet.key(), log)
 
 
-def test_summary_reads_policy_and_random_figures(tmp_path):
-    path = tmp_path / "eval.json"
-    data = {"eval/id/reward": 5.0, "eval/id/success_once": 0.1, "eval/id/random/reward": 1.0}
-    path.write_text(json.dumps({**data, "eval/id/random/success_once": 0.0}))
-    figures = Q.summarize(path)
-    assert figures == {
-        "ER ID policy": 5.0,
-        "SR ID policy": 0.1,
-        "ER ID random": 1.0,
-        "SR ID random": 0.0,
-    }
+def test_a_continued_run_starts_from_the_newest_checkpoint_of_the_one_it_continues(tmp_path):
+    source = tmp_path / "stage1" / "checkpoints"
+    source.mkdir(parents=True)
+    for i in (1, 2):
+        torch.save({"iteration": i}, source / f"checkpoint_{i:09d}.pt")
+    stage = fake_stage(tmp_path, "p.write_text('x')")
+    stage = Q.Stage(**{**vars(stage), "seed_checkpoint": source})
+    Q.run_stage(stage, stage.key(), tmp_path / "fake.log")
+    assert [p.name for p in (stage.run_dir / "checkpoints").iterdir()] == [
+        "checkpoint_000000002.pt"
+    ]
+
+
+def write_eval(path: Path, sr: float, er: float, random: bool = False) -> None:
+    data = {}
+    for split in ("id", "ood"):
+        data |= {f"eval/{split}/success_at_end": sr, f"eval/{split}/reward": er}
+        if random:
+            data |= {f"eval/{split}/random/success_at_end": 0.0, f"eval/{split}/random/reward": 1.0}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data))
+
+
+def test_report_has_the_results_shape_tables_and_curves(tmp_path):
+    cfg = config("seeds=[0,1]", "methods=[no_map,map_offline]", f"report_dir={tmp_path / 'docs'}")
+    out = tmp_path / "run"
+    stages = Q.ppo_stages(cfg, out, "python")
+    for seed in (0, 1):
+        write_eval(out / f"seed_{seed}" / "no_map" / "eval.json", 0.1 * seed, 2.0, random=True)
+        write_eval(out / f"seed_{seed}" / "map_offline" / "eval.json", 0.6 + 0.2 * seed, 9.0)
+        for run, frames in (("stage1", (10000, 20000)), ("map_offline", (10000,))):
+            log = out / f"seed_{seed}" / run / "ppo_logging" / "x" / "scalars" / "eval" / "id"
+            log.mkdir(parents=True)
+            (log / "reward.csv").write_text("".join(f"{f},{f / 1e4}\n" for f in frames))
+    table = Q.write_report(cfg, out, stages, 12.5, "python recipes/quickstart/quickstart.py")
+    data = json.loads((tmp_path / "docs" / "results.json").read_text())
+    assert set(data) == {"task", "frames", "commit", "command", "wall_s", "methods"}
+    assert data["task"] == "TabletopReach-v1" and data["frames"] == 70_000
+    assert list(data["methods"]) == ["No map", "Map-RL (offline)", "Random policy"]
+    for entry in data["methods"].values():
+        assert set(entry) == {"seeds", "sr_id", "sr_ood", "er_id", "er_ood"}
+        assert entry["seeds"] == [0, 1]
+    assert data["methods"]["Map-RL (offline)"]["sr_ood"] == [0.6, 0.8]
+    assert "| Map-RL (offline) | 2 | 70.0 ± 127.1 |" in table  # t(1) = 12.706: 12.706 * 0.1
+    assert (tmp_path / "docs" / "curves.png").stat().st_size > 0
+    curves = Q.curves(cfg, out, stages)["Map-RL (offline)|er_id"][0]
+    assert curves == [(10000, 1.0), (20000, 2.0), (40000, 1.0)]  # stage 2 after the 30k of stage 1
