@@ -1,7 +1,8 @@
 """Atomic, resumable training checkpoints: one ``torch.save`` dict per file, plus RNG states.
 
-A checkpoint is a plain dict (model and optimiser state dicts, counters, RNG states, anything
-picklable by ``torch.save``) wrapped with a format tag and version. :func:`save_checkpoint`
+A checkpoint is a plain dict (model and optimiser state dicts, counters, RNG states as tensors,
+plain Python values) wrapped with a format tag and version, read back with
+``weights_only=True`` so that no file can run code when it is loaded. :func:`save_checkpoint`
 writes it to a temporary file in the target folder and renames it into place with
 :func:`os.replace`, so a reader (or a resumed run after a crash) sees either the previous file or
 the complete new one, never a torn write. Files are named ``<prefix>_<step>.pt`` so that
@@ -56,9 +57,17 @@ def rng_state() -> dict[str, Any]:
         >>> torch.equal(a, torch.rand(2))
         True
     """
+    name, keys, pos, has_gauss, cached = np.random.get_state()
     state: dict[str, Any] = {
         "python": random.getstate(),
-        "numpy": np.random.get_state(),
+        # as a tensor and plain values: a checkpoint then loads with weights_only=True
+        "numpy": {
+            "bit_generator": str(name),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
         "torch": torch.get_rng_state(),
     }
     if torch.cuda.is_available():
@@ -76,7 +85,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
     if missing:
         raise KeyError(f"rng state lacks {missing}; expected a dict from rng_state()")
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    n = state["numpy"]
+    keys = n["keys"].numpy().astype(np.uint32)
+    np.random.set_state((n["bit_generator"], keys, n["pos"], n["has_gauss"], n["cached_gaussian"]))
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -156,8 +167,9 @@ def load_checkpoint(
 ) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` and return its ``state`` dict.
 
-    The file is trusted (it holds pickled optimiser and RNG states), so it is read with
-    ``weights_only=False``: load only checkpoints you wrote.
+    The file is read with ``weights_only=True``: tensors, plain Python values and containers
+    only, so a crafted file cannot run code. Checkpoints written before the RNG states were
+    stored that way (a pickled NumPy array) are refused with that reason.
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -173,6 +185,6 @@ def load_checkpoint(
         error=CheckpointError,
         what="checkpoint",
         map_location=map_location,
-        weights_only=False,
+        weights_only=True,
     )
     return payload["state"]
