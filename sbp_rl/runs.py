@@ -298,7 +298,9 @@ def make_logger(
         prefix (str): the experiment name's prefix (``"PPO"``, ``"BC"``).
         run_name (str): the rest of the experiment name (a unique suffix is added).
         logger_name (str): the logger's folder in the run dir (``"ppo_logging"``).
-        state (Mapping, optional): a logger's ``state_dict()``, to resume it. Defaults to ``None``.
+        state (Mapping, optional): a logger's ``state_dict()``, to resume it (its name and
+            counters; the folder is always ``logger_name`` in the current directory). Defaults
+            to ``None``.
 
     Examples:
         >>> cfg = OmegaConf.create({"logger": {"backend": ""}})
@@ -309,6 +311,10 @@ def make_logger(
 
     if not cfg.logger.backend:
         return None
+    if state is not None and state.get("log_dir") is not None:
+        # this run's own folder: a run that continues another from a copied checkpoint (or a
+        # moved run dir) logs beside its checkpoints, not into the folder the state was saved in
+        state = {**state, "log_dir": os.path.abspath(logger_name)}
     wandb_kwargs = {
         "offline": OmegaConf.select(cfg, "logger.offline"),
         "project": OmegaConf.select(cfg, "logger.project"),

@@ -102,6 +102,26 @@ def test_make_logger_csv_and_none(tmp_path, monkeypatch):
     assert (exp / "scalars" / "train/loss.csv").read_text().split() == ["3,1.5"]
 
 
+def test_a_resumed_logger_writes_in_the_current_run_dir(tmp_path, monkeypatch):
+    """A run that continues another from a copied checkpoint logs beside its own checkpoints,
+    under the same experiment name, not into the folder the logger state was saved in."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    first.mkdir()
+    second.mkdir()
+    monkeypatch.chdir(first)
+    logger = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging")
+    logger.log_scalar("train/loss", 1.0, step=1)
+    state = logger.state_dict()
+    monkeypatch.chdir(second)
+    resumed = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging", state)
+    resumed.log_scalar("train/loss", 2.0, step=2)
+    (exp,) = (second / "ppo_logging").iterdir()
+    assert exp.name == state["exp_name"]
+    assert (exp / "scalars" / "train/loss.csv").read_text().split() == ["2,2.0"]
+    (old,) = (first / "ppo_logging").iterdir()
+    assert (old / "scalars" / "train/loss.csv").read_text().split() == ["1,1.0"]
+
+
 def test_make_logger_wandb_runs_offline(tmp_path, monkeypatch):
     pytest.importorskip("wandb")
     monkeypatch.chdir(tmp_path)
