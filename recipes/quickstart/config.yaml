@@ -17,6 +17,7 @@ task: TabletopReach-v1         # the task (it has train / ood scene splits)
 scene_id: null                 # null: every scene of each split (the policy must find the objects
                                # from the map); N: train scene N and ood scene N only
 report_dir: null               # also copy results.json, tables.md and curves.png here
+report_only: false             # write the report from the stages that have finished, run nothing
 
 maps:                          # recipes/build_maps, once per split (the OOD maps reuse the decoder)
   pretrain_ids: [0, 1, 2]      # training scenes fitted jointly with the shared decoder (the other
@@ -47,7 +48,8 @@ ppo:                           # recipes/ppo, the same for every method
   hidden_dim: 256              # actor and critic width
   num_layers: 3                # actor and critic hidden layers
   init_scale: 0.5              # the action distribution's initial scale (before the tanh)
-  lr: 3.0e-4                   # Adam learning rate
+  lr: 1.0e-3                   # Adam learning rate (3e-4 left the privileged reference at SR 0.45 / 0.35
+                               # after 40,000 frames, 1e-3 reached 0.85 / 0.75)
   gamma: 0.9                   # discount
   frames_per_batch: 2000       # frames per PPO iteration (100 episodes)
   mini_batch_size: 250         # frames per gradient step
@@ -69,7 +71,8 @@ ppo:                           # recipes/ppo, the same for every method
   overrides: []                # more ppo overrides for every run, e.g. ['loss.entropy_coeff=0.01']
 
 image_rl:                      # Image-RL: the wrist camera every step (about 35 ms a frame on CPU)
-  frames: 10000                # frames of the run (rendering: about the wall-clock time of Map-RL)
+  seeds: [0]                   # the seeds it runs for (of seeds): rendering makes it the costliest run
+  frames: 10000                # frames of the run (rendering: a third of Map-RL's wall-clock time)
   camera_size: 64              # camera width = height (pixels)
   eval_interval_frames: 10000  # evaluations during the run
 

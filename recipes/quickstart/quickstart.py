@@ -437,7 +437,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                     after=(f"seed_{seed}/map_offline",),
                 )
             )
-        if "image_rl" in methods:
+        if "image_rl" in methods and seed in cfg.image_rl.seeds:
             i = cfg.image_rl
             args = [
                 *common,
@@ -572,12 +572,14 @@ class MethodResult:
 
 
 def collect_results(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, MethodResult]:
-    """Row name -> per-seed results, from each finished run's ``eval.json``; the random policy's
-    from the No-map runs (or any run that evaluated it)."""
+    """Row name -> per-seed results, from the ``eval.json`` of each run that has one (the others
+    are left out); the random policy's from the No-map runs."""
     sr = cfg.eval.sr_metric
     results: dict[str, MethodResult] = {}
     for stage in stages:
         if not stage.name.startswith(("seed_", "privileged")) or stage.name.endswith("/stage1"):
+            continue
+        if not _outputs_exist(stage):  # not run (yet): report_only over a partial run
             continue
         run = stage.name.rsplit("/", 1)[-1]
         data = json.loads((stage.run_dir / "eval.json").read_text())
@@ -679,14 +681,14 @@ def curves(
         if run not in ("privileged", "no_map", "map_offline", "image_rl"):
             continue
         stage1 = stage.run_dir.parent / "stage1"
+        n1 = int(cfg.ppo.stage1_frames)
         for key, metric in metrics.items():
             points = read_curve(stage.run_dir, metric)
-            if run in ("no_map", "map_offline"):
-                head = read_curve(stage1, metric)
-                offset = 0 if run == "no_map" else int(cfg.ppo.stage1_frames)
-                points = head + [
-                    (f + offset, v) for f, v in points if f + offset > (head[-1][0] if head else -1)
-                ]
+            if run == "map_offline":  # stage 2 counts its frames from 0: after stage 1's
+                head = [(f, v) for f, v in read_curve(stage1, metric) if f <= n1]
+                points = head + [(f + n1, v) for f, v in points]
+            elif run == "no_map":  # stage 1's run continued; where its logs went, both folders
+                points = sorted(dict(read_curve(stage1, metric) + points).items())
             out_curves.setdefault(f"{NAMES[run]}|{key}", []).append(points)
     return out_curves
 
@@ -784,6 +786,16 @@ def run_all(
     return timings
 
 
+def finished_timings(stages: Sequence[Stage]) -> dict[str, float]:
+    """Seconds of each stage that has finished (its marker says done), from its marker."""
+    out = {}
+    for stage in stages:
+        marker = read_marker(stage)
+        if marker and marker.get("done") and _outputs_exist(stage):
+            out[stage.name] = float(marker.get("seconds") or 0.0)
+    return out
+
+
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
@@ -801,10 +813,13 @@ def main(cfg: DictConfig) -> None:
         print(line, flush=True)
 
     maps = map_stages(cfg, out, python)
-    timings = run_all(maps, out, base, keys, say)
-    map_file_pattern(out / "maps", scene_ids(cfg))
     stages = ppo_stages(cfg, out, python)
-    timings |= run_all(stages, out, base, keys, say)
+    if cfg.report_only:  # the report of the stages that have finished, nothing run
+        timings = finished_timings([*maps, *stages])
+    else:
+        timings = run_all(maps, out, base, keys, say)
+        map_file_pattern(out / "maps", scene_ids(cfg))
+        timings |= run_all(stages, out, base, keys, say)
 
     wall = sum(timings.values())
     hydra_cfg = HydraConfig.get()

@@ -265,6 +265,82 @@ def test_ray_backend_two_workers(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+def test_stage2_offline_reads_scene_tokens_from_its_bank_and_evaluates_online(stage1, tmp_path):
+    """Offline maps stay out of the env and the batch (the policy's bank encodes each scene once);
+    the same stage-2 checkpoint evaluates with online mapping and displaced objects, and only
+    evaluation conditions may change in an evaluation-only run."""
+    maps = tmp_path / "maps"
+    write_maps(tiny_cfg(), maps)
+    run_dir = tmp_path / "offline"
+    overrides = [
+        "curriculum.stage=2",
+        f"curriculum.init_from={stage1 / 'checkpoints'}",
+        "mapping.mode=offline",
+        f"mapping.map_dir={maps}",
+        "model.map_token.gate_bias=0",
+        "model.map_token.normalize=true",
+        "model.map_token.centroids=2",
+        "model.map_token.queries=[red cube]",
+        "collector.backend=multi",
+        "collector.total_frames=40",
+        *EVAL,
+    ]
+    run_recipe(run_dir, *overrides)
+    result = json.loads((run_dir / "eval.json").read_text())
+    assert result["method"] == "Map-RL (offline)"
+    gate = float(csv_rows(run_dir, "train/map_gate")[0].split(",")[1])
+    assert abs(gate - 0.5) < 0.05  # this run's gate_bias, not the stage-1 checkpoint's
+    assert float(csv_rows(run_dir, "train/map_token_effect")[0].split(",")[1]) > 0.0
+    assert not list(run_dir.glob("ppo_logging/*/scalars/train/map_observed.csv"))  # no latents
+    online = tmp_path / "online"
+    run_recipe(
+        online,
+        f"eval.checkpoint={run_dir / 'checkpoints'}",
+        "mapping.mode=online",
+        "+env.kwargs.robot_init_qpos_noise=0.0",
+        *EVAL[1:],
+        tiny=False,
+    )
+    assert json.loads((online / "eval.json").read_text())["method"] == "Map-RL (online)"
+    proc = run_recipe(
+        tmp_path / "refused",
+        f"eval.checkpoint={run_dir / 'checkpoints'}",
+        "model.hidden_dim=8",
+        tiny=False,
+        check=False,
+    )
+    assert proc.returncode != 0 and "model.hidden_dim=8" in proc.stderr
+
+
+def test_bank_tokens_give_the_actions_of_the_maps_themselves(stage1, tmp_path):
+    """The per-scene token cache of collection (no gradients) gives the same actions as encoding
+    each sample's own map."""
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    utils = load_utils()
+    maps = tmp_path / "maps"
+    write_maps(tiny_cfg(), maps)
+    offline = ["curriculum.stage=2", "mapping.mode=offline", f"mapping.map_dir={maps}"]
+    cfg = tiny_cfg(*offline, "eval.at_end=true")
+    env = utils.env_factory(cfg, "train")()
+    try:
+        parts, actor, _ = utils.make_ppo_models(cfg, env, torch.device("cpu"))
+        utils.load_stage1(parts, latest_checkpoint(stage1 / "checkpoints"))
+        td = env.reset()
+        bank = parts["map_token"]
+        latent, coords, mask = bank.lookup(td["extra", "scene_id"].reshape(1))
+        own = td.clone().set(("map", "latent"), latent[0]).set(("map", "coords"), coords[0])
+        own.set(("map", "mask"), mask[0])
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            cached = [actor(td.clone())["action"] for _ in range(2)]
+            direct = actor(own)["action"]
+        assert bank._tokens  # the scene's token was cached
+        torch.testing.assert_close(cached[0], cached[1])
+        torch.testing.assert_close(cached[1], direct)
+    finally:
+        env.close()
+
+
 def test_stage1_weights_load_into_stage2(stage1, tmp_path):
     utils = load_utils()
     cfg = tiny_cfg("curriculum.stage=2", "mapping.mode=online")

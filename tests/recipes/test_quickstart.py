@@ -79,7 +79,7 @@ def test_the_study_runs_every_method_per_seed_with_the_same_ppo(tmp_path):
     with initialize_config_dir(str(RECIPES / "quickstart"), version_base="1.3"):
         cfg = compose("rl_study")
     stages = all_stages(cfg, tmp_path)
-    per_seed = [s.name.split("/", 1)[1] for s in stages if s.name.startswith("seed_1/")]
+    per_seed = [s.name.split("/", 1)[1] for s in stages if s.name.startswith("seed_0/")]
     assert per_seed == [
         "stage1",
         "map_offline",
@@ -89,6 +89,7 @@ def test_the_study_runs_every_method_per_seed_with_the_same_ppo(tmp_path):
         "displaced_online",
         "image_rl",
     ]
+    assert not any(s.name.startswith("seed_1/image_rl") for s in stages)  # image_rl.seeds
     assert [s.name for s in stages].count("privileged") == 1
     ppo = stages[2:]
     trained = {s.name: compose_stage(s) for s in ppo if "eval.checkpoint" not in str(s.command)}
@@ -99,7 +100,7 @@ def test_the_study_runs_every_method_per_seed_with_the_same_ppo(tmp_path):
             assert OmegaConf.select(cfg_run, key) == OmegaConf.select(first, key), key
     assert "extra/red_cube_pose" in trained["privileged"].model.state_keys
     assert "extra/red_cube_pose" not in trained["seed_1/no_map"].model.state_keys
-    assert trained["seed_1/image_rl"].model.use_image
+    assert trained["seed_0/image_rl"].model.use_image
     online = next(s for s in stages if s.name == "seed_2/displaced_online")
     assert "+env.kwargs.displacement=[0.05,0.15]" in online.command
     assert "mapping.mode=online" in online.command
