@@ -24,7 +24,7 @@ def make(**kwargs):
     )
 
 
-def scripted_episode(env, seed: int, gain: float = 3.0):
+def scripted_episode(env, seed: int, gain: float = 0.3):
     """A controller that knows the goal: rewards, successes and terminations of one episode."""
     obs, _ = env.reset(seed=seed)
     rewards, successes, terminated = [], [], []

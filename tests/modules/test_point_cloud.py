@@ -67,7 +67,10 @@ def test_far_and_bounds_drop_points_and_gradients_reach_the_mlp():
     _, valid = enc.point_cloud(depth, k, pose)
     kept = depth[:, ::2, ::2, 0].flatten(1) <= 600
     assert torch.equal(valid, kept)
-    enc(depth, k, pose, rgb).sum().backward()
+    token = enc(depth, k, pose, rgb)
+    # a random projection: the plain sum of a LayerNorm'd token has no gradient at all
+    weights = torch.randn(token.shape, generator=torch.Generator().manual_seed(1))
+    (token * weights).sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.parameters())
 
 

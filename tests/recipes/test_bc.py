@@ -265,7 +265,7 @@ def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
             for _ in range(2):
                 cached = bank(TensorDict({"extra": {"scene_id": scenes}}, [3]))["map_token"]
                 torch.testing.assert_close(cached, tokens)
-        assert sorted(bank._tokens) == [0, 1]
+        assert sorted(i for _, i in bank._tokens) == [0, 1]
         bank.train()
         assert not bank._tokens
     with pytest.raises(KeyError, match=r"no map for scene ids \[500\]"):

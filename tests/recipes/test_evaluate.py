@@ -87,6 +87,8 @@ def test_layout_rows_columns_and_missing_cells(tmp_path):
     ]
     assert list(rl)[1:] == [
         "---",
+        "Privileged state",
+        "No map",
         "Image-RL",
         "Map-RL (offline)",
         "Map-RL (online)",
@@ -312,9 +314,9 @@ def test_run_without_eval_json_is_evaluated_by_its_recipe(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]
     (run,) = json.loads((out / "results.json").read_text())["runs"]
-    assert run["reevaluated"] and run["method"] == "Image-RL" and run["task"] == TASK_A
+    assert run["reevaluated"] and run["method"] == "No map" and run["task"] == TASK_A
     assert run["eval_json"] == str(out / "reevaluated" / "00_ppo_run" / "eval.json")
     assert run["metrics"]["eval/id/episodes"] == 1
     assert "eval/id/random/reward" in run["metrics"] and "eval/ood/reward" not in run["metrics"]
     rl = table_rows((out / "tables.md").read_text(), "Table II: reinforcement learning")
-    assert rl["Image-RL"][1] == "-" and rl["Image-RL"][2] != "-"
+    assert rl["No map"][1] == "-" and rl["No map"][2] != "-"  # proprioception only: not Image-RL
