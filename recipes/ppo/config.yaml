@@ -84,6 +84,7 @@ model:
                                # of dim): where the map's embeddings match a learnt query, in units of
                                # the grid's half extent from its centre; 0: the paper's token
     centroid_scale: 10.0       # initial softmax scale of those heads (over cosine similarities)
+    learn_queries: true        # train those heads' queries and scale; false: fixed where they started
     queries: []                # names whose oracle text embeddings start the first heads' queries (the
                                # map queried with the task's words); the other heads start at clusters
                                # of the training maps' embeddings

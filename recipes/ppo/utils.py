@@ -79,6 +79,7 @@ ADDED_KEYS = {
     "model.map_token.centroids": 0,
     "model.map_token.centroid_scale": 10.0,
     "model.map_token.queries": [],
+    "model.map_token.learn_queries": True,
 }
 """Keys newer than some checkpoints, with the value those runs had in effect."""
 

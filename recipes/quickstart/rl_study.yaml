@@ -9,8 +9,6 @@ defaults:
   - _self_
 
 seeds: [0, 1, 2]
-ppo:
-  stage2_frames: 70000         # 100,000 frames in all per method
 methods: [privileged, no_map, map_offline, map_online, displaced, image_rl]
 report_dir: docs/results/rl    # results.json, tables.md and curves.png are copied here
 

@@ -56,6 +56,9 @@ class MapTokenEncoder(nn.Module):
             to ``1.0``.
         centroid_scale (float): the initial softmax scale ``s`` of the semantic heads. Defaults
             to ``10.0``.
+        learn_queries (bool): train the heads' queries and scale; ``False`` keeps them where
+            :meth:`init_semantic_queries` put them (fixed queries, e.g. the task's words).
+            Defaults to ``True``.
 
     Examples:
         >>> import torch
@@ -80,6 +83,7 @@ class MapTokenEncoder(nn.Module):
         normalize: bool = False,
         centroids: int = 0,
         centroid_scale: float = 10.0,
+        learn_queries: bool = True,
         coord_center: Sequence[float] = (0.0, 0.0, 0.0),
         coord_scale: float = 1.0,
     ) -> None:
@@ -95,8 +99,12 @@ class MapTokenEncoder(nn.Module):
             width = getattr(decoder, "out_dim", None)
             if width is None:
                 raise ValueError("centroids need a decoder with an out_dim (the embedding size)")
-            self.semantic_query = nn.Parameter(torch.randn(self.centroids, width))
-            self.semantic_log_scale = nn.Parameter(torch.tensor(math.log(centroid_scale)))
+            self.semantic_query = nn.Parameter(
+                torch.randn(self.centroids, width), requires_grad=learn_queries
+            )
+            self.semantic_log_scale = nn.Parameter(
+                torch.tensor(math.log(centroid_scale)), requires_grad=learn_queries
+            )
         self.decoder.requires_grad_(False)
         self.decoder.eval()
         self.out_dim = pool.get_out_dim() + 3 * self.centroids
@@ -318,7 +326,8 @@ def make_map_token_encoder(
         decoder (nn.Module): the frozen decoder ``D_theta`` (its ``out_dim`` is the point feature size).
         token (Mapping): ``dim`` (token size), ``aggregator`` (``"pointnet"`` or
             ``"point_transformer"``), ``num_heads`` (attention-pool heads), optionally
-            ``normalize``, ``centroids`` (heads), ``coord_center`` and ``coord_scale`` (see
+            ``normalize``, ``centroids`` (heads), ``centroid_scale``, ``learn_queries``,
+            ``coord_center`` and ``coord_scale`` (see
             :class:`MapTokenEncoder`; ``dim`` counts the centroids' coordinates), and the chosen
             aggregator's group: ``pointnet`` (``hidden_dims``, ``out_dim``) or ``point_transformer``
             (``dims``, ``num_samples``, ``num_neighbors``).
@@ -370,6 +379,7 @@ def make_map_token_encoder(
         normalize=token.get("normalize", False),
         centroids=centroids,
         centroid_scale=token.get("centroid_scale") or 10.0,
+        learn_queries=token.get("learn_queries", True),
         coord_center=token.get("coord_center") or (0.0, 0.0, 0.0),
         coord_scale=token.get("coord_scale") or 1.0,
     )
