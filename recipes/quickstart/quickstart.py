@@ -681,6 +681,8 @@ def curves(
         run = stage.name.rsplit("/", 1)[-1]
         if run not in ("privileged", "no_map", "map_offline", "image_rl"):
             continue
+        if not _outputs_exist(stage):  # not finished: its curve would end early
+            continue
         stage1 = stage.run_dir.parent / "stage1"
         n1 = int(cfg.ppo.stage1_frames)
         for key, metric in metrics.items():
