@@ -94,7 +94,9 @@ class MapTokenEncoder(nn.Module):
         self.norm = nn.LayerNorm(pool.get_out_dim()) if normalize else None
         self.centroids = int(centroids)
         self.coord_scale = float(coord_scale)
-        self.register_buffer("coord_center", torch.tensor([float(c) for c in coord_center]))
+        self.register_buffer(  # derived from the config: kept out of state dicts (older ones load)
+            "coord_center", torch.tensor([float(c) for c in coord_center]), persistent=False
+        )
         if self.centroids:
             width = getattr(decoder, "out_dim", None)
             if width is None:
