@@ -75,6 +75,21 @@ def make_grid_config(cfg: DictConfig) -> GridConfig:
     return config
 
 
+def init_parameters(cls: type) -> set[str]:
+    """The keyword names ``cls(...)`` takes, following ``**kwargs`` up the class hierarchy (a
+    task that subclasses another and forwards ``**kwargs`` takes its parent's ``scene_id``)."""
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        params = inspect.signature(init).parameters
+        names.update(n for n, p in params.items() if p.kind is not p.VAR_KEYWORD)
+        if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+            break
+    return names
+
+
 def check_config(cfg: DictConfig) -> Plan:
     """Check everything that can be checked without building a scene; return the run's plan.
 
@@ -83,7 +98,7 @@ def check_config(cfg: DictConfig) -> Plan:
             or unreadable decoder file, bad scan or grid settings).
     """
     task = cfg.env.task
-    params = inspect.signature(task_spec(task, "env.task").cls.__init__).parameters
+    params = init_parameters(task_spec(task, "env.task").cls)
     scene_kwargs = "scene_id" in params and "split" in params
 
     pretrain = _int_list("scenes.pretrain_ids", cfg.scenes.pretrain_ids)

@@ -13,6 +13,7 @@ import torch
 from hydra.errors import ConfigCompositionException
 from torchrl.envs import TransformedEnv
 
+from sbp_rl.envs.tasks.scene_splits import tabletop_scene_set
 from sbp_rl.mapping import load_decoder, load_map, save_decoder
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
@@ -24,6 +25,7 @@ from tests.recipes.recipe_helpers import compose_config, load_module, recipe_dir
 RECIPE = recipe_dir("build_maps")
 TINY = [
     "threads=1",
+    "env.task=TabletopReach-v1",  # its scene kwargs reach SequentialPickPlace-v1 through **kwargs
     "scenes.pretrain_ids=[0,1]",
     "scenes.new_ids=[2]",
     "scan.num_views=3",
@@ -90,6 +92,9 @@ def test_tiny_run_writes_maps_decoder_summary_and_pictures(tiny_run):
     for scene in summary["scenes"]:
         assert -1 <= scene["held_out_cosine"] <= 1 and scene["held_out_points"] > 0
         assert math.isfinite(scene["localisation_error_m"]["red cube"])
+        # each map is of the scene it is named after (not of a scene drawn by the reset seed)
+        cube = tabletop_scene_set("train").targets[scene["scene_id"], 0, :2]
+        assert scene["true_position"]["red cube"][:2] == pytest.approx(cube.tolist(), abs=1e-5)
         prior = load_map(
             run_dir / scene["map_file"],
             expect={
@@ -156,6 +161,8 @@ def test_config_errors_name_the_problem(tmp_path):
             check(config(*overrides))
     plan = check(config())
     assert [s.scene_id for s in plan.scenes] == [0, 1, 2, 3] and plan.scene_kwargs
+    # a task that forwards **kwargs to SequentialPickPlace-v1 takes its split and scene ids too
+    assert check(config("env.task=TabletopReach-v1", "env.split=ood")).scene_kwargs
 
     # A decoder file: compatible, incompatible (other grid, other encoder), missing.
     cfg = config()
