@@ -88,6 +88,11 @@ model:
     queries: []                # names whose oracle text embeddings start the first heads' queries (the
                                # map queried with the task's words); the other heads start at clusters
                                # of the training maps' embeddings
+    centroid_lattice: null     # where those heads read the map: null, its finest vertices; {spacing: S,
+                               # heights: [z, ...]}, a horizontal lattice of S metres at those heights,
+                               # interpolated from the vertices (objects smaller than the vertex spacing
+                               # are found between vertices: docs/ppo.md). Offline maps: the centroids
+                               # are standardised with the training maps' statistics
   hidden_dim: 256              # actor and critic MLP width
   num_layers: 3                # actor and critic hidden layers
   distribution: tanh_normal    # tanh_normal (bounded actions) or normal

@@ -140,7 +140,9 @@ def main(cfg: DictConfig) -> None:
     )
     loss_module = ClipPPOLoss(
         actor_network=actor,
-        critic_network=critic,
+        # the value head alone: it reads the embedding of the actor's pass, so the shared encoder
+        # (the map token's) runs once per minibatch, not twice (TorchRL's shared-parameter pattern)
+        critic_network=parts["critic"],
         clip_epsilon=cfg.loss.clip_epsilon,
         loss_critic_type=cfg.loss.loss_critic_type,
         entropy_bonus=cfg.loss.entropy_coeff > 0,

@@ -80,6 +80,7 @@ ADDED_KEYS = {
     "model.map_token.centroid_scale": 10.0,
     "model.map_token.queries": [],
     "model.map_token.learn_queries": True,
+    "model.map_token.centroid_lattice": None,
 }
 """Keys newer than some checkpoints, with the value those runs had in effect."""
 
@@ -502,7 +503,8 @@ def fit_state_norm(parts: nn.ModuleDict, env: EnvBase, steps: int, seed: int) ->
 def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
     """Start the map token's semantic heads (``model.map_token.centroids``): the first at the
     names of ``model.map_token.queries`` embedded by the oracle encoder's text model (the map's
-    own space), the others at clusters of the training maps' decoded vertices (offline maps)."""
+    own space), the others at clusters of the training maps' decoded vertices (offline maps);
+    with offline maps, standardise their centroids with the training maps' statistics."""
     token = cfg.model.map_token
     if "map_token" not in parts or not token.centroids:
         return
@@ -517,6 +519,8 @@ def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
         rows = bank.banks[bank.active + "_maps"]
         latent = rows.latent[rows.mask]
     bank.encoder.init_semantic_queries(latent, queries)
+    if bank.names:  # offline maps: centroids standardised like the state, on the training maps
+        bank.encoder.fit_centroid_norm(bank.raw_centroids("id"))
 
 
 def load_map_banks(cfg: DictConfig, bank: nn.Module) -> None:
@@ -546,7 +550,7 @@ def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
     lo, hi = np.array(cfg.mapping.grid.bounds_min), np.array(cfg.mapping.grid.bounds_max)
     token["coord_center"] = ((lo + hi) / 2).tolist()
     token["coord_scale"] = float(2 / (hi - lo).max())
-    return make_map_token_encoder(decoder, token, device=device)
+    return make_map_token_encoder(decoder, token, device=device, grid=grid_config(cfg.mapping))
 
 
 def load_stage1(parts: nn.ModuleDict, path: Path) -> None:

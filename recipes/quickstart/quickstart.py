@@ -120,6 +120,8 @@ def override(key: str, value: Any) -> str:
         ('scenes.pretrain_ids=[0,1]', 'env.split=train')
         >>> override("mapping.map_file", "{split}_{scene_id:03d}.pt")
         "mapping.map_file='{split}_{scene_id:03d}.pt'"
+        >>> override("model.map_token.centroid_lattice", {"spacing": 0.02, "heights": [0.06]})
+        'model.map_token.centroid_lattice={spacing:0.02,heights:[0.06]}'
     """
     return f"{key}={_value(value)}"
 
@@ -127,6 +129,8 @@ def override(key: str, value: Any) -> str:
 def _value(value: Any) -> str:
     if isinstance(value, list | tuple):
         return "[" + ",".join(_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{_value(v)}" for k, v in value.items()) + "}"
     if isinstance(value, bool):
         return str(value).lower()
     if value is None:
@@ -285,6 +289,7 @@ def _ppo_common(cfg: DictConfig, out: Path, seed: int) -> list[str]:
         override("model.map_token.centroid_scale", p.map_token.centroid_scale),
         override("model.map_token.queries", list(p.map_token.queries)),
         override("model.map_token.learn_queries", p.map_token.learn_queries),
+        override("model.map_token.centroid_lattice", _plain(p.map_token.centroid_lattice)),
         override("model.map_token.pointnet.hidden_dims", list(p.map_token.pointnet_hidden)),
         override("model.map_token.pointnet.out_dim", p.map_token.pointnet_out),
         override("optim.lr", p.lr),

@@ -164,23 +164,40 @@ class MapBankToken(TensorDictModuleBase):
                 )
             scene = held.expand(tensordict.shape)
         unique, inverse = torch.unique(scene.reshape(-1), return_inverse=True)
-        encode = self.encoder.encode_features
         if torch.is_grad_enabled():
-            tokens = encode(*bank.lookup(unique, decoded=True))  # [U, D]: once per distinct scene
+            tokens = self._encode(bank, unique)  # [U, D]: once per distinct scene
         else:
             self._forget_if_weights_changed()
             ids = unique.tolist()
             missing = [i for i in ids if (self.active, i) not in self._tokens]
             if missing:
-                new = encode(
-                    *bank.lookup(torch.tensor(missing, device=unique.device), decoded=True)
-                )
+                new = self._encode(bank, torch.tensor(missing, device=unique.device))
                 self._tokens.update(
                     ((self.active, i), t) for i, t in zip(missing, new, strict=True)
                 )
             tokens = torch.stack([self._tokens[self.active, i] for i in ids])
         tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
         return tensordict
+
+    def _encode(self, bank: _Bank, scenes: torch.Tensor) -> torch.Tensor:
+        """Tokens ``[U, D]`` of distinct scene ids ``[U]``; fixed semantic heads' centroids are
+        computed once per map and query (:meth:`_Bank.raw_centroids`)."""
+        enc = self.encoder
+        features, coords, mask = bank.lookup(scenes, decoded=True)
+        centroids = None
+        if enc.centroids and not enc.learn_queries:
+            raw = bank.raw_centroids(enc)[bank.rows_of(scenes)]
+            centroids = enc.standardize_centroids(raw)
+        elif enc.centroids and enc.lattice is not None:
+            centroids = enc.semantic_centroids(bank.lookup(scenes)[0], coords, mask)
+        return enc.encode_features(features, coords, mask, centroids)
+
+    def raw_centroids(self, name: str | None = None) -> torch.Tensor:
+        """``[S, 3 * C]`` the semantic heads' unstandardised centroids of every map of the bank
+        ``name`` (the active one by default), in row order: what
+        :meth:`~sbp_rl.modules.map_token.MapTokenEncoder.fit_centroid_norm` fits."""
+        bank = self._bank() if name is None else self.banks[name + _SUFFIX]
+        return bank.raw_centroids(self.encoder)
 
     def _forget_if_weights_changed(self) -> None:
         weights = [p for p in self.encoder.parameters() if p.requires_grad]
@@ -232,6 +249,31 @@ class _Bank(nn.Module):
     def lookup(
         self, scene: torch.Tensor, decoded: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        row = self.rows_of(scene)
+        values = self.features if decoded else self.latent
+        return values[row], self.coords[row], self.mask[row]
+
+    def raw_centroids(self, encoder: nn.Module) -> torch.Tensor:
+        """``[S, 3 * C]`` the encoder's fixed semantic heads' unstandardised centroids of every
+        map, kept while the heads' queries and scale stay the same."""
+        key = (encoder.semantic_query.detach(), encoder.semantic_log_scale.detach())
+        held = getattr(self, "_centroid_key", None)
+        if held is None or not all(torch.equal(a, b) for a, b in zip(held, key, strict=True)):
+            with torch.no_grad():  # a few maps at a time: a lattice decodes many points per map
+                self._raw_centroids = torch.cat(
+                    [
+                        encoder.semantic_centroids(*parts, standardize=False)
+                        for parts in zip(
+                            *(x.split(16) for x in (self.latent, self.coords, self.mask)),
+                            strict=True,
+                        )
+                    ]
+                )
+            self._centroid_key = tuple(k.clone() for k in key)
+        return self._raw_centroids
+
+    def rows_of(self, scene: torch.Tensor) -> torch.Tensor:
+        """The bank's rows of scene ids (``KeyError`` for a scene without a map)."""
         ids = scene.long().to(self.rows.device)
         known = (ids >= 0) & (ids < len(self.rows))
         row = self.rows[ids.clamp(0, len(self.rows) - 1)]
@@ -240,5 +282,4 @@ class _Bank(nn.Module):
             held = torch.nonzero(self.rows >= 0).flatten().tolist()
             shown = held[:10] + (["..."] if len(held) > 10 else [])
             raise KeyError(f"MapBankToken: no map for scene ids {bad} (the bank holds {shown})")
-        values = self.features if decoded else self.latent
-        return values[row], self.coords[row], self.mask[row]
+        return row

@@ -14,6 +14,8 @@ from torch import nn
 from sbp_rl._keys import MAP_COORDS, MAP_LATENT, MAP_MASK, MAP_TOKEN
 from sbp_rl.modules.aggregators import PointSet
 from sbp_rl.modules.attention_pool import AttentionPool
+from sbp_rl.modules.hash_grid import GridConfig
+from sbp_rl.modules.lattice_readout import LatticeReadout, table_slab_points
 
 __all__ = ["MapTokenEncoder", "make_map_token_encoder", "make_map_token_module"]
 
@@ -59,6 +61,14 @@ class MapTokenEncoder(nn.Module):
         learn_queries (bool): train the heads' queries and scale; ``False`` keeps them where
             :meth:`init_semantic_queries` put them (fixed queries, e.g. the task's words).
             Defaults to ``True``.
+        lattice (LatticeReadout, optional): where the semantic heads read the map: the decoded
+            latents at these query points (interpolated from the vertices' latents; e.g. a slab
+            of 2 cm spacing just above a table, where objects smaller than the vertices' spacing
+            are found), instead of the vertices themselves. Defaults to ``None`` (the vertices).
+
+    The centroids are standardised as ``(c - centroid_loc) / centroid_std``: the identity until
+    :meth:`fit_centroid_norm` fits them on the training maps (persistent buffers, so they travel
+    with the checkpoint), so that they enter the policy at the scale of its standardised state.
 
     Examples:
         >>> import torch
@@ -86,6 +96,7 @@ class MapTokenEncoder(nn.Module):
         learn_queries: bool = True,
         coord_center: Sequence[float] = (0.0, 0.0, 0.0),
         coord_scale: float = 1.0,
+        lattice: LatticeReadout | None = None,
     ) -> None:
         super().__init__()
         self.decoder = decoder
@@ -107,6 +118,10 @@ class MapTokenEncoder(nn.Module):
             self.semantic_log_scale = nn.Parameter(
                 torch.tensor(math.log(centroid_scale)), requires_grad=learn_queries
             )
+            self.register_buffer("centroid_loc", torch.zeros(3 * self.centroids))
+            self.register_buffer("centroid_std", torch.ones(3 * self.centroids))
+        self.learn_queries = bool(learn_queries)
+        self.lattice = lattice
         self.decoder.requires_grad_(False)
         self.decoder.eval()
         self.out_dim = pool.get_out_dim() + 3 * self.centroids
@@ -157,20 +172,72 @@ class MapTokenEncoder(nn.Module):
     def _token(
         self, latent: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        return self.encode_features(self.decode(latent, coords), coords, mask)
+        centroids = None
+        if self.centroids and self.lattice is not None:
+            centroids = self.semantic_centroids(latent, coords, mask)
+        return self.encode_features(self.decode(latent, coords), coords, mask, centroids)
 
     def encode_features(
-        self, features: torch.Tensor, coords: torch.Tensor, mask: torch.Tensor
+        self,
+        features: torch.Tensor,
+        coords: torch.Tensor,
+        mask: torch.Tensor,
+        centroids: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The token from already decoded vertex embeddings ``features [..., M, k]`` (the frozen
-        decoder's output, e.g. kept by a bank of static maps)."""
+        decoder's output, e.g. kept by a bank of static maps), and the semantic heads' centroids
+        ``[..., 3 * C]`` (:meth:`semantic_centroids`) when they are known (they are computed
+        from ``features`` otherwise, which a ``lattice`` reading the latents cannot)."""
         points = self.aggregator(coords.detach(), features, mask)
         token = self.pool(points.features, points.mask)
         if self.norm is not None:
             token = self.norm(token) * points.mask.any(-1, keepdim=True).to(token.dtype)
         if self.centroids:
-            token = torch.cat([token, self._centroids(features, coords.detach(), mask)], dim=-1)
+            if centroids is None:
+                if self.lattice is not None:
+                    raise ValueError(
+                        "MapTokenEncoder.encode_features: centroids read on a lattice come from "
+                        "the latents; pass centroids=semantic_centroids(latent, coords, mask)"
+                    )
+                raw = self._centroids(features, coords.detach(), mask)
+                centroids = self.standardize_centroids(raw)
+            token = torch.cat([token, centroids], dim=-1)
         return token
+
+    def semantic_centroids(
+        self,
+        latent: torch.Tensor,
+        coords: torch.Tensor,
+        mask: torch.Tensor,
+        standardize: bool = True,
+    ) -> torch.Tensor:
+        """The semantic heads' centroids ``[..., 3 * C]`` of maps given by their vertices'
+        ``latent [..., M, d]``, ``coords [..., M, 3]`` and ``mask [..., M]``, read on the
+        ``lattice`` if there is one; ``standardize=False`` leaves out the fitted standardisation
+        (what :meth:`fit_centroid_norm` fits)."""
+        if self.lattice is None:
+            raw = self._centroids(self.decode(latent, coords), coords.detach(), mask)
+        else:
+            at, valid = self.lattice(latent.detach(), coords.detach(), mask)
+            with torch.no_grad():
+                features = self.decoder(at)
+            points = self.lattice.points.expand(*valid.shape, 3)
+            raw = self._centroids(features, points, valid)
+        return self.standardize_centroids(raw) if standardize else raw
+
+    def standardize_centroids(self, raw: torch.Tensor) -> torch.Tensor:
+        """``(raw - centroid_loc) / centroid_std`` (see :meth:`fit_centroid_norm`)."""
+        return (raw - self.centroid_loc) / self.centroid_std
+
+    @torch.no_grad()
+    def fit_centroid_norm(self, raw: torch.Tensor, eps: float = 1e-3) -> None:
+        """Standardise the centroids with the mean and standard deviation of ``raw`` ``[N, 3 * C]``
+        (:meth:`semantic_centroids` with ``standardize=False`` over the training maps)."""
+        raw = raw.reshape(-1, 3 * self.centroids)
+        if len(raw) < 2:
+            raise ValueError(f"fit_centroid_norm needs at least 2 maps, got {len(raw)}")
+        self.centroid_loc.copy_(raw.mean(0))
+        self.centroid_std.copy_(raw.std(0).clamp_min(eps))
 
     @torch.no_grad()
     def init_semantic_queries(
@@ -321,6 +388,7 @@ def make_map_token_encoder(
     token: Mapping[str, Any],
     *,
     device: torch.device | str | None = None,
+    grid: GridConfig | None = None,
 ) -> MapTokenEncoder:
     """A :class:`MapTokenEncoder` from a recipe's ``model.map_token`` group.
 
@@ -329,13 +397,17 @@ def make_map_token_encoder(
         token (Mapping): ``dim`` (token size), ``aggregator`` (``"pointnet"`` or
             ``"point_transformer"``), ``num_heads`` (attention-pool heads), optionally
             ``normalize``, ``centroids`` (heads), ``centroid_scale``, ``learn_queries``,
-            ``coord_center`` and ``coord_scale`` (see
+            ``coord_center``, ``coord_scale`` and ``centroid_lattice`` (``spacing`` and
+            ``heights`` of a :func:`~sbp_rl.modules.lattice_readout.table_slab_points` slab
+            where the heads read the map; needs ``grid``) (see
             :class:`MapTokenEncoder`; ``dim`` counts the centroids' coordinates), and the chosen
             aggregator's group: ``pointnet`` (``hidden_dims``, ``out_dim``) or ``point_transformer``
             (``dims``, ``num_samples``, ``num_neighbors``).
 
     Keyword Args:
         device (torch.device, optional): device of the new modules. Defaults to ``None``.
+        grid (GridConfig, optional): the maps' grid, for ``centroid_lattice``. Defaults to
+            ``None``.
 
     Examples:
         >>> from sbp_rl.modules.decoder import LatentDecoder
@@ -374,6 +446,12 @@ def make_map_token_encoder(
             f"3 * centroids = {3 * centroids} centroid coordinates"
         )
     pool = AttentionPool(width, token["num_heads"], out_dim=pooled, device=device)
+    lattice = None
+    slab = token.get("centroid_lattice")
+    if centroids and slab:
+        if grid is None:
+            raise ValueError("map_token.centroid_lattice needs the maps' grid (grid=...)")
+        lattice = LatticeReadout(grid, table_slab_points(grid, slab["spacing"], slab["heights"]))
     encoder = MapTokenEncoder(
         decoder,
         aggregator,
@@ -384,5 +462,6 @@ def make_map_token_encoder(
         learn_queries=token.get("learn_queries", True),
         coord_center=token.get("coord_center") or (0.0, 0.0, 0.0),
         coord_scale=token.get("coord_scale") or 1.0,
+        lattice=lattice,
     )
     return encoder.to(device)

@@ -118,6 +118,29 @@ def test_policy_runs_in_collector_and_ppo_gradients_are_finite(aggregator):
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in encoder_params)
 
 
+def test_a_loss_on_the_value_head_runs_the_encoder_once_with_the_same_gradients():
+    """``ClipPPOLoss(policy, value_head)``: the critic reads the actor's embedding."""
+    batch, _, avo, map_encoder, _ = _collect_and_loss()
+    calls = []
+    map_encoder.register_forward_hook(lambda *_: calls.append(1))
+    results = []
+    for critic in (avo.get_value_operator(), avo.get_value_head()):
+        avo.zero_grad()
+        calls.clear()
+        torch.manual_seed(0)  # the same samples of the entropy estimate
+        losses = ClipPPOLoss(avo.get_policy_operator(), critic)(batch)
+        (losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]).backward()
+        grads = [p.grad.clone() for p in avo.parameters() if p.grad is not None]
+        results.append((len(calls), losses, grads))
+    (twice, losses2, grads2), (once, losses1, grads1) = results
+    assert (twice, once) == (2, 1)
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(losses1[key], losses2[key])
+    assert len(grads1) == len(grads2)
+    for a, b in zip(grads1, grads2, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def test_ppo_batch_is_deterministic_under_a_seed():
     batch1, losses1, *_ = _collect_and_loss(seed=3)
     batch2, losses2, *_ = _collect_and_loss(seed=3)

@@ -1,0 +1,109 @@
+"""LatticeReadout and the map token's semantic heads reading the map between its vertices."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sbp_rl.modules.aggregators import PointNetAggregator
+from sbp_rl.modules.attention_pool import AttentionPool
+from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.lattice_readout import LatticeReadout, table_slab_points
+from sbp_rl.modules.map_bank import MapBankToken
+from sbp_rl.modules.map_token import MapTokenEncoder
+
+
+class Decoder(torch.nn.Linear):
+    def __init__(self, d: int, k: int) -> None:
+        super().__init__(d, k)
+        self.out_dim = k
+
+
+def observed_grid(num_maps: int = 1, bounds_max=(0.7, 0.8, 0.2)) -> HashGridMap:
+    torch.manual_seed(0)
+    grid = HashGridMap((0, 0, 0), bounds_max, (0.2, 0.1), 3, num_maps=num_maps, init_scale=1.0)
+    hi = torch.tensor(bounds_max)
+    for i in range(num_maps):
+        grid.mark_observed(torch.rand(4000, 3) * hi, map_ids=i)
+    return grid
+
+
+def test_readout_is_the_maps_latent_between_vertices():
+    """Coarse resolution a multiple of the finest: interpolating the vertices reproduces the map."""
+    grid = observed_grid(num_maps=2)
+    latent, mask = grid.vertex_features(-1)
+    coords = grid.vertex_coords(-1).expand(2, -1, -1)
+    points = torch.rand(50, 3) * torch.tensor([0.7, 0.8, 0.2])
+    at, valid = LatticeReadout(grid.config, points)(latent, coords, mask)
+    assert at.shape == (2, 50, 6) and valid.all()
+    expected, _ = grid(points.expand(2, -1, -1))
+    torch.testing.assert_close(at, expected, atol=1e-5, rtol=1e-5)
+    # only some vertices given (a bank's observed ones, padded): the same latents where observed
+    keep = mask.clone()
+    keep[:, ::3] = False
+    at2, valid2 = LatticeReadout(grid.config, points)(latent, coords, keep)
+    assert not torch.allclose(at2, at)  # the dropped vertices count as zeros
+    order = torch.randperm(coords.shape[1])
+    at3, valid3 = LatticeReadout(grid.config, points)(
+        latent[:, order], coords[:, order], keep[:, order]
+    )
+    torch.testing.assert_close(at3, at2)
+    assert torch.equal(valid3, valid2)
+
+
+def test_points_outside_the_bounds_and_bad_slabs_are_refused():
+    grid = observed_grid()
+    with pytest.raises(ValueError, match="inside the grid's bounds"):
+        LatticeReadout(grid.config, torch.tensor([[0.1, 0.1, 0.5]]))
+    with pytest.raises(ValueError, match="outside the grid's z bounds"):
+        table_slab_points(grid.config, 0.05, [0.3])
+    points = table_slab_points(grid.config, 0.1, [0.05, 0.1])
+    assert points.shape == (2 * 8 * 9, 3)
+    assert torch.equal(points[:, 2].unique(), torch.tensor([0.05, 0.1]))
+
+
+def make_encoder(grid: HashGridMap, lattice: bool) -> MapTokenEncoder:
+    readout = LatticeReadout(grid.config, table_slab_points(grid.config, 0.05, [0.05]))
+    return MapTokenEncoder(
+        Decoder(6, 8),
+        PointNetAggregator(8, out_dim=16),
+        AttentionPool(16, out_dim=4),
+        centroids=2,
+        learn_queries=False,
+        lattice=readout if lattice else None,
+    )
+
+
+def test_bank_centroids_on_a_lattice_equal_the_samples_own_maps_and_are_standardised():
+    grid = observed_grid(num_maps=3)
+    enc = make_encoder(grid, lattice=True)
+    bank = MapBankToken(enc).load({i: grid.export_sparse(i) for i in range(3)}, grid.config)
+    raw = bank.raw_centroids()
+    assert raw.shape == (3, 6)
+    enc.fit_centroid_norm(raw)
+    scenes = torch.tensor([2, 0, 2, 1])
+    tokens = bank(TensorDict({"extra": {"scene_id": scenes}}, [4]))["map_token"]
+    own = enc(*bank.lookup(scenes))  # a sample's own map (online mapping's path)
+    torch.testing.assert_close(tokens, own)
+    centroids = bank(TensorDict({"extra": {"scene_id": torch.arange(3)}}, [3]))["map_token"][:, 4:]
+    torch.testing.assert_close(centroids.mean(0), torch.zeros(6), atol=1e-5, rtol=0)
+    xy = [0, 1, 3, 4]  # one height: z is constant (its scale floored)
+    torch.testing.assert_close(centroids.std(0)[xy], torch.ones(4), atol=1e-4, rtol=0)
+    # new queries: the cached centroids follow
+    with torch.no_grad():
+        enc.semantic_query.mul_(-1)
+    moved = bank(TensorDict({"extra": {"scene_id": scenes}}, [4]))["map_token"]
+    torch.testing.assert_close(moved, enc(*bank.lookup(scenes)))
+    assert not torch.allclose(moved[:, 4:], tokens[:, 4:])
+    with pytest.raises(ValueError, match="pass centroids="):
+        enc.encode_features(*bank._bank().lookup(scenes, decoded=True))
+
+
+def test_vertex_centroids_without_a_lattice_are_unchanged_by_the_bank():
+    grid = observed_grid(num_maps=2)
+    enc = make_encoder(grid, lattice=False)
+    bank = MapBankToken(enc).load({i: grid.export_sparse(i) for i in range(2)}, grid.config)
+    scenes = torch.tensor([1, 0])
+    tokens = bank(TensorDict({"extra": {"scene_id": scenes}}, [2]))["map_token"]
+    torch.testing.assert_close(tokens, enc(*bank.lookup(scenes)))
