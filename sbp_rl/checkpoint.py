@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import random
 import re
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +123,11 @@ def latest_checkpoint(folder: str | os.PathLike, prefix: str = "checkpoint") -> 
 
 
 def save_checkpoint(
-    path: str | os.PathLike, state: dict[str, Any], *, keep: int | None = None
+    path: str | os.PathLike,
+    state: dict[str, Any],
+    *,
+    keep: int | None = None,
+    protect: Iterable[str | os.PathLike] = (),
 ) -> Path:
     """Write ``state`` to ``path`` atomically (temporary file in the same folder, then rename).
 
@@ -131,9 +136,13 @@ def save_checkpoint(
         state (dict): what to store (state dicts, counters, RNG states, plain Python values).
 
     Keyword Args:
-        keep (int, optional): after writing, delete all but the ``keep`` newest checkpoints named
-            like ``path`` (same folder and prefix, see :func:`checkpoint_path`). Defaults to
-            ``None`` (keep all).
+        keep (int, optional): after writing, keep ``path`` and the ``keep - 1`` newest
+            checkpoints of lower steps named like it (same folder and prefix, see
+            :func:`checkpoint_path`), and delete the older ones. Checkpoints of higher steps are
+            never deleted (they are not this run's past), nor the files in ``protect``. Defaults
+            to ``None`` (keep all).
+        protect (Iterable[str | os.PathLike]): checkpoints never deleted by ``keep`` (e.g. the
+            one an ``eval.json`` names). Defaults to none.
 
     Returns:
         Path: ``path``.
@@ -154,12 +163,18 @@ def save_checkpoint(
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "state": state}
     atomic_torch_save(payload, path)
-    if keep is not None:
-        match = re.match(r"^(.*)_\d+\.pt$", path.name)
-        if match:
-            for old in list_checkpoints(path.parent, match.group(1))[:-keep]:
+    match = re.match(r"^(.*)_(\d+)\.pt$", path.name)
+    if keep is not None and match:
+        step, kept = int(match.group(2)), {Path(p).resolve() for p in protect}
+        older = [p for p in list_checkpoints(path.parent, match.group(1)) if _step_of(p) < step]
+        for old in older[: max(0, len(older) - (keep - 1))]:
+            if old.resolve() not in kept:
                 old.unlink(missing_ok=True)
     return path
+
+
+def _step_of(path: Path) -> int:
+    return int(path.stem.rsplit("_", 1)[1])
 
 
 def load_checkpoint(

@@ -19,12 +19,13 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict.utils import NestedKey
 
 from sbp_rl._io import atomic_write
-from sbp_rl.checkpoint import latest_checkpoint
+from sbp_rl.checkpoint import latest_checkpoint, list_checkpoints
 
 __all__ = [
     "EVAL_OVERRIDES",
     "eval_only_config",
     "ConfigError",
+    "check_fresh_checkpoint_dir",
     "check_resume",
     "config_differences",
     "derived_seed",
@@ -163,6 +164,29 @@ def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
     if not path.is_file():
         raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
     return path
+
+
+def check_fresh_checkpoint_dir(folder: str | os.PathLike, resume: bool) -> None:
+    """Refuse to start a run afresh in a ``checkpoint.dir`` that holds an earlier run's
+    checkpoints (its rotation would delete them, or a later resume would continue the wrong run).
+
+    Raises:
+        ConfigError: ``resume`` is false and ``folder`` holds checkpoints.
+
+    Examples:
+        >>> import tempfile
+        >>> check_fresh_checkpoint_dir(tempfile.mkdtemp(), resume=False)  # empty: fine
+    """
+    if resume:
+        return
+    found = list_checkpoints(folder)
+    if found:
+        names = ", ".join(p.name for p in found[-3:])
+        raise ConfigError(
+            f"checkpoint.dir {os.fspath(folder)!r} holds {len(found)} checkpoints of an earlier "
+            f"run ({names}); set checkpoint.resume=true to continue it, or start in another run "
+            "dir (hydra.run.dir=...)"
+        )
 
 
 def config_differences(
@@ -321,13 +345,36 @@ def make_logger(
         "group": OmegaConf.select(cfg, "logger.group"),
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
-    return get_logger(
+    logger = get_logger(
         cfg.logger.backend,
         logger_name=logger_name,
         experiment_name=generate_exp_name(prefix, run_name),
         state_dict=state,
         wandb_kwargs=wandb_kwargs,
     )
+    if state is not None:
+        _rewind_csv(logger)
+    return logger
+
+
+def _rewind_csv(logger: Any) -> None:
+    """Cut a resumed CSV logger's files back to the rows its checkpointed state holds.
+
+    The CSV logger appends, so the rows logged between the checkpoint and an interruption would
+    otherwise appear twice once the resumed run logs them again.
+    """
+    from torchrl.record.loggers.csv import CSVLogger
+
+    if not isinstance(logger, CSVLogger):
+        return
+    experiment = logger.experiment
+    folder = Path(experiment.log_dir) / "scalars"
+    for path in folder.rglob("*.csv") if folder.is_dir() else ():
+        name = path.relative_to(folder).with_suffix("").as_posix()
+        rows = "".join(
+            f"{step},{float(value)}\n" for step, value in experiment.scalars.get(name, [])
+        )
+        atomic_write(path, lambda tmp, rows=rows: Path(tmp).write_text(rows), suffix=".csv")
 
 
 def eval_table(metrics: Mapping[str, float]) -> str:

@@ -13,6 +13,7 @@ import torch
 from sbp_rl.checkpoint import (
     CheckpointError,
     checkpoint_path,
+    list_checkpoints,
     load_checkpoint,
     rng_state,
     save_checkpoint,
@@ -51,3 +52,23 @@ def test_rng_states_round_trip_through_a_checkpoint(tmp_path):
     set_rng_state(state["rng"])
     assert (random.random(), np.random.standard_normal(), torch.rand(1).item()) == expected
     assert state["step"] == 4
+
+
+def test_rotation_prunes_only_this_runs_past(tmp_path):
+    """``keep`` never deletes the file just written, checkpoints of higher steps, or protected ones."""
+    for step in (5, 6, 7):  # an earlier run's files
+        save_checkpoint(checkpoint_path(tmp_path, step), {"step": step})
+    for step in (1, 2, 3):
+        save_checkpoint(checkpoint_path(tmp_path, step), {"step": step}, keep=2)
+    steps = [load_checkpoint(p)["step"] for p in list_checkpoints(tmp_path)]
+    assert steps == [2, 3, 5, 6, 7]
+    evaluated = checkpoint_path(tmp_path, 8)
+    save_checkpoint(evaluated, {"step": 8}, keep=1)
+    for step in (9, 10):
+        save_checkpoint(
+            checkpoint_path(tmp_path, step), {"step": step}, keep=1, protect=[evaluated]
+        )
+    assert [p.name for p in list_checkpoints(tmp_path)] == [
+        evaluated.name,
+        checkpoint_path(tmp_path, 10).name,
+    ]

@@ -61,6 +61,7 @@ def main(cfg: DictConfig) -> None:
     from sbp_rl.modules.act import ACTLoss
     from sbp_rl.runs import (
         ConfigError,
+        check_fresh_checkpoint_dir,
         check_resume,
         derived_seed,
         eval_only_config,
@@ -83,6 +84,7 @@ def main(cfg: DictConfig) -> None:
         resume_from = None
     else:
         check_config(cfg)
+        check_fresh_checkpoint_dir(cfg.checkpoint.dir, cfg.checkpoint.resume)
         resume_from = latest_checkpoint(cfg.checkpoint.dir) if cfg.checkpoint.resume else None
         saved = load_checkpoint(resume_from) if resume_from is not None else None
         if saved is not None:

@@ -69,6 +69,7 @@ def main(cfg: DictConfig) -> None:
         set_rng_state,
     )
     from sbp_rl.runs import (
+        check_fresh_checkpoint_dir,
         check_resume,
         derived_seed,
         eval_only_config,
@@ -95,6 +96,8 @@ def main(cfg: DictConfig) -> None:
     # Checks first: a bad config fails here, before any env, model or worker exists.
     check_config(cfg)
     resume = cfg.checkpoint.resume and eval_from is None
+    if eval_from is None:
+        check_fresh_checkpoint_dir(cfg.checkpoint.dir, resume)
     resume_from = latest_checkpoint(cfg.checkpoint.dir) if resume else None
     saved = load_checkpoint(resume_from) if resume_from is not None else None
     if saved is not None:
@@ -212,8 +215,11 @@ def main(cfg: DictConfig) -> None:
             "config": OmegaConf.to_container(cfg, resolve=True),
             "final": final,
         }
-        save_checkpoint(
-            checkpoint_path(cfg.checkpoint.dir, iteration), state, keep=cfg.checkpoint.keep
+        save_checkpoint(  # the evaluated weights stay, so that eval.json names a file
+            checkpoint_path(cfg.checkpoint.dir, iteration),
+            state,
+            keep=cfg.checkpoint.keep,
+            protect=[eval_checkpoint] if eval_checkpoint is not None else [],
         )
 
     remaining = 0 if eval_from is not None else total_frames - collected_frames

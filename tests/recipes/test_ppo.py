@@ -172,6 +172,10 @@ def test_eval_only_config_and_errors(stage1, tmp_path):
 def test_resume_continues_identically(stage1, tmp_path):
     run_recipe(tmp_path, "collector.total_frames=40")
     assert final_state(tmp_path)["iteration"] == 1
+    # rows logged after the checkpoint by a run that then died: the resumed run logs them again
+    (exp,) = (tmp_path / "ppo_logging").iterdir()
+    with (exp / "scalars" / "train" / "reward.csv").open("a") as f:
+        f.write("80,123.0\n")
     run_recipe(tmp_path, "checkpoint.resume=true")
     resumed, reference = final_state(tmp_path), final_state(stage1)
     assert resumed["iteration"] == 2 and resumed["collected_frames"] == 80
@@ -179,6 +183,11 @@ def test_resume_continues_identically(stage1, tmp_path):
         torch.testing.assert_close(resumed["model"][key], value, rtol=0, atol=0, msg=key)
     assert csv_rows(tmp_path, "train/loss_objective") == csv_rows(stage1, "train/loss_objective")
     assert csv_rows(tmp_path, "train/reward") == csv_rows(stage1, "train/reward")
+    # a fresh run in that run dir is refused: it would prune or later resume the other run's files
+    kept = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    fresh = run_recipe(tmp_path, check=False)
+    assert fresh.returncode != 0 and "checkpoint.resume=true to continue it" in fresh.stderr
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == kept
 
 
 def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
