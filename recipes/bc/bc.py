@@ -59,6 +59,7 @@ def main(cfg: DictConfig) -> None:
         set_rng_state,
     )
     from sbp_rl.modules.act import ACTLoss
+    from sbp_rl.run_lock import lock_run_dir
     from sbp_rl.runs import (
         ConfigError,
         check_fresh_checkpoint_dir,
@@ -94,6 +95,8 @@ def main(cfg: DictConfig) -> None:
 
     rank, world, rank_device = init_distributed()
     lead = rank == 0  # only the first rank logs, checkpoints and evaluates
+    if lead:
+        lock_run_dir()  # one run per run dir (Hydra runs this inside it)
     torch.manual_seed(cfg.seed)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)

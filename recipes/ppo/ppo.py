@@ -21,6 +21,8 @@ from omegaconf import DictConfig
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     import contextlib
+    import signal
+    import sys
     import time
     from pathlib import Path
 
@@ -68,6 +70,7 @@ def main(cfg: DictConfig) -> None:
         save_checkpoint,
         set_rng_state,
     )
+    from sbp_rl.run_lock import lock_run_dir
     from sbp_rl.runs import (
         check_fresh_checkpoint_dir,
         check_resume,
@@ -96,6 +99,10 @@ def main(cfg: DictConfig) -> None:
     # Checks first: a bad config fails here, before any env, model or worker exists.
     check_config(cfg)
     resume = cfg.checkpoint.resume and eval_from is None
+    lock_run_dir()  # one run per run dir (Hydra runs this inside it)
+    # SIGTERM (a scheduler's stop, a job runner ending its stage): exit through the cleanup below,
+    # which shuts the collector's workers down; a resume continues from the newest checkpoint
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     if eval_from is None:
         check_fresh_checkpoint_dir(cfg.checkpoint.dir, resume)
     resume_from = latest_checkpoint(cfg.checkpoint.dir) if resume else None

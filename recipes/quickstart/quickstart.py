@@ -37,7 +37,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -502,6 +504,49 @@ def _copy_newest_checkpoint(source: Path, run_dir: Path) -> None:
     shutil.copy2(newest, target / newest.name)
 
 
+def _die_with_parent() -> None:
+    """In the child, before its command: SIGTERM when the job dies, even by ``kill -9`` (Linux)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: an interrupted job still ends its stage (see _run_owned)
+
+
+def _run_owned(command: list[str], out: Any, cwd: Path | None) -> int:
+    """Run ``command`` in its own process group and wait; if this job is interrupted (Ctrl-C,
+    SIGTERM) or killed, the whole group (the recipe and its collector workers) is ended too, so
+    that no orphan keeps writing a stage that a rerun resumes."""
+    proc = subprocess.Popen(
+        command,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        cwd=cwd,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,
+    )
+    try:
+        return proc.wait()
+    except BaseException:
+        _end_group(proc)
+        raise
+
+
+def _end_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
+    """SIGTERM to ``proc``'s process group, then SIGKILL after ``grace`` seconds."""
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> float:
     """Run ``stage`` unless it is done with ``key``; return its seconds (0.0 when skipped).
 
@@ -524,14 +569,12 @@ def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> flo
     with open(log, "a") as f:  # a resumed stage keeps the output of its interrupted run
         f.write(f"==== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(stage.command)}\n")
         f.flush()
-        proc = subprocess.run(
-            list(stage.command), stdout=f, stderr=subprocess.STDOUT, cwd=cwd, check=False
-        )
+        returncode = _run_owned(list(stage.command), f, cwd)
     seconds = time.perf_counter() - start
     missing = [str(p) for p in stage.outputs if not p.is_file()]
-    if proc.returncode != 0 or missing:
+    if returncode != 0 or missing:
         tail = "\n".join(log.read_text(errors="replace").splitlines()[-20:])
-        why = f"exit code {proc.returncode}" if proc.returncode else f"missing outputs {missing}"
+        why = f"exit code {returncode}" if returncode else f"missing outputs {missing}"
         raise StageError(f"stage {stage.name} failed ({why}); log: {log}\n{tail}")
     _write_marker(stage, key, done=True, seconds=seconds)
     return seconds
@@ -810,11 +853,15 @@ def main(cfg: DictConfig) -> None:
     from hydra.utils import get_original_cwd
 
     from sbp_rl._io import atomic_write
+    from sbp_rl.run_lock import lock_run_dir
 
     out = Path.cwd()
     python = cfg.python or sys.executable
     base = Path(get_original_cwd())
     check_methods(cfg)
+    lock_run_dir(out)  # one job per run dir (each stage locks its own folder too)
+    # SIGTERM (a scheduler's stop, kill): exit through the stages' cleanup, which ends the running one
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     keys: dict[str, str] = {}
 
     def say(line: str) -> None:

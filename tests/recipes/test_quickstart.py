@@ -229,3 +229,45 @@ def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 0
     curves = Q.curves(cfg, out, stages)["Map-RL (offline)|er_id"][0]
     assert curves == [(10000, 1.0), (20000, 2.0), (40000, 1.0)]  # stage 2 after the 30k of stage 1
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
+def test_a_killed_or_interrupted_job_ends_its_stage(tmp_path, how):
+    """No orphan keeps writing a stage that a rerun would resume."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    quickstart = RECIPES / "quickstart" / "quickstart.py"
+    pidfile = tmp_path / "stage.pid"
+    sleeper = (
+        f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
+    )
+    runner = (
+        "import importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('q', {str(quickstart)!r})\n"
+        "q = sys.modules['q'] = importlib.util.module_from_spec(spec); spec.loader.exec_module(q)\n"
+        f"q._run_owned([sys.executable, '-c', {sleeper!r}], None, None)\n"
+    )
+    job = subprocess.Popen([sys.executable, "-c", runner])
+    deadline = time.monotonic() + 60
+    while not (pidfile.is_file() and pidfile.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    stage_pid = int(pidfile.read_text())
+    job.send_signal(getattr(signal, how))
+    job.wait(timeout=30)
+
+    def alive(pid: int) -> bool:  # a zombie that no init reaps has ended too
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 30
+    while alive(stage_pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not alive(stage_pid):
+        return
+    os.kill(stage_pid, signal.SIGKILL)
+    pytest.fail(f"the stage (pid {stage_pid}) outlived its job ({how})")
