@@ -248,8 +248,13 @@ def _parse(payload: Any, path: Path) -> SparseMap:
         fingerprint, levels = payload["decoder_fingerprint"], payload["levels"]
     except (KeyError, TypeError, ValueError) as err:
         raise bad(f"missing or invalid metadata ({type(err).__name__}: {err})") from err
-    if not isinstance(encoder_name, str) or not isinstance(embed_dim, int):
-        raise bad("encoder_name must be a str and embed_dim an int")
+    if (
+        not isinstance(encoder_name, str)
+        or not isinstance(embed_dim, int)
+        or isinstance(embed_dim, bool)
+        or embed_dim < 1
+    ):
+        raise bad(f"encoder_name must be a str and embed_dim an int >= 1, got {embed_dim!r}")
     if fingerprint is not None and not isinstance(fingerprint, str):
         raise bad("decoder_fingerprint must be a str or None")
     if not isinstance(levels, list) or len(levels) != len(config.resolutions):
@@ -277,6 +282,8 @@ def _parse(payload: Any, path: Path) -> SparseMap:
             or tuple(values.shape) != (rows.numel(), c)
         ):
             raise bad(f"level {lvl} values must be a float tensor of shape ({rows.numel()}, {c})")
+        if not bool(torch.isfinite(values).all()):
+            raise bad(f"level {lvl} values hold NaN or inf")
         rows_out.append(rows)
         values_out.append(values)
         observed_out.append(observed)

@@ -735,7 +735,11 @@ class HashGridMap(nn.Module):
             + self.bounds_min[a]
             for a, n in enumerate(self.lattice_shapes[lvl])
         ]
-        return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        coords = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        # a vertex on the upper face, lo + n * res in float32, may land a few ulps past
+        # bounds_max (0.2 as 0.20000002): it is on the face, and in bounds
+        near = (coords - self._hi).abs() <= 1e-4 * self.resolutions[lvl]
+        return torch.where(near, self._hi, coords)
 
     def vertex_in_bounds(self, level: int = -1) -> Tensor:
         """``[M]`` bool: lattice vertices inside the bounds (only those give nonzero features)."""
@@ -924,8 +928,8 @@ class HashGridMap(nn.Module):
         only when the ``[P, L, 8]`` ids and weights are written.
         """
         q = torch.stack(pts.reshape(-1, 3).unbind(-1))  # [3, P] (3x faster than .t().contiguous())
-        lo, hi = self._lo[:, None], self._hi[:, None]
-        inside = (q >= lo) & (q <= hi)  # NaN compares False
+        lo = self._lo[:, None]
+        inside = (q >= lo) & (q <= self._hi[:, None])  # NaN compares False
         valid = inside[0] & inside[1] & inside[2]
         q = torch.where(valid, q - lo, 0.0)
         u = q[:, None, :] * self._inv_res[:, None]  # [3, L, P]

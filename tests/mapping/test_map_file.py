@@ -107,6 +107,25 @@ def test_corrupt_and_foreign_files_fail_clearly(tmp_path):
     torch.save(payload, tmp_path / "range.pt")
     with pytest.raises(MapFileError, match=r"level 0 rows must be sorted unique ids in \[0, 512\)"):
         load_map(tmp_path / "range.pt")
+    for name, edit, match in (
+        (
+            "nan.pt",
+            lambda p: p["levels"][1]["values"].view(-1)[:1].fill_(float("nan")),
+            "NaN or inf",
+        ),
+        (
+            "inf.pt",
+            lambda p: p["levels"][0]["values"].view(-1)[:1].fill_(float("inf")),
+            "NaN or inf",
+        ),
+        ("bool_dim.pt", lambda p: p.update(embed_dim=True), "embed_dim an int >= 1, got True"),
+    ):
+        payload = torch.load(good, weights_only=True)
+        edit(payload)
+        torch.save(payload, tmp_path / name)
+        with pytest.raises(MapFileError, match=match) as err:
+            load_map(tmp_path / name)
+        assert name in str(err.value)  # the error names the file
     with pytest.raises(FileNotFoundError):
         load_map(tmp_path / "missing.pt")
 

@@ -416,3 +416,12 @@ def test_fits_a_smooth_field_through_the_decoder():
     with torch.no_grad():
         cos = torch.nn.functional.cosine_similarity(decoder(grid(x)[0]), field(x), dim=-1)
     assert cos.mean() > 0.95
+
+
+def test_vertices_on_the_upper_face_are_in_bounds():
+    """-0.4 + 6 * 0.1 is 0.20000002 in float32: the face at bounds_max stays in the readout."""
+    grid = HashGridMap((-0.4, -0.4, -0.02), (0.2, 0.4, 0.18), (0.2, 0.1), 2)
+    assert int(grid.vertex_in_bounds(-1).sum()) == 7 * 9 * 3 == grid.vertices_per_level[-1]
+    grid.mark_observed(torch.tensor([[0.15, 0.0, 0.05]]))  # a point in a cell of that face
+    features, mask = grid.vertex_features(-1)
+    assert int(mask.sum()) == 8
