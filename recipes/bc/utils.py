@@ -92,11 +92,22 @@ def demo_meta(cfg: DictConfig) -> tuple[Path, dict, dict[str, tuple[int, ...]]]:
     for path in (h5_path, json_path):
         if not path.is_file():
             raise ConfigError(f"data.path: no demonstration file {str(path)!r}")
-    meta = json.loads(json_path.read_text())
-    if not meta.get("episodes"):
+    try:
+        meta = json.loads(json_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"data.path: {str(json_path)!r} is not valid JSON ({err})") from err
+    if not isinstance(meta, dict) or not meta.get("episodes"):
         raise ConfigError(f"data.path: {str(json_path)!r} lists no episodes")
+    if not isinstance(meta["episodes"][0], dict) or "episode_id" not in meta["episodes"][0]:
+        raise ConfigError(f"data.path: {str(json_path)!r}: episodes[0] has no 'episode_id'")
     shapes: dict[str, tuple[int, ...]] = {}
-    with h5py.File(h5_path, "r") as f:
+    try:
+        f = h5py.File(h5_path, "r")
+    except OSError as err:
+        raise ConfigError(
+            f"data.path: {str(h5_path)!r} is not a readable HDF5 file (truncated or corrupt): {err}"
+        ) from err
+    with f:
         first = f"traj_{meta['episodes'][0]['episode_id']}"
         if first not in f or "obs" not in f[first] or "actions" not in f[first]:
             raise ConfigError(

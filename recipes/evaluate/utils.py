@@ -374,6 +374,13 @@ def read_eval_json(
             f"for name in {SPLITS}"
         )
     table_of(method, where=str(path))
+    bad = [
+        k
+        for k, v in data.items()
+        if k.startswith("eval/") and (isinstance(v, bool) or not isinstance(v, int | float))
+    ]
+    if bad:
+        raise EvaluateError(f"{str(path)!r}: eval.json metrics {bad} are not numbers")
     metrics = {k: float(v) for k, v in data.items() if k.startswith("eval/")}
     return Result(Path(path), str(method), str(task), metrics)
 

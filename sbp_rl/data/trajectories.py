@@ -107,10 +107,16 @@ def _load_json(json_path: Path, h5_path: Path) -> dict:
         raise FileNotFoundError(
             f"trajectory metadata {json_path} does not exist (RecordEpisode writes it beside {h5_path.name})"
         )
-    with open(json_path) as f:
-        meta = json.load(f)
+    try:
+        with open(json_path) as f:
+            meta = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{json_path} is not valid JSON (truncated or corrupt): {err}") from err
     if not isinstance(meta, dict) or not isinstance(meta.get("episodes"), list):
         raise ValueError(f"{json_path} is not a ManiSkill trajectory JSON (no 'episodes' list)")
+    for n, ep in enumerate(meta["episodes"]):
+        if not isinstance(ep, dict) or not isinstance(ep.get("episode_id"), int):
+            raise ValueError(f"{json_path}: episodes[{n}] has no integer 'episode_id'")
     return meta
 
 
@@ -205,7 +211,13 @@ def read_trajectories(
     wanted = None if obs_keys is None else [_as_key(k) for k in obs_keys]
 
     entries: list[dict] = []
-    with h5py.File(h5_path, "r") as f:
+    try:
+        f = h5py.File(h5_path, "r")
+    except OSError as err:
+        raise ValueError(
+            f"{h5_path} is not a readable HDF5 file (truncated or corrupt): {err}"
+        ) from err
+    with f:
         trajs = []
         for ep_id in ids:
             name = f"traj_{ep_id}"

@@ -1,0 +1,49 @@
+"""Bad files get a clear error naming the file (or the key), never a bare library error."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from sbp_rl.data import read_trajectories
+from tests.recipes.recipe_helpers import load_utils
+
+
+def write_demo(folder, episodes=({"episode_id": 0},)):
+    h5, meta = folder / "demo.h5", folder / "demo.json"
+    with h5py.File(h5, "w") as f:
+        f.create_dataset("traj_0/actions", data=np.zeros((2, 3), np.float32))
+    meta.write_text(json.dumps({"env_info": {}, "episodes": list(episodes)}))
+    return h5, meta
+
+
+@pytest.mark.parametrize("damage", ["truncated", "random bytes"])
+def test_an_unreadable_h5_names_the_file(tmp_path, damage):
+    h5, _ = write_demo(tmp_path)
+    data = h5.read_bytes()
+    h5.write_bytes(data[: len(data) // 3] if damage == "truncated" else b"\x89junk" * 100)
+    with pytest.raises(ValueError, match=r"demo\.h5 is not a readable HDF5 file"):
+        read_trajectories(h5)
+
+
+def test_truncated_json_and_a_missing_episode_id_name_the_file(tmp_path):
+    h5, meta = write_demo(tmp_path)
+    meta.write_text(meta.read_text()[:20])
+    with pytest.raises(ValueError, match=r"demo\.json is not valid JSON"):
+        read_trajectories(h5)
+    write_demo(tmp_path, episodes=({"control_mode": "pd"},))
+    with pytest.raises(ValueError, match=r"demo\.json: episodes\[0\] has no integer 'episode_id'"):
+        read_trajectories(h5)
+
+
+def test_a_non_numeric_metric_in_eval_json_names_file_and_key(tmp_path):
+    evaluate = load_utils("evaluate")
+    metrics = {f"eval/id/{m}": 0.5 for m in evaluate.METRICS}
+    metrics["eval/id/success_at_end"] = "high"
+    path = tmp_path / "eval.json"
+    path.write_text(json.dumps({"method": "No map", "task": "PickCube-v1", **metrics}))
+    with pytest.raises(evaluate.EvaluateError, match=r"eval\.json.*\['eval/id/success_at_end'\]"):
+        evaluate.read_eval_json(path)
