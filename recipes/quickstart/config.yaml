@@ -4,7 +4,7 @@
 # (rl_study.yaml, which adds seeds and methods; docs/results/rl).
 #   python recipes/quickstart/quickstart.py                 # about 15 minutes on 2 CPU cores
 #   python recipes/quickstart/quickstart.py                 # again: finished stages are skipped
-#   python recipes/quickstart/quickstart.py ppo.stage2_frames=60000 hydra.run.dir=outputs/qs_long
+#   python recipes/quickstart/quickstart.py ppo.stage2_frames=90000 hydra.run.dir=outputs/qs_long
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.
 
 seed: 0                        # seed of the maps
@@ -55,8 +55,9 @@ ppo:                           # recipes/ppo, the same for every method
   mini_batch_size: 250         # frames per gradient step
   ppo_epochs: 10               # passes over each batch
   num_workers: 2               # collector processes
-  stage1_frames: 30000         # stage 1 (no map): shared by No map and Map-RL
-  stage2_frames: 40000         # then each: No map continued, Map-RL through the gated token
+  stage1_frames: 10000         # stage 1 (no map): shared by No map and Map-RL (a short warm-up: after
+                               # 30,000 frames, 40,000 of stage 2 took Map-RL to SR 0.42 / 0.24: docs/ppo.md)
+  stage2_frames: 60000         # then each: No map continued, Map-RL through the gated token
   map_token:
     dim: 64                    # token size D
     num_heads: 4               # attention-pool heads
