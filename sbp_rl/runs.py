@@ -25,8 +25,10 @@ __all__ = [
     "EVAL_OVERRIDES",
     "eval_only_config",
     "ConfigError",
+    "check_device",
     "check_fresh_checkpoint_dir",
     "check_resume",
+    "check_values",
     "config_differences",
     "derived_seed",
     "eval_table",
@@ -164,6 +166,55 @@ def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
     if not path.is_file():
         raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
     return path
+
+
+def check_values(
+    cfg: DictConfig,
+    rules: Mapping[str, tuple[type, float | None, float | None]],
+    optional: Sequence[str] = (),
+) -> None:
+    """Check that each key of ``rules`` holds a number of its type within ``[lo, hi]`` (``None``:
+    unbounded), before any work: ``collector.total_frames=abc`` or ``loss.gamma=2.0`` fail here,
+    naming the key, not deep inside a run. Keys in ``optional`` may also be null.
+
+    Raises:
+        ConfigError: naming the first bad key and its value.
+
+    Examples:
+        >>> cfg = OmegaConf.create({"loss": {"gamma": 2.0}})
+        >>> try:
+        ...     check_values(cfg, {"loss.gamma": (float, 0.0, 1.0)})
+        ... except ConfigError as err:
+        ...     print(err)
+        loss.gamma must be a number in [0.0, 1.0], got 2.0
+    """
+    for key, (kind, lo, hi) in rules.items():
+        value = OmegaConf.select(cfg, key)
+        if value is None and key in optional:
+            continue
+        numeric = isinstance(value, int | float) and not isinstance(value, bool)
+        ok = numeric and (kind is float or isinstance(value, int))
+        ok = ok and (lo is None or value >= lo) and (hi is None or value <= hi)
+        ok = ok and (kind is int or np.isfinite(value))
+        if not ok:
+            what = "an integer" if kind is int else "a number"
+            span = f" in [{lo}, {hi}]" if hi is not None else f" >= {lo}" if lo is not None else ""
+            raise ConfigError(f"{key} must be {what}{span}, got {value!r}")
+
+
+def check_device(key: str, device: str | None) -> None:
+    """Refuse a CUDA ``device`` on a machine without one (naming ``key``), before any work.
+
+    Examples:
+        >>> check_device("optim.device", "cpu")
+    """
+    if device and str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"{key}={device!r}, but this machine has no CUDA device (use cpu)")
+    if device:
+        try:
+            torch.device(device)
+        except RuntimeError as err:
+            raise ConfigError(f"{key}: {err}") from err
 
 
 def check_fresh_checkpoint_dir(folder: str | os.PathLike, resume: bool) -> None:

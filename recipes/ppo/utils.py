@@ -37,7 +37,7 @@ from torchrl.envs import (
 )
 
 from sbp_rl import _keys, runs
-from sbp_rl.checkpoint import load_checkpoint
+from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
@@ -48,7 +48,14 @@ from sbp_rl.mapping.config import (
     map_expect,
     map_file_name,
 )
-from sbp_rl.runs import ConfigError, nested_key, resolve_checkpoint, resolve_path
+from sbp_rl.runs import (
+    ConfigError,
+    check_device,
+    check_values,
+    nested_key,
+    resolve_checkpoint,
+    resolve_path,
+)
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before an env, a model or a worker exists
@@ -146,12 +153,45 @@ def _check_maps(cfg: DictConfig, decoder: nn.Module) -> None:
         check_map_files(cfg.mapping, paths, split, expect)
 
 
+VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
+    "seed": (int, 0, None),
+    "env.max_episode_steps": (int, 1, None),
+    "env.camera_size": (int, 1, None),
+    "collector.total_frames": (int, 1, None),
+    "collector.frames_per_batch": (int, 1, None),
+    "collector.num_workers": (int, 1, None),
+    "loss.gamma": (float, 0.0, 1.0),
+    "loss.gae_lambda": (float, 0.0, 1.0),
+    "loss.clip_epsilon": (float, 0.0, None),
+    "loss.ppo_epochs": (int, 1, None),
+    "loss.mini_batch_size": (int, 1, None),
+    "loss.entropy_coeff": (float, 0.0, None),
+    "loss.critic_coeff": (float, 0.0, None),
+    "optim.lr": (float, 0.0, None),
+    "optim.max_grad_norm": (float, 0.0, None),
+    "eval.max_steps": (int, 1, None),
+    "eval.episodes_per_seed": (int, 1, None),
+    "mapping.update_every": (int, 1, None),
+    "mapping.steps_per_update": (int, 1, None),
+    "mapping.lr": (float, 0.0, None),
+    "model.hidden_dim": (int, 1, None),
+    "model.num_layers": (int, 1, None),
+    "model.map_token.dim": (int, 1, None),
+    "checkpoint.interval": (int, 1, None),
+    "checkpoint.keep": (int, 1, None),
+}
+"""Numeric keys: type and range, checked before anything else (:func:`check_config`)."""
+
+
 def check_config(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` naming the first problem of ``cfg`` (no env is built).
 
     Also checks every prior map file (present, and matching the grid, the encoder and the
     decoder) and the stage-1 checkpoint of stage 2.
     """
+    check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps"])
+    for key in ("optim.device", "collector.device", "env.device"):
+        check_device(key, OmegaConf.select(cfg, key))
     m, c = cfg.mapping, cfg.collector
     if m.mode not in MAP_MODES:
         raise ConfigError(f"mapping.mode must be one of {MAP_MODES}, got {m.mode!r}")
@@ -169,10 +209,12 @@ def check_config(cfg: DictConfig) -> None:
                 "curriculum.stage=2 feeds the map token to the policy: set mapping.mode=offline or online"
             )
         eval_only = cfg.eval.checkpoint is not None  # the weights come from that checkpoint
-        if cfg.curriculum.init_from is None and not cfg.checkpoint.resume and not eval_only:
+        resumes = cfg.checkpoint.resume and latest_checkpoint(cfg.checkpoint.dir) is not None
+        if cfg.curriculum.init_from is None and not resumes and not eval_only:
             raise ConfigError(
                 "curriculum.stage=2 fine-tunes a stage-1 policy: set curriculum.init_from to a "
-                "stage-1 checkpoint file or checkpoint folder"
+                "stage-1 checkpoint file or checkpoint folder (checkpoint.resume finds no "
+                f"checkpoint in {cfg.checkpoint.dir!r} to continue)"
             )
         if cfg.curriculum.init_from is not None and not eval_only:
             resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from")

@@ -125,6 +125,24 @@ class GridConfig:
     hashed: bool
     table_size: int | None
 
+    def __post_init__(self) -> None:
+        """Refuse a geometry no grid can have, naming the field (every grid, map file and
+        recipe config goes through here)."""
+        lo, hi, res = self.bounds_min, self.bounds_max, self.resolutions
+        if not all(math.isfinite(v) for v in (*lo, *hi)):
+            raise ValueError(f"bounds must be finite, got {lo} and {hi}")
+        if not all(h > low for low, h in zip(lo, hi, strict=True)):
+            raise ValueError(f"bounds_max {hi} must exceed bounds_min {lo} on every axis")
+        if not res or not all(math.isfinite(r) and r > 0 for r in res):
+            raise ValueError(f"resolutions must be positive numbers, got {res}")
+        if any(b >= a for a, b in zip(res, res[1:], strict=False)):
+            raise ValueError(f"resolutions must be strictly decreasing (coarse to fine), got {res}")
+        if isinstance(self.features_per_level, bool) or int(self.features_per_level) < 1:
+            raise ValueError(f"features_per_level must be >= 1, got {self.features_per_level}")
+        t = self.table_size
+        if self.hashed and (t is None or t < 1 or t & (t - 1)):
+            raise ValueError(f"table_size must be a power of two when hashed, got {t}")
+
     def to_dict(self) -> dict[str, Any]:
         """Plain Python values (lists, floats, ints, bools), e.g. for a file or a log."""
         return {
@@ -445,22 +463,11 @@ class HashGridMap(nn.Module):
     ) -> None:
         super().__init__()
         lo, hi = _floats3("bounds_min", bounds_min), _floats3("bounds_max", bounds_max)
-        if not all(h > low for low, h in zip(lo, hi, strict=True)):
-            raise ValueError(f"bounds_max {hi} must exceed bounds_min {lo} on every axis.")
         res = tuple(float(r) for r in resolutions)
-        if not res or not all(math.isfinite(r) and r > 0 for r in res):
-            raise ValueError(f"resolutions must be positive numbers, got {resolutions!r}.")
-        if any(b >= a for a, b in zip(res, res[1:], strict=False)):
-            raise ValueError(
-                f"resolutions must be strictly decreasing (coarse to fine), got {res}."
-            )
-        if int(features_per_level) < 1:
-            raise ValueError(f"features_per_level must be >= 1, got {features_per_level}.")
+        table_size = int(table_size)
+        GridConfig(lo, hi, res, int(features_per_level), bool(hashed), table_size)  # checks
         if int(num_maps) < 1:
             raise ValueError(f"num_maps must be >= 1, got {num_maps}.")
-        table_size = int(table_size)
-        if hashed and (table_size < 1 or table_size & (table_size - 1)):
-            raise ValueError(f"table_size must be a power of two, got {table_size}.")
         if not (init_scale >= 0 and math.isfinite(init_scale)):
             raise ValueError(f"init_scale must be a finite number >= 0, got {init_scale}.")
         dtype = torch.get_default_dtype() if dtype is None else dtype

@@ -440,7 +440,35 @@ def test_config_errors_name_the_problem(tmp_path):
         "collector.backend must be": ["collector.backend=spark"],
         "split evenly": ["collector.backend=ray", "collector.num_workers=3"],
         "collector.ray.num_cpus": ["collector.backend=ray", "collector.ray.num_cpus=0"],
+        "loss.gamma must be a number in [0.0, 1.0], got 2.0": ["loss.gamma=2.0"],
+        "loss.gamma must be a number in [0.0, 1.0], got 'high'": ["loss.gamma=high"],
+        "collector.total_frames must be an integer >= 1, got 'abc'": ["collector.total_frames=abc"],
+        "eval.max_steps must be an integer >= 1, got 0": ["eval.max_steps=0"],
+        "env.camera_size must be an integer >= 1, got 0": ["env.camera_size=0"],
+        "bounds_max (-5.0, 0.1, 0.1) must exceed bounds_min": [
+            *offline[:2],
+            "mapping.mode=online",
+            "mapping.grid.bounds_max=[-5.0,0.1,0.1]",
+        ],
+        "resolutions must be positive": [
+            *offline[:2],
+            "mapping.mode=online",
+            "mapping.grid.resolutions=[0.1,0]",
+        ],
+        "table_size must be a power of two": [
+            *offline[:2],
+            "mapping.mode=online",
+            "mapping.grid.hashed=true",
+            "mapping.grid.table_size=1000",
+        ],
+        "checkpoint.resume finds no checkpoint": [
+            "curriculum.stage=2",
+            "mapping.mode=online",
+            "checkpoint.resume=true",
+        ],
     }
+    if not torch.cuda.is_available():
+        cases["this machine has no CUDA device"] = ["optim.device=cuda"]
     for needle, overrides in cases.items():
         with pytest.raises(utils.ConfigError, match=re.escape(needle)):
             utils.check_config(tiny_cfg(*overrides))
