@@ -14,6 +14,7 @@ global generators (CUDA too when available), which is what a loop needs to conti
 
 from __future__ import annotations
 
+import glob
 import os
 import random
 import re
@@ -164,6 +165,9 @@ def save_checkpoint(
     payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "state": state}
     atomic_torch_save(payload, path)
     match = re.match(r"^(.*)_(\d+)\.pt$", path.name)
+    if match:  # a writer killed mid-write (kill -9) left its temporary file: one run per folder
+        for stale in path.parent.glob(f".{glob.escape(match.group(1))}_*.pt.*.tmp"):
+            stale.unlink(missing_ok=True)
     if keep is not None and match:
         step, kept = int(match.group(2)), {Path(p).resolve() for p in protect}
         older = [p for p in list_checkpoints(path.parent, match.group(1)) if _step_of(p) < step]

@@ -58,10 +58,12 @@ def test_rotation_prunes_only_this_runs_past(tmp_path):
     """``keep`` never deletes the file just written, checkpoints of higher steps, or protected ones."""
     for step in (5, 6, 7):  # an earlier run's files
         save_checkpoint(checkpoint_path(tmp_path, step), {"step": step})
+    torn = tmp_path / ".checkpoint_000000004.pt.0123abcd.tmp"  # a write killed by kill -9
+    torn.write_bytes(b"half a file")
     for step in (1, 2, 3):
         save_checkpoint(checkpoint_path(tmp_path, step), {"step": step}, keep=2)
     steps = [load_checkpoint(p)["step"] for p in list_checkpoints(tmp_path)]
-    assert steps == [2, 3, 5, 6, 7]
+    assert steps == [2, 3, 5, 6, 7] and not torn.exists()
     evaluated = checkpoint_path(tmp_path, 8)
     save_checkpoint(evaluated, {"step": 8}, keep=1)
     for step in (9, 10):

@@ -25,7 +25,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
-from utils import check_config, finalize, make_env, run_expert, temp_name
+from utils import check_config, finalize, make_env, partial_path, run_expert, temp_name
 
 from sbp_rl.data import trajectory_paths
 from sbp_rl.runs import write_json
@@ -122,7 +122,7 @@ def main(cfg: DictConfig) -> None:
                     f"was written to {plan.output}"
                 )
         else:
-            target = plan.output if complete else plan.output.with_suffix(".partial.h5")
+            target = plan.output if complete else partial_path(plan.output)
             h5, js = finalize(tmp_h5, target, records, header)
             if not complete:
                 log.error(

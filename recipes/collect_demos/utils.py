@@ -197,6 +197,28 @@ def check_config(cfg: DictConfig) -> Plan:
 # --------------------------------------------------------------------------------------------- #
 # Env and expert
 # --------------------------------------------------------------------------------------------- #
+def partial_path(output: Path) -> Path:
+    """Where an interrupted run keeps its episodes: ``<name>.partial.h5``, or ``.partial-2.h5``,
+    ``-3`` ... when an earlier interrupted run's are there (they are never overwritten).
+
+    Examples:
+        >>> import tempfile
+        >>> out = Path(tempfile.mkdtemp()) / "demos.h5"
+        >>> partial_path(out).name
+        'demos.partial.h5'
+        >>> _ = partial_path(out).write_bytes(b"")
+        >>> partial_path(out).name
+        'demos.partial-2.h5'
+    """
+    n = 1
+    while True:
+        tag = "partial" if n == 1 else f"partial-{n}"
+        candidate = output.with_suffix(f".{tag}.h5")
+        if not any(p.exists() for p in trajectory_paths(candidate)):
+            return candidate
+        n += 1
+
+
 def temp_name(output: Path) -> str:
     """A fresh hidden trajectory name beside ``output`` (RecordEpisode adds ``.h5`` / ``.json``)."""
     return f".{output.stem}.{uuid.uuid4().hex}.tmp"

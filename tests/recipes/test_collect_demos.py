@@ -206,3 +206,16 @@ def test_sigterm_keeps_the_finished_episodes(tmp_path):
     assert not header["complete"] and header["kept"] == len(meta) >= 1
     assert [m["episode_seed"] for m in meta] == list(range(len(meta)))
     assert len(td) == sum(m["elapsed_steps"] for m in meta)
+
+
+def test_a_second_interrupted_run_keeps_the_first_ones_episodes(tmp_path):
+    """Each interrupted run's partial output gets a free name: none overwrites another's."""
+    partial_path = load_utils().partial_path
+    output = tmp_path / "demos.h5"
+    first = partial_path(output)
+    assert first.name == "demos.partial.h5"
+    first.with_suffix(".json").write_text("{}")  # either file of the pair holds the name
+    second = partial_path(output)
+    assert second.name == "demos.partial-2.h5"
+    second.write_bytes(b"")
+    assert partial_path(output).name == "demos.partial-3.h5"
