@@ -603,6 +603,7 @@ def backproject_patches(
     bounds_min: Tensor | Sequence[float] | None = None,
     bounds_max: Tensor | Sequence[float] | None = None,
     min_valid_fraction: float = 0.5,
+    max_excluded_fraction: float = 0.0,
     depth_scale: float | None = None,
 ) -> Backprojection:
     """One world point per cell of an ``h x w`` patch grid, from the cell's valid pixels.
@@ -630,6 +631,11 @@ def backproject_patches(
         bounds_max (Tensor or sequence of float, optional): ``[3]`` upper corner.
         min_valid_fraction (float): fraction of a patch's pixels that must be valid, in
             ``[0, 1]``. Defaults to ``0.5``.
+        max_excluded_fraction (float): largest fraction of a patch's pixels that may be of an
+            ``exclude_ids`` id, in ``[0, 1]``. A patch encoder's embedding is pooled over all of
+            a patch's pixels, so the target of a patch that shows some robot mixes the robot in
+            (and a learnt encoder's patch token cannot be re-pooled without them): by default any
+            excluded pixel drops the patch. Defaults to ``0.0``.
         depth_scale (float, optional): metres per depth unit (see :func:`depth_to_metres`).
 
     Returns:
@@ -651,6 +657,8 @@ def backproject_patches(
     _check_matrix("intrinsic_cv", intrinsic_cv, (3,), 3)
     if not 0.0 <= min_valid_fraction <= 1.0:
         raise ValueError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
+    if not 0.0 <= max_excluded_fraction <= 1.0:
+        raise ValueError(f"max_excluded_fraction must be in [0, 1], got {max_excluded_fraction}")
     if (bounds_min is None) != (bounds_max is None):
         raise ValueError("pass both bounds_min and bounds_max, or neither")
     h, w = _check_grid(grid)
@@ -670,6 +678,10 @@ def backproject_patches(
     count = valid_cells.sum(dim=-1)
     size = real.sum(dim=-1)
     patch_valid = (count > 0) & (count >= min_valid_fraction * size)
+    if exclude_ids is not None and max_excluded_fraction < 1.0:
+        excluded, _ = gather_patches(segmentation_mask(segmentation, exclude_ids), (h, w))
+        shown = (excluded & real).sum(dim=-1)
+        patch_valid = patch_valid & (shown <= max_excluded_fraction * size)
     z_patch = torch.where(valid_cells, z_cells, torch.nan).nanmedian(dim=-1).values
     z_patch = torch.where(patch_valid, z_patch, 1.0)
 

@@ -313,6 +313,8 @@ def test_patch_validity_fraction():
     depth[:, :2] = 500
     seg[:, :2] = 3
     common = {"extrinsic_cv": eye, "segmentation": seg, "exclude_ids": torch.tensor([3])}
+    assert not G.backproject_patches(depth, kk, (1, 1), **common).valid.item()  # shows the robot
+    common["max_excluded_fraction"] = 0.5  # (a target that mixes the robot in, if allowed)
     half = G.backproject_patches(depth, kk, (1, 1), min_valid_fraction=0.5, **common)
     assert half.valid.item()
     assert_close(half.points[0, 0, 2], torch.tensor(2.0))  # the table's depth, never the robot's
@@ -472,3 +474,20 @@ def test_maniskill_robot_pixels_excluded(pick_cube_frame):
     robot_frac = cells.mean(-1)
     assert not patches.valid[robot_frac > 0.5].any()
     assert patches.valid[robot_frac == 0].all()
+
+
+def test_patches_showing_excluded_pixels_are_dropped():
+    """A patch's embedding pools all its pixels: one that shows the robot is no target."""
+    from sbp_rl.geometry import backproject_patches
+
+    K = torch.tensor([[2.0, 0.0, 2.0], [0.0, 2.0, 2.0], [0.0, 0.0, 1.0]])
+    depth = torch.full((4, 4, 1), 2000, dtype=torch.int16)
+    seg = torch.full((4, 4, 1), 16, dtype=torch.int16)
+    seg[0, 0] = 3  # one robot pixel in the top-left patch
+    kwargs = {"extrinsic_cv": torch.eye(4)[:3], "segmentation": seg, "exclude_ids": [3]}
+    out = backproject_patches(depth, K, (2, 2), **kwargs)
+    assert out.valid.tolist() == [[False, True], [True, True]]
+    out = backproject_patches(depth, K, (2, 2), max_excluded_fraction=0.25, **kwargs)
+    assert out.valid.all()
+    with pytest.raises(ValueError, match="max_excluded_fraction"):
+        backproject_patches(depth, K, (2, 2), max_excluded_fraction=1.5, **kwargs)
