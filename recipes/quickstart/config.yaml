@@ -88,7 +88,7 @@ displacement: [0.05, 0.15]     # objects moved at reset by this many metres (met
 eval:                          # every run's evaluation, on the training scenes (ID) and the OOD ones
   seeds: [1000, 1001, 1002, 1003, 1004, 1005, 1006, 1007, 1008, 1009]  # env seeds
   episodes_per_seed: 5         # deterministic-policy episodes per seed and split (50 in all)
-  interval_frames: 10000       # also evaluate every this many frames (the curves)
+  interval_frames: 20000       # also evaluate every this many frames (the curves; about 12 s each)
   random_baseline: true        # the same episodes with a uniform random policy
   sr_metric: success_at_end    # SR: success on the episode's last step
 

@@ -206,7 +206,13 @@ def write_eval(path: Path, sr: float, er: float, random: bool = False) -> None:
 
 
 def test_report_has_the_results_shape_tables_and_curves(tmp_path):
-    cfg = config("seeds=[0,1]", "methods=[no_map,map_offline]", f"report_dir={tmp_path / 'docs'}")
+    cfg = config(
+        "seeds=[0,1]",
+        "methods=[no_map,map_offline]",
+        f"report_dir={tmp_path / 'docs'}",
+        "ppo.stage1_frames=30000",
+        "ppo.stage2_frames=40000",
+    )
     out = tmp_path / "run"
     stages = Q.ppo_stages(cfg, out, "python")
     for seed in (0, 1):
