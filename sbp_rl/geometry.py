@@ -453,7 +453,13 @@ def _cell_index(size: int, cells: int, name: str, device) -> tuple[Tensor, Tenso
 def _unproject(u: Tensor, v: Tensor, z: Tensor, intrinsic_cv: Tensor, c2w: Tensor) -> Tensor:
     """World points ``[..., P, Q, 3]`` of the pixels ``(u_q, v_p)`` (``u`` ``[Q]``, ``v`` ``[P]``)
     at depths ``z`` ``[..., P, Q]``, for matrices ``[..., 3|4, 3|4]``."""
-    cols = (c2w[..., :3, :3] @ torch.linalg.inv(intrinsic_cv)).mT  # rows: the columns of R K^-1
+    k_inv, info = torch.linalg.inv_ex(intrinsic_cv)
+    if bool((info != 0).any()):
+        raise ValueError(
+            "intrinsic_cv is singular (e.g. all zeros: a camera whose parameters were not set); "
+            f"got {intrinsic_cv.reshape(-1, 3, 3)[0].tolist()}"
+        )
+    cols = (c2w[..., :3, :3] @ k_inv).mT  # rows: the columns of R K^-1
     cols = cols[..., None, None, :, :]
     # R K^-1 [u, v, 1] = u c0 + v c1 + c2: two broadcast products, no per-pixel matrix product.
     rays = cols[..., 0, :] * u[:, None] + (cols[..., 1, :] * v[:, None, None] + cols[..., 2, :])

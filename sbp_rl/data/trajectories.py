@@ -291,6 +291,9 @@ def _read_columns(traj: Any, index: int, where: str) -> dict[tuple[str, ...], to
     if "actions" not in traj:
         raise ValueError(f"{where} has no 'actions' dataset")
     actions = np.asarray(traj["actions"][()])
+    if np.issubdtype(actions.dtype, np.floating) and not np.isfinite(actions).all():
+        bad = np.flatnonzero(~np.isfinite(actions.reshape(len(actions), -1)).all(-1))
+        raise ValueError(f"{where}: actions of steps {bad[:10].tolist()} hold NaN or inf")
     steps = actions.shape[0]
     out: dict[tuple[str, ...], torch.Tensor] = {}
     out[("action",)] = torch.from_numpy(actions.astype(np.float32, copy=False))

@@ -47,3 +47,21 @@ def test_a_non_numeric_metric_in_eval_json_names_file_and_key(tmp_path):
     path.write_text(json.dumps({"method": "No map", "task": "PickCube-v1", **metrics}))
     with pytest.raises(evaluate.EvaluateError, match=r"eval\.json.*\['eval/id/success_at_end'\]"):
         evaluate.read_eval_json(path)
+
+
+def test_nan_actions_in_a_demonstration_name_the_episode(tmp_path):
+    h5, meta = write_demo(tmp_path)
+    with h5py.File(h5, "a") as f:
+        f["traj_0/actions"][1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"demo\.h5 \(traj_0\): actions of steps \[1\] hold NaN"):
+        read_trajectories(h5)
+
+
+def test_singular_camera_intrinsics_are_named():
+    import torch
+
+    from sbp_rl.geometry import backproject
+
+    depth = torch.full((2, 2, 1), 1000, dtype=torch.int16)
+    with pytest.raises(ValueError, match="intrinsic_cv is singular"):
+        backproject(depth, torch.zeros(3, 3), extrinsic_cv=torch.eye(4)[:3])
