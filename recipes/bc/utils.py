@@ -152,13 +152,25 @@ def required_obs(cfg: DictConfig, camera: str | None) -> list[NestedKey]:
 
 def _check_demos(cfg: DictConfig) -> None:
     h5_path, meta, shapes = demo_meta(cfg)
-    env_id = meta.get("env_info", {}).get("env_id")
-    if env_id is not None and env_id != cfg.env.env_id:
+    where = f"data.path: {str(h5_path.with_suffix('.json'))!r}"
+    env_id = (meta.get("env_info") or {}).get("env_id")
+    if env_id is None:
+        raise ConfigError(
+            f"{where} has no env_info.env_id (ManiSkill's RecordEpisode writes it): which task "
+            "the demonstrations are of cannot be checked"
+        )
+    if env_id != cfg.env.env_id:
         raise ConfigError(
             f"data.path: the demonstrations are of {env_id!r}, env.env_id is {cfg.env.env_id!r}"
         )
-    modes = {ep.get("control_mode") for ep in meta["episodes"]} - {None}
-    if modes and modes != {cfg.env.control_mode}:
+    unknown = [ep.get("episode_id") for ep in meta["episodes"] if ep.get("control_mode") is None]
+    if unknown:
+        raise ConfigError(
+            f"{where}: episodes {unknown[:10]} name no control_mode, so what their actions mean "
+            "cannot be checked against env.control_mode"
+        )
+    modes = {ep["control_mode"] for ep in meta["episodes"]}
+    if modes != {cfg.env.control_mode}:
         raise ConfigError(
             f"data.path: the demonstrations use control_mode {sorted(modes)}, env.control_mode is "
             f"{cfg.env.control_mode!r} (the policy's actions must mean the same)"
@@ -180,7 +192,13 @@ def _check_demos(cfg: DictConfig) -> None:
             )
     if cfg.model.method == "map_bc":
         held = set(scene_ids(cfg, cfg.env.split))
+        scenes = len(held) > 1  # a task without scenes has one map: scene 0
         for ep in meta["episodes"]:
+            if scenes and ep.get("scene_id") is None:
+                raise ConfigError(
+                    f"{where}: episode {ep['episode_id']} has no scene_id, so which of the "
+                    f"{len(held)} scene maps it saw is unknown (collect_demos records it)"
+                )
             if int(ep.get("scene_id") or 0) not in held:
                 raise ConfigError(
                     f"data.path: episode {ep['episode_id']} is of scene {ep.get('scene_id')}, "

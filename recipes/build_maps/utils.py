@@ -58,17 +58,17 @@ def _int_list(name: str, value: Any) -> list[int]:
 def make_grid_config(cfg: DictConfig) -> GridConfig:
     """The grid geometry of ``cfg.grid`` (checked by building a one-map grid on the meta device)."""
     g = cfg.grid
-    config = GridConfig.from_dict(
-        {
-            "bounds_min": list(g.bounds_min),
-            "bounds_max": list(g.bounds_max),
-            "resolutions": list(g.resolutions),
-            "features_per_level": g.features_per_level,
-            "hashed": g.hashed,
-            "table_size": g.table_size if g.hashed else None,
-        }
-    )
     try:
+        config = GridConfig.from_dict(
+            {
+                "bounds_min": list(g.bounds_min),
+                "bounds_max": list(g.bounds_max),
+                "resolutions": list(g.resolutions),
+                "features_per_level": g.features_per_level,
+                "hashed": g.hashed,
+                "table_size": g.table_size if g.hashed else None,
+            }
+        )
         HashGridMap.from_config(config, init_scale=0.0, device="meta")
     except ValueError as err:
         raise ConfigError(f"grid: {err}") from err

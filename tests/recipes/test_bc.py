@@ -304,6 +304,15 @@ def test_config_errors_name_the_problem(demos, tmp_path):
     (tmp_path / "demos.json").write_text(json.dumps(meta))
     shutil.copy(demos.h5, tmp_path / "demos.h5")
     fails("names map file 'train/other.pt'", f"data.path={tmp_path / 'demos.h5'}")
+    for edit, match in (
+        (lambda m: m["episodes"][1].pop("scene_id"), "episode 1 has no scene_id"),
+        (lambda m: m.pop("env_info"), "has no env_info.env_id"),
+        (lambda m: m["episodes"][0].pop("control_mode"), r"episodes \[0\] name no control_mode"),
+    ):
+        meta = json.loads(demos.h5.with_suffix(".json").read_text())
+        edit(meta)
+        (tmp_path / "demos.json").write_text(json.dumps(meta))
+        fails(match, f"data.path={tmp_path / 'demos.h5'}")
 
 
 def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):

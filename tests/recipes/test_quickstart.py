@@ -250,8 +250,9 @@ def test_a_killed_or_interrupted_job_ends_its_stage(tmp_path, how):
     sleeper = (
         f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
     )
-    runner = (
-        "import importlib.util, sys\n"
+    runner = (  # SIGINT raises KeyboardInterrupt even if the tests run in the background
+        "import importlib.util, signal, sys\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         f"spec = importlib.util.spec_from_file_location('q', {str(quickstart)!r})\n"
         "q = sys.modules['q'] = importlib.util.module_from_spec(spec); spec.loader.exec_module(q)\n"
         f"q._run_owned([sys.executable, '-c', {sleeper!r}], None, None)\n"
