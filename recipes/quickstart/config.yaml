@@ -76,7 +76,7 @@ ppo:                           # recipes/ppo, the same for every method
 
 image_rl:                      # Image-RL: the wrist camera every step (about 35 ms a frame on CPU)
   seeds: [0]                   # the seeds it runs for (of seeds): rendering makes it the costliest run
-  frames: 10000                # frames of the run (rendering: a third of Map-RL's wall-clock time)
+  frames: 10000                # frames of the run (the study gives it 30,000: Map-RL's wall-clock time)
   camera_size: 64              # camera width = height (pixels)
   eval_interval_frames: 10000  # evaluations during the run
 

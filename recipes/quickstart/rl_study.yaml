@@ -13,6 +13,9 @@ methods: [privileged, no_map, map_offline, map_online, displaced, image_rl]
 report_dir: docs/results/rl    # results.json, tables.md and curves.png are copied here
 eval:
   interval_frames: 10000       # denser curves than the main job's
+image_rl:
+  frames: 30000                # about Map-RL's wall-clock time (stage 1 + 2): rendering every step
+                               # runs PPO at about 50 frames/s on 2 cores
 
 hydra:
   run:
