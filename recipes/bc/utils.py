@@ -82,7 +82,7 @@ def demo_meta(cfg: DictConfig) -> tuple[Path, dict, dict[str, tuple[int, ...]]]:
     """The demo file, its JSON metadata and the shapes of its first episode's observation entries."""
     import h5py
 
-    from sbp_rl.data import trajectory_paths
+    from sbp_rl.data import open_h5, trajectory_paths
 
     if not cfg.data.path:
         raise ConfigError(
@@ -102,11 +102,9 @@ def demo_meta(cfg: DictConfig) -> tuple[Path, dict, dict[str, tuple[int, ...]]]:
         raise ConfigError(f"data.path: {str(json_path)!r}: episodes[0] has no 'episode_id'")
     shapes: dict[str, tuple[int, ...]] = {}
     try:
-        f = h5py.File(h5_path, "r")
-    except OSError as err:
-        raise ConfigError(
-            f"data.path: {str(h5_path)!r} is not a readable HDF5 file (truncated or corrupt): {err}"
-        ) from err
+        f = open_h5(h5_path)
+    except ValueError as err:
+        raise ConfigError(f"data.path: {err}") from err
     with f:
         first = f"traj_{meta['episodes'][0]['episode_id']}"
         if first not in f or "obs" not in f[first] or "actions" not in f[first]:

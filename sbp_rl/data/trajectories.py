@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["action_chunks", "read_trajectories", "trajectory_paths"]
+__all__ = ["action_chunks", "open_h5", "read_trajectories", "trajectory_paths"]
 
 NestedKey = str | tuple[str, ...]
 
@@ -98,6 +98,19 @@ def _select(
             )
         chosen += [k for k in hits if k not in chosen]
     return chosen
+
+
+def open_h5(path: str | os.PathLike) -> Any:
+    """``h5py.File(path, "r")``, or a ``ValueError`` naming the file when it is not a readable
+    HDF5 file (truncated, corrupt, another format)."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise ValueError(
+            f"{path} is not a readable HDF5 file (truncated or corrupt): {err}"
+        ) from err
 
 
 def _load_json(json_path: Path, h5_path: Path) -> dict:
@@ -198,7 +211,6 @@ def read_trajectories(
         ...
         KeyError: "obs key 'extra/tcp_pose' is not in ...demo.h5 (traj_0); its observations are: agent/qpos"
     """
-    import h5py
 
     h5_path, json_path = trajectory_paths(path)
     meta = _load_json(json_path, h5_path)
@@ -211,13 +223,7 @@ def read_trajectories(
     wanted = None if obs_keys is None else [_as_key(k) for k in obs_keys]
 
     entries: list[dict] = []
-    try:
-        f = h5py.File(h5_path, "r")
-    except OSError as err:
-        raise ValueError(
-            f"{h5_path} is not a readable HDF5 file (truncated or corrupt): {err}"
-        ) from err
-    with f:
+    with open_h5(h5_path) as f:
         trajs = []
         for ep_id in ids:
             name = f"traj_{ep_id}"
