@@ -420,7 +420,7 @@ def _rewind_csv(logger: Any) -> None:
         return
     experiment = logger.experiment
     folder = Path(experiment.log_dir) / "scalars"
-    for path in folder.rglob("*.csv") if folder.is_dir() else ():
+    for path in sorted(folder.rglob("*.csv")) if folder.is_dir() else ():  # before writing
         name = path.relative_to(folder).with_suffix("").as_posix()
         rows = "".join(
             f"{step},{float(value)}\n" for step, value in experiment.scalars.get(name, [])

@@ -220,8 +220,6 @@ def check_config(cfg: DictConfig) -> None:
             resolve_checkpoint(cfg.curriculum.init_from, "curriculum.init_from")
     if m.mode == "offline" and m.map_dir is None:
         raise ConfigError("mapping.mode=offline reads prior maps: set mapping.map_dir")
-    if m.update_every < 1 or m.steps_per_update < 1:
-        raise ConfigError("mapping.update_every and mapping.steps_per_update must be >= 1")
     if not 0 <= m.update_delay <= m.update_every:
         raise ConfigError(
             f"mapping.update_delay must be in [0, mapping.update_every={m.update_every}], got "
@@ -243,20 +241,18 @@ def check_config(cfg: DictConfig) -> None:
         if c.ray.num_cpus <= 0 or c.ray.num_gpus < 0:
             raise ConfigError("collector.ray.num_cpus must be > 0 and collector.ray.num_gpus >= 0")
     if c.backend == "multi" or (c.backend == "ray" and c.ray.sync):
-        if c.num_workers < 1 or c.frames_per_batch % c.num_workers:
+        if c.frames_per_batch % c.num_workers:
             raise ConfigError(
                 f"collector.frames_per_batch={c.frames_per_batch} must split evenly over "
                 f"collector.num_workers={c.num_workers}"
             )
-    elif c.num_workers < 1:
-        raise ConfigError(f"collector.num_workers must be >= 1, got {c.num_workers}")
-    if c.frames_per_batch < 1 or c.total_frames < c.frames_per_batch:
+    if c.total_frames < c.frames_per_batch:
         raise ConfigError(
             f"collector.total_frames ({c.total_frames}) must be >= collector.frames_per_batch "
-            f"({c.frames_per_batch}) >= 1"
+            f"({c.frames_per_batch})"
         )
     mbs = cfg.loss.mini_batch_size
-    if mbs < 1 or c.frames_per_batch % mbs:
+    if c.frames_per_batch % mbs:
         raise ConfigError(
             f"loss.mini_batch_size={mbs} must divide collector.frames_per_batch={c.frames_per_batch}"
         )
@@ -279,10 +275,8 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError(
             f"logger.backend must be csv, wandb, tensorboard or empty, got {cfg.logger.backend!r}"
         )
-    if evaluates(cfg) and (not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1):
-        raise ConfigError("eval.seeds must be non-empty and eval.episodes_per_seed >= 1")
-    if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
-        raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
+    if evaluates(cfg) and not cfg.eval.seeds:
+        raise ConfigError("eval.seeds must be non-empty")
     if m.mode != "none":
         grid_config(cfg.mapping)
         decoder = make_decoder(cfg.mapping)

@@ -245,6 +245,8 @@ class _Bank(nn.Module):
         for name, value in (("latent", latent), ("coords", xyz), ("mask", valid), ("rows", rows)):
             self.register_buffer(name, value, persistent=False)
         self.register_buffer("features", torch.zeros(0), persistent=False)
+        self._centroid_key: tuple[torch.Tensor, ...] | None = None  # see raw_centroids
+        self._raw_centroids = torch.zeros(0)
 
     def lookup(
         self, scene: torch.Tensor, decoded: bool = False
@@ -257,7 +259,7 @@ class _Bank(nn.Module):
         """``[S, 3 * C]`` the encoder's fixed semantic heads' unstandardised centroids of every
         map, kept while the heads' queries and scale stay the same."""
         key = (encoder.semantic_query.detach(), encoder.semantic_log_scale.detach())
-        held = getattr(self, "_centroid_key", None)
+        held = self._centroid_key
         if held is None or not all(torch.equal(a, b) for a, b in zip(held, key, strict=True)):
             with torch.no_grad():  # a few maps at a time: a lattice decodes many points per map
                 self._raw_centroids = torch.cat(
