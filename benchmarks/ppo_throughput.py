@@ -43,9 +43,18 @@ COMMON = [
     "mapping.grid.features_per_level=8",
     "mapping.decoder.hidden_dim=32",
     "mapping.decoder.num_layers=2",
+    "model.hidden_dim=256",
+    "model.num_layers=3",
+    "model.map_token.dim=64",
+    "model.map_token.num_heads=4",
+    "model.map_token.pointnet.hidden_dims=[64]",
+    "model.map_token.pointnet.out_dim=64",
     "model.map_token.gate_bias=0",
     "model.map_token.normalize=true",
     "model.map_token.centroids=2",
+    "model.map_token.centroid_lattice={spacing:0.02,heights:[0.06]}",
+    "model.map_token.queries=['red cube','blue cylinder']",
+    "model.map_token.learn_queries=false",
 ]
 
 
@@ -81,7 +90,8 @@ def write_maps(folder: Path) -> None:
 
 
 def fps(run_dir: Path, metric: str) -> float:
-    """The last value of a run's CSV metric (``time/fps``: the run's average so far)."""
+    """A run's CSV metric: the last value of ``time/fps`` (the run's average so far), the mean
+    of any other over the batches after the first."""
     (path,) = run_dir.glob(f"ppo_logging/*/scalars/{metric}.csv")
     values = [float(line.split(",")[1]) for line in path.read_text().split()]
     return values[-1] if metric == "time/fps" else sum(values[1:]) / max(1, len(values) - 1)
@@ -122,17 +132,20 @@ def main() -> None:
             run_dir = work / "map"
             command[2] = f"hydra.run.dir={run_dir}"
         subprocess.run(command, check=True, capture_output=True, cwd=ROOT)
-        results[name] = (fps(run_dir, "time/collect_fps"), fps(run_dir, "time/fps"))
-    base_collect, base_all = results["stage 1 (no map)"]
+        results[name] = [fps(run_dir, f"time/{m}") for m in ("collect_fps", "fps", "training")]
+    base_collect, base_all, _ = results["stage 1 (no map)"]
     print(
         f"TabletopReach-v1, 2 workers, {args.frames} frames per run (first batch left out of collection)"
     )
-    print("| run | collection frames/s | ratio | overall frames/s (with training) | ratio |")
-    print("|---|---|---|---|---|")
-    for name, (collect, overall) in results.items():
+    print(
+        "| run | collection frames/s | ratio | training s/batch | overall frames/s (with "
+        "training) | ratio |"
+    )
+    print("|---|---|---|---|---|---|")
+    for name, (collect, overall, training) in results.items():
         print(
-            f"| {name} | {collect:.0f} | {collect / base_collect:.2f} | {overall:.0f} | "
-            f"{overall / base_all:.2f} |"
+            f"| {name} | {collect:.0f} | {collect / base_collect:.2f} | {training:.2f} | "
+            f"{overall:.0f} | {overall / base_all:.2f} |"
         )
 
 

@@ -9,7 +9,7 @@
 
 seed: 0                        # seed of the maps
 seeds: [0]                     # PPO seeds (env and model): every method runs once per seed
-methods: [no_map, map_offline] # of: privileged (object poses in the state, first seed only), no_map,
+methods: [no_map, map_offline] # of: privileged (the task's full state, first seed only), no_map,
                                # map_offline, map_online (that policy with online mapping), displaced
                                # (both, with the objects moved away from their mapped place), image_rl
 python: null                   # interpreter of the stages; null: the one running this script
@@ -42,7 +42,10 @@ ppo:                           # recipes/ppo, the same for every method
   max_episode_steps: 20        # the task's episode length; SR is success at the last step
   state_keys: [agent/qpos, agent/qvel, extra/tcp_pose]  # proprioception: where the objects are is
                                # not in the state (the map, or an image, holds it)
-  privileged_keys: [extra/red_cube_pose, extra/blue_cylinder_pose]  # added for Privileged state
+  privileged_keys:             # added for Privileged state: what ManiSkill's state observation of
+    [extra/red_cube_pose, extra/blue_cylinder_pose, extra/tcp_to_goal_pos]  # the task holds (with
+                               # the poses alone the reference memorised the 200 training goals:
+                               # SR 1.00 / 0.68, docs/results/rl)
   normalize_state: true        # state standardised with random-policy statistics (fitted in stage 1)
   task_embedding_dim: 16       # per-task-id embedding (which object to reach)
   hidden_dim: 256              # actor and critic width

@@ -20,7 +20,8 @@ all under this run's folder:
    - ``image_rl``: stage 1 reading the wrist camera's image every step, for
      ``image_rl.frames`` frames;
 
-3. ``privileged``: stage 1 with the object poses in the state, the whole budget (one seed);
+3. ``privileged``: stage 1 with the object poses and the TCP-to-goal vector in the state, the
+   whole budget (one seed);
 4. the report: ``results.json``, ``tables.md`` (mean and 95 % confidence interval per cell) and
    ``curves.png`` (SR and ER against frames), in the run dir and in ``report_dir``.
 
@@ -352,7 +353,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
             override("collector.total_frames", n1 + n2),
             *p.overrides,
         ]
-        what = f"Privileged state (object poses in the state), {n1 + n2} frames"
+        what = f"Privileged state (object poses and TCP-to-goal vector), {n1 + n2} frames"
         stages.append(_ppo("privileged", what, run_dir, args, python))
     for seed in cfg.seeds:
         seed_dir = out / f"seed_{seed}"

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from sbp_rl.modules.encoding import SinusoidalEncoding
+from sbp_rl.modules.low_rank import LowRankFeatures
 
 __all__ = ["PointNetAggregator", "PointSet", "check_point_set"]
 
@@ -33,7 +34,7 @@ class PointSet(NamedTuple):
 
 def check_point_set(
     coords: torch.Tensor,
-    features: torch.Tensor,
+    features: torch.Tensor | LowRankFeatures,
     mask: torch.Tensor,
     feature_dim: int,
     name: str = "aggregator",
@@ -42,7 +43,7 @@ def check_point_set(
 
     Args:
         coords (torch.Tensor): ``[..., M, 3]`` point positions.
-        features (torch.Tensor): ``[..., M, feature_dim]`` per-point features.
+        features (torch.Tensor or LowRankFeatures): ``[..., M, feature_dim]`` per-point features.
         mask (torch.Tensor): ``[..., M]`` bool, ``True`` for real points.
         feature_dim (int): expected size of the last dimension of ``features``.
         name (str): who checks, for the message. Defaults to ``"aggregator"``.
@@ -84,7 +85,10 @@ class PointNetAggregator(nn.Module):
 
     Each point is processed independently (PointNet, Qi et al. 2017, without its global max:
     the pooling is left to :class:`~sbp_rl.modules.attention_pool.AttentionPool`). The output
-    set has the input's points; padded points get zero features.
+    set has the input's points; padded points get zero features. Features may come as
+    :class:`~sbp_rl.modules.low_rank.LowRankFeatures` (a bank of static maps' decoded vertices):
+    the first layer then folds into their basis, and costs ``r`` instead of ``feature_dim`` per
+    point and unit.
 
     Args:
         feature_dim (int): size ``C`` of the per-point input features.
@@ -140,18 +144,32 @@ class PointNetAggregator(nn.Module):
         """Size of the per-point output features."""
         return self.out_dim
 
-    def forward(self, coords: torch.Tensor, features: torch.Tensor, mask: torch.Tensor) -> PointSet:
+    accepts_low_rank = True
+    """:meth:`forward` takes :class:`~sbp_rl.modules.low_rank.LowRankFeatures` as they are."""
+
+    def forward(
+        self, coords: torch.Tensor, features: torch.Tensor | LowRankFeatures, mask: torch.Tensor
+    ) -> PointSet:
         """Apply the shared MLP to every point.
 
         Args:
             coords (torch.Tensor): ``[..., M, 3]`` point positions.
-            features (torch.Tensor): ``[..., M, feature_dim]`` per-point features.
+            features (torch.Tensor or LowRankFeatures): ``[..., M, feature_dim]`` per-point
+                features.
             mask (torch.Tensor): ``[..., M]`` bool, ``True`` for real points.
 
         Returns:
             PointSet: the same points with ``[..., M, out_dim]`` features (zero where masked).
         """
         check_point_set(coords, features, mask, self.feature_dim, type(self).__name__)
-        coords, features = _sanitize(coords, features, mask)
-        out = self.mlp(torch.cat([self.encoding(coords), features], dim=-1))
+        if isinstance(features, LowRankFeatures):
+            coords, coeff = _sanitize(coords, features.coeff, mask)
+            first = self.mlp[0]
+            w_enc, w_feat = first.weight.split([self.encoding.out_dim, self.feature_dim], dim=-1)
+            hidden = nn.functional.linear(self.encoding(coords), w_enc, first.bias)
+            hidden = hidden + LowRankFeatures(coeff, features.basis, features.mean).linear(w_feat)
+            out = self.mlp[1:](hidden)
+        else:
+            coords, features = _sanitize(coords, features, mask)
+            out = self.mlp(torch.cat([self.encoding(coords), features], dim=-1))
         return PointSet(coords, out.masked_fill(~mask.unsqueeze(-1), 0.0), mask)

@@ -11,6 +11,7 @@ from torch import nn
 
 from sbp_rl import _keys
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap
+from sbp_rl.modules.low_rank import LowRankFeatures
 
 __all__ = ["MapBankToken"]
 
@@ -130,7 +131,7 @@ class MapBankToken(TensorDictModuleBase):
             raise ValueError(f"MapBankToken.load: scene ids must be >= 0, got {sorted(maps)}")
         device = next(self.encoder.parameters(), torch.zeros(0)).device
         bank = _Bank(maps, grid_config).to(device)
-        bank.features = self.encoder.decode(bank.latent, bank.coords)  # frozen: decoded once
+        bank.set_features(self.encoder.decode(bank.latent, bank.coords))  # frozen: decoded once
         self.banks[name + _SUFFIX] = bank
         self._tokens = {k: v for k, v in self._tokens.items() if k[0] != name}
         self.active = name
@@ -215,7 +216,7 @@ _SUFFIX = "_maps"  # module names of the banks: "train" or "eval" alone would sh
 
 class _Bank(nn.Module):
     """The finest-level vertices of a set of scene maps: padded latents, their decoded
-    embeddings (``features``, set by the owner), coords, mask, and rows.
+    embeddings (set by the owner, :meth:`set_features`), coords, mask, and rows.
 
     ``rows[scene_id]`` is the scene's row, -1 for a scene without a map. Buffers are
     non-persistent: a checkpoint never holds the maps.
@@ -244,16 +245,27 @@ class _Bank(nn.Module):
         rows[torch.tensor(ids)] = torch.arange(len(ids))
         for name, value in (("latent", latent), ("coords", xyz), ("mask", valid), ("rows", rows)):
             self.register_buffer(name, value, persistent=False)
-        self.register_buffer("features", torch.zeros(0), persistent=False)
+        for name in ("feature_coeff", "feature_basis", "feature_mean"):  # see set_features
+            self.register_buffer(name, torch.zeros(0), persistent=False)
         self._centroid_key: tuple[torch.Tensor, ...] | None = None  # see raw_centroids
         self._raw_centroids = torch.zeros(0)
 
+    def set_features(self, features: torch.Tensor) -> None:
+        """Keep the decoded embeddings ``[S, M, k]`` of the vertices, by their coordinates in the
+        smallest basis that holds them (:class:`~sbp_rl.modules.low_rank.LowRankFeatures`: the
+        token's first layer then costs the decoder's hidden width per vertex, not ``k``)."""
+        low = LowRankFeatures.fit(features, self.mask)
+        self.feature_coeff, self.feature_basis, self.feature_mean = low.coeff, low.basis, low.mean
+
     def lookup(
         self, scene: torch.Tensor, decoded: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor | LowRankFeatures, torch.Tensor, torch.Tensor]:
         row = self.rows_of(scene)
-        values = self.features if decoded else self.latent
-        return values[row], self.coords[row], self.mask[row]
+        if decoded:
+            values = LowRankFeatures(self.feature_coeff, self.feature_basis, self.feature_mean)[row]
+        else:
+            values = self.latent[row]
+        return values, self.coords[row], self.mask[row]
 
     def raw_centroids(self, encoder: nn.Module) -> torch.Tensor:
         """``[S, 3 * C]`` the encoder's fixed semantic heads' unstandardised centroids of every

@@ -16,6 +16,7 @@ from sbp_rl.modules.aggregators import PointSet
 from sbp_rl.modules.attention_pool import AttentionPool
 from sbp_rl.modules.hash_grid import GridConfig
 from sbp_rl.modules.lattice_readout import LatticeReadout, table_slab_points
+from sbp_rl.modules.low_rank import LowRankFeatures
 
 __all__ = ["MapTokenEncoder", "make_map_token_encoder", "make_map_token_module"]
 
@@ -185,9 +186,13 @@ class MapTokenEncoder(nn.Module):
         centroids: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The token from already decoded vertex embeddings ``features [..., M, k]`` (the frozen
-        decoder's output, e.g. kept by a bank of static maps), and the semantic heads' centroids
+        decoder's output, e.g. kept by a bank of static maps, which may hold them as
+        :class:`~sbp_rl.modules.low_rank.LowRankFeatures`), and the semantic heads' centroids
         ``[..., 3 * C]`` (:meth:`semantic_centroids`) when they are known (they are computed
         from ``features`` otherwise, which a ``lattice`` reading the latents cannot)."""
+        low_rank = isinstance(features, LowRankFeatures)
+        if low_rank and not getattr(self.aggregator, "accepts_low_rank", False):
+            features, low_rank = features.dense(), False
         points = self.aggregator(coords.detach(), features, mask)
         token = self.pool(points.features, points.mask)
         if self.norm is not None:
@@ -199,7 +204,8 @@ class MapTokenEncoder(nn.Module):
                         "MapTokenEncoder.encode_features: centroids read on a lattice come from "
                         "the latents; pass centroids=semantic_centroids(latent, coords, mask)"
                     )
-                raw = self._centroids(features, coords.detach(), mask)
+                dense = features.dense() if low_rank else features
+                raw = self._centroids(dense, coords.detach(), mask)
                 centroids = self.standardize_centroids(raw)
             token = torch.cat([token, centroids], dim=-1)
         return token
