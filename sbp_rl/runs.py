@@ -11,7 +11,7 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -20,6 +20,9 @@ from tensordict.utils import NestedKey
 
 from sbp_rl._io import atomic_write
 from sbp_rl.checkpoint import latest_checkpoint, list_checkpoints
+
+if TYPE_CHECKING:
+    from sbp_rl.run_logger import RunLogger
 
 __all__ = [
     "EVAL_OVERRIDES",
@@ -364,18 +367,20 @@ def make_logger(
     run_name: str,
     logger_name: str,
     state: Mapping[str, Any] | None = None,
-):
-    """The TorchRL logger of ``logger.backend``, or ``None`` when it is empty.
+) -> RunLogger | None:
+    """The run's :class:`~sbp_rl.run_logger.RunLogger`: TorchRL's CSV logger always, plus
+    ``logger.backend`` when it names another (``wandb``, ``tensorboard``); ``None``
+    when it is empty. A fresh run logs its resolved config (the hyperparameters) once.
 
     Args:
         cfg (DictConfig): the run's config; reads ``logger.backend``, and for W&B
-            ``logger.offline``, ``project`` and ``group`` (the resolved config goes with the run).
+            ``logger.offline``, ``project`` and ``group``.
         prefix (str): the experiment name's prefix (``"PPO"``, ``"BC"``).
         run_name (str): the rest of the experiment name (a unique suffix is added).
-        logger_name (str): the logger's folder in the run dir (``"ppo_logging"``).
-        state (Mapping, optional): a logger's ``state_dict()``, to resume it (its name and
-            counters; the folder is always ``logger_name`` in the current directory). Defaults
-            to ``None``.
+        logger_name (str): the loggers' folder in the run dir (``"ppo_logging"``).
+        state (Mapping, optional): a :meth:`RunLogger.state_dict` (or, from older checkpoints,
+            one logger's), to resume the loggers (their name and counters; the folder is always
+            ``logger_name`` in the current directory). Defaults to ``None``.
 
     Examples:
         >>> cfg = OmegaConf.create({"logger": {"backend": ""}})
@@ -384,27 +389,43 @@ def make_logger(
     """
     from torchrl.record.loggers import generate_exp_name, get_logger
 
-    if not cfg.logger.backend:
+    from sbp_rl.run_logger import RunLogger
+
+    backend = cfg.logger.backend
+    if not backend:
         return None
-    if state is not None and state.get("log_dir") is not None:
-        # this run's own folder: a run that continues another from a copied checkpoint (or a
-        # moved run dir) logs beside its checkpoints, not into the folder the state was saved in
-        state = {**state, "log_dir": os.path.abspath(logger_name)}
-    wandb_kwargs = {
-        "offline": OmegaConf.select(cfg, "logger.offline"),
-        "project": OmegaConf.select(cfg, "logger.project"),
-        "group": OmegaConf.select(cfg, "logger.group"),
-        "config": OmegaConf.to_container(cfg, resolve=True),
-    }
-    logger = get_logger(
-        cfg.logger.backend,
-        logger_name=logger_name,
-        experiment_name=generate_exp_name(prefix, run_name),
-        state_dict=state,
-        wandb_kwargs=wandb_kwargs,
-    )
-    if state is not None:
-        _rewind_csv(logger)
+    states: dict[str, Any] = {"csv": None, "backend": None}
+    if state is not None and "exp_name" in state:  # one logger's state (older checkpoints)
+        states["csv" if backend == "csv" else "backend"] = state
+    elif state is not None:
+        states.update(state)
+    for key, value in states.items():
+        if value is not None and value.get("log_dir") is not None:
+            # this run's own folder: a run that continues another from a copied checkpoint (or
+            # a moved run dir) logs beside its checkpoints, not where the state was saved
+            states[key] = {**value, "log_dir": os.path.abspath(logger_name)}
+    saved = states["csv"] or states["backend"]
+    name = saved["exp_name"] if saved else generate_exp_name(prefix, run_name)
+    csv = get_logger("csv", logger_name=logger_name, experiment_name=name, state_dict=states["csv"])
+    other = None
+    if backend != "csv":
+        wandb_kwargs = {
+            "offline": OmegaConf.select(cfg, "logger.offline"),
+            "project": OmegaConf.select(cfg, "logger.project"),
+            "group": OmegaConf.select(cfg, "logger.group"),
+        }
+        other = get_logger(
+            backend,
+            logger_name=logger_name,
+            experiment_name=name,
+            state_dict=states["backend"],
+            wandb_kwargs=wandb_kwargs,
+        )
+    logger = RunLogger(csv, other)
+    if states["csv"] is not None:
+        _rewind_csv(csv)
+    if state is None:
+        logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
     return logger
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import json
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
@@ -116,19 +118,54 @@ def test_a_resumed_logger_writes_in_the_current_run_dir(tmp_path, monkeypatch):
     resumed = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging", state)
     resumed.log_scalar("train/loss", 2.0, step=2)
     (exp,) = (second / "ppo_logging").iterdir()
-    assert exp.name == state["exp_name"]
+    assert exp.name == state["csv"]["exp_name"]
     assert (exp / "scalars" / "train/loss.csv").read_text().split() == ["2,2.0"]
     (old,) = (first / "ppo_logging").iterdir()
     assert (old / "scalars" / "train/loss.csv").read_text().split() == ["1,1.0"]
 
 
-def test_make_logger_wandb_runs_offline(tmp_path, monkeypatch):
+def test_make_logger_wandb_runs_offline_beside_the_csv_files(tmp_path, monkeypatch):
+    """W&B (offline) gets the metrics, the hyperparameters and the media; the CSV files are
+    written all the same, so the run's plain-text record never depends on the backend."""
     pytest.importorskip("wandb")
     monkeypatch.chdir(tmp_path)
     logger = make_logger(logger_cfg("wandb"), "BC", "run", "bc_logging")
     logger.log_metrics({"train/loss_act": 1.0}, step=1)
-    logger.experiment.finish()
-    assert any(tmp_path.rglob("offline-run-*"))
+    image = tmp_path / "figure.png"
+    import imageio.v3 as iio
+
+    iio.imwrite(image, np.zeros((8, 8, 3), dtype=np.uint8))
+    logger.log_image("maps/figure", image, step=1)
+    logger.finish()
+    (run,) = tmp_path.rglob("offline-run-*")
+    assert (logger.log_dir / "scalars" / "train" / "loss_act.csv").read_text().split() == ["1,1.0"]
+    assert logger.log_dir.parent == tmp_path / "bc_logging"
+    assert f"1,maps/figure,{image}" in (logger.log_dir / "images.txt").read_text()
+    assert any(p.suffix == ".wandb" for p in run.iterdir())
+    (hparams,) = (logger.log_dir / "texts").glob("hparams*.txt")
+    assert "logger.project: p" in hparams.read_text()
+
+
+def test_hyperparameters_are_logged_once_per_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    logger = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging")
+    (hparams,) = (logger.log_dir / "texts").glob("hparams*.txt")
+    assert "logger.backend: csv" in hparams.read_text()
+    resumed = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging", logger.state_dict())
+    assert resumed.log_dir == logger.log_dir
+    assert list((logger.log_dir / "texts").glob("hparams*.txt")) == [hparams]
+
+
+def test_a_single_loggers_state_from_an_older_checkpoint_resumes(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    logger = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging")
+    logger.log_scalar("train/loss", 1.0, step=1)
+    logger.log_scalar("train/loss", 2.0, step=2)
+    old = copy.deepcopy(logger.csv.state_dict())  # as a checkpoint file holds it
+    logger.log_scalar("train/loss", 3.0, step=3)  # after that checkpoint: rewound on resume
+    resumed = make_logger(logger_cfg("csv"), "PPO", "run", "ppo_logging", old)
+    rows = (resumed.log_dir / "scalars" / "train" / "loss.csv").read_text().split()
+    assert rows == ["1,1.0", "2,2.0"]
 
 
 def test_eval_table_rows_per_split_and_baseline():

@@ -113,7 +113,8 @@ eval:
   random_baseline: false       # also evaluate a uniform random policy with the same seeds
 
 logger:
-  backend: csv                 # csv, wandb, tensorboard, or empty for none
+  backend: csv                 # CSV is always written; wandb or tensorboard adds that logger;
+                               # empty: no logging
   exp_name: sbp_bc             # experiment name (a unique suffix is added)
   project: sbp-rl              # wandb project
   group: bc                    # wandb group

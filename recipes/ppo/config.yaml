@@ -162,7 +162,8 @@ eval:
                                # hydra.* overrides apply; writes eval.json, and that config to .hydra/config.yaml
 
 logger:
-  backend: csv                 # csv, wandb, tensorboard, or empty for none
+  backend: csv                 # CSV is always written; wandb or tensorboard adds that logger;
+                               # empty: no logging
   exp_name: sbp_ppo            # experiment name (a unique suffix is added)
   project: sbp-rl              # wandb project
   group: ppo                   # wandb group
