@@ -32,6 +32,7 @@ __all__ = [
     "check_fresh_checkpoint_dir",
     "check_resume",
     "check_values",
+    "video_paths",
     "config_differences",
     "derived_seed",
     "eval_table",
@@ -427,6 +428,21 @@ def make_logger(
     if state is None:
         logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
     return logger
+
+
+def video_paths(cfg: DictConfig, split: str, step: int) -> list[Path]:
+    """The mp4 files an evaluation of ``split`` at ``step`` records (``eval.video``): the first
+    ``eval.video_episodes`` episodes, in ``videos/`` of the run dir; none when it is off.
+
+    Examples:
+        >>> cfg = OmegaConf.create({"eval": {"video": True, "video_episodes": 2}})
+        >>> [p.as_posix() for p in video_paths(cfg, "ood", 2000)]
+        ['videos/ood_000002000_0.mp4', 'videos/ood_000002000_1.mp4']
+    """
+    if not OmegaConf.select(cfg, "eval.video", default=False):  # configs saved before it: off
+        return []
+    count = OmegaConf.select(cfg, "eval.video_episodes", default=1)
+    return [Path("videos") / f"{split}_{step:09d}_{k}.mp4" for k in range(count)]
 
 
 def _rewind_csv(logger: Any) -> None:

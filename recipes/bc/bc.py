@@ -70,6 +70,7 @@ def main(cfg: DictConfig) -> None:
         make_logger,
         resolve_checkpoint,
         resolve_device,
+        video_paths,
         write_eval_json,
     )
 
@@ -145,11 +146,15 @@ def main(cfg: DictConfig) -> None:
             m = cfg.eval.ensemble_m if cfg.eval.temporal_ensemble else None
             if split != cfg.env.split:
                 load_map_bank(parts, cfg, split)
+            videos = video_paths(cfg, name, step)
             with timeit(f"eval/{name}"):
-                stats = evaluate(policy, env, *args, m)
+                stats = evaluate(policy, env, *args, m, videos=videos)
             if split != cfg.env.split:
                 load_map_bank(parts, cfg, cfg.env.split)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
+            if logger is not None:
+                for k, path in enumerate(videos):
+                    logger.log_video(f"eval/{name}/video_{k}", path, step=step)
             if cfg.eval.random_baseline:
                 if not any(k.startswith(f"eval/{name}/") for k in random_stats):
                     stats = evaluate(None, env, *args, None)

@@ -111,6 +111,10 @@ eval:
   temporal_ensemble: true      # ACT's temporal ensembling of overlapping chunks; false: each chunk's first action
   ensemble_m: 0.01             # ensembling temperature m (weights exp(-m i), oldest prediction first)
   random_baseline: false       # also evaluate a uniform random policy with the same seeds
+  video: false                 # record each evaluation's first video_episodes episodes per split as mp4
+                               # (videos/<split>_<step>_<k>.mp4; W&B shows them): the policy's camera
+                               # beside the task's overview camera
+  video_episodes: 1            # episodes recorded per split and evaluation
 
 logger:
   backend: csv                 # CSV is always written; wandb or tensorboard adds that logger;

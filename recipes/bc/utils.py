@@ -301,6 +301,12 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
         not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1
     ):
         raise ConfigError("eval.seeds must be non-empty and eval.episodes_per_seed >= 1")
+    if OmegaConf.select(cfg, "eval.video", default=False) and not (
+        isinstance(cfg.eval.video_episodes, int) and cfg.eval.video_episodes >= 1
+    ):
+        raise ConfigError(
+            f"eval.video_episodes must be an int >= 1, got {cfg.eval.video_episodes!r}"
+        )
     if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
         raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
     if train:
@@ -549,13 +555,15 @@ def evaluate(
     episodes_per_seed: int,
     max_steps: int,
     ensemble_m: float | None,
+    videos: Sequence[Path] = (),
 ) -> dict[str, float]:
     """Success rate and episode reward of the deterministic policy (``policy=None``: random).
 
     The policy predicts a chunk every step (on its parameters' device; the env may simulate
     elsewhere); the executed action is ACT's temporal ensemble of every chunk that covers the step
     (``ensemble_m`` its temperature; ``None`` executes each chunk's first action). The global RNG
-    is restored afterwards.
+    is restored afterwards. The first ``len(videos)`` episodes are recorded
+    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files.
 
     Returns:
         dict: ``success_once``, ``success_at_end``, ``reward`` (episode return),
@@ -563,6 +571,7 @@ def evaluate(
     """
     from torchrl.envs.utils import step_mdp
 
+    from sbp_rl.envs.episode_video import EpisodeVideo
     from sbp_rl.modules.act import TemporalEnsemble
 
     tallies = []
@@ -577,6 +586,10 @@ def evaluate(
                 n = max(1, env.batch_size.numel())
                 tally = EpisodeTally(n)
                 ensemble.reset()
+                k = len(tallies)
+                video = EpisodeVideo(env) if k < len(videos) else None
+                if video is not None:
+                    video.capture()
                 for _ in range(max_steps):
                     if policy is None:
                         td.set("action", env.full_action_spec["action"].rand())
@@ -586,10 +599,14 @@ def evaluate(
                         act = ensemble(flat) if ensemble_m is not None else flat[:, 0]
                         td.set("action", act.reshape(*chunk.shape[:-2], -1).to(env.device))
                     td = env.step(td)
+                    if video is not None:
+                        video.capture()
                     if tally.update(td["next"]):
                         break
                     td = step_mdp(td)
                 tallies.append(tally)
+                if video is not None:
+                    video.write(videos[k])
     return summarize_episodes(tallies)
 
 

@@ -157,6 +157,10 @@ eval:
   max_steps: 1000              # step cap of one eval episode (episodes end at the task's limit first)
   ood_split: ood               # the novel-scene split evaluated next to the training split; null: none
   random_baseline: false       # also evaluate a uniform random policy with the same seeds
+  video: false                 # record each evaluation's first video_episodes episodes per split as mp4
+                               # (videos/<split>_<frames>_<k>.mp4; W&B shows them): the policy's camera
+                               # beside the task's overview camera, about 0.15 s per step on a CPU
+  video_episodes: 1            # episodes recorded per split and evaluation
   checkpoint: null             # evaluate only: a checkpoint file, or a folder (its newest); env and model
                                # come from the config saved in it, and only eval.*, logger.*, seed and
                                # hydra.* overrides apply; writes eval.json, and that config to .hydra/config.yaml

@@ -80,6 +80,7 @@ def main(cfg: DictConfig) -> None:
         make_logger,
         resolve_checkpoint,
         resolve_device,
+        video_paths,
     )
 
     # Evaluation only: the run is the checkpoint's own config, with eval/logger/seed overrides.
@@ -196,9 +197,13 @@ def main(cfg: DictConfig) -> None:
             if bank is not None:
                 bank.use(name)  # this split's offline maps
             args = (env, list(cfg.eval.seeds), cfg.eval.episodes_per_seed, cfg.eval.max_steps)
+            videos = video_paths(cfg, name, collected_frames)
             with timeit(f"eval/{name}"):
-                stats = evaluate(actor, *args)
+                stats = evaluate(actor, *args, videos=videos)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
+            if logger is not None:
+                for k, path in enumerate(videos):
+                    logger.log_video(f"eval/{name}/video_{k}", path, step=collected_frames)
             if cfg.eval.random_baseline:
                 if not any(k.startswith(f"eval/{name}/") for k in random_stats):
                     stats = evaluate(random_policy(env), *args)

@@ -171,6 +171,7 @@ VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
     "optim.max_grad_norm": (float, 0.0, None),
     "eval.max_steps": (int, 1, None),
     "eval.episodes_per_seed": (int, 1, None),
+    "eval.video_episodes": (int, 1, None),
     "mapping.update_every": (int, 1, None),
     "mapping.steps_per_update": (int, 1, None),
     "mapping.lr": (float, 0.0, None),
@@ -799,17 +800,21 @@ def evaluate(
     seeds: Sequence[int],
     episodes_per_seed: int,
     max_steps: int,
+    videos: Sequence[Path] = (),
 ) -> dict[str, float]:
     """Success rate and episode reward of ``policy``, averaged over seeds x episodes (x sub-envs).
 
     The policy acts deterministically (:class:`ExplorationType.DETERMINISTIC`); each sub-env
     counts its first episode after each reset. The global RNG is restored afterwards, so that
-    evaluating never changes the training run.
+    evaluating never changes the training run. The first ``len(videos)`` episodes are recorded
+    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files.
 
     Returns:
         dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
         step), ``reward`` (episode return), ``episode_length``, ``episodes``.
     """
+    from sbp_rl.envs.episode_video import EpisodeVideo
+
     tallies = []
     with (
         torch.random.fork_rng(devices=[]),
@@ -820,17 +825,25 @@ def evaluate(
             torch.manual_seed(seed)
             env.set_seed(int(seed))
             for _ in range(episodes_per_seed):
-                tallies.append(_episode(policy, env, max_steps))
+                k = len(tallies)
+                video = EpisodeVideo(env) if k < len(videos) else None
+                tallies.append(_episode(policy, env, max_steps, video))
+                if video is not None:
+                    video.write(videos[k])
     return summarize_episodes(tallies)
 
 
-def _episode(policy, env: EnvBase, max_steps: int) -> EpisodeTally:
+def _episode(policy, env: EnvBase, max_steps: int, video=None) -> EpisodeTally:
     td = env.reset()
     device = td.device if td.device is not None else torch.device("cpu")
     tally = EpisodeTally(max(1, env.batch_size.numel()), device)
+    if video is not None:
+        video.capture()
     for _ in range(max_steps):
         td = policy(td)
         td, td_next = env.step_and_maybe_reset(td)
+        if video is not None:
+            video.capture()  # the state the action led to (before any reset)
         if tally.update(td["next"]):
             break
         td = td_next

@@ -94,6 +94,8 @@ eval:                          # every run's evaluation, on the training scenes 
   interval_frames: 20000       # also evaluate every this many frames (the curves; about 12 s each)
   random_baseline: true        # the same episodes with a uniform random policy
   sr_metric: success_at_end    # SR: success on the episode's last step
+  video: true                  # Map-RL's evaluations record an episode per split as mp4 (its camera
+                               # beside the overview: seed_<n>/map_offline/videos/, about 3 s each)
 
 hydra:
   job:

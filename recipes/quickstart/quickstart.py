@@ -377,6 +377,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                 override("curriculum.init_from", s1 / "checkpoints"),
                 override("mapping.mode", "offline"),
                 override("collector.total_frames", n2),
+                override("eval.video", cfg.eval.video),
                 *p.overrides,
             ]
             what = f"Map-RL (offline maps), stage 2 from stage 1, {n2} frames"

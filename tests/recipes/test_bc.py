@@ -190,9 +190,12 @@ def test_eval_only_writes_eval_json(demos, map_bc_run, tmp_path):
     overrides = [
         f"eval.checkpoint={ckpts}",
         "eval.random_baseline=true",
+        "eval.video=true",
         "logger.progress_bar=false",
     ]
     run_script("bc", tmp_path, overrides, env={"OMP_NUM_THREADS": "1"})
+    videos = sorted(p.name for p in (tmp_path / "videos").iterdir())
+    assert videos == ["id_000000004_0.mp4", "ood_000000004_0.mp4"]  # the policy's, not random's
     out = json.loads((tmp_path / "eval.json").read_text())
     assert out["method"] == "Map-BC" and out["task"] == "SequentialPickPlace-v1"
     assert out["train_steps"] == 4

@@ -124,11 +124,13 @@ def test_training_writes_eval_json(stage1):
 def test_eval_only_rebuilds_the_run_from_the_checkpoint(stage1, tmp_path):
     """Evaluation only, without the training overrides: the checkpoint's config rebuilds the env
     and the model (the defaults would build PickCube-v1 and a 256-wide policy, which the weights
-    do not fit), the numbers repeat from run to run and match the training run's evaluation."""
+    do not fit), the numbers repeat from run to run and match the training run's evaluation;
+    recording videos (the first run) changes none of them."""
+    import imageio.v3 as iio
     from omegaconf import OmegaConf
 
     first, second = tmp_path / "first", tmp_path / "second"
-    run_recipe(first, f"eval.checkpoint={stage1 / 'checkpoints'}", tiny=False)
+    run_recipe(first, f"eval.checkpoint={stage1 / 'checkpoints'}", "eval.video=true", tiny=False)
     ckpt = latest_checkpoint(stage1 / "checkpoints")
     run_recipe(second, f"eval.checkpoint={ckpt}", "logger.backend=", "seed=5", tiny=False)
     a, b = (json.loads((d / "eval.json").read_text()) for d in (first, second))
@@ -144,6 +146,14 @@ def test_eval_only_rebuilds_the_run_from_the_checkpoint(stage1, tmp_path):
     assert used.seed == 5 and not used.logger.backend  # eval/logger/seed overrides apply
     assert (first / "ppo_logging").is_dir() and not (second / "ppo_logging").exists()
     assert not (first / "checkpoints").exists()  # nothing trained
+    videos = sorted(p.name for p in (first / "videos").iterdir())
+    frames = reference["collected_frames"]
+    assert videos == [f"id_{frames:09d}_0.mp4", f"ood_{frames:09d}_0.mp4"]
+    clip = iio.imread(first / "videos" / videos[0])  # [T, H, W, 3]: reset + 20 steps, 2 cameras
+    assert clip.shape[0] == 21 and clip.shape[2] == 2 * clip.shape[1]
+    (listed,) = (first / "ppo_logging").glob("*/videos.txt")
+    assert "eval/ood/video_0" in listed.read_text()
+    assert not (second / "videos").exists()
 
 
 def test_eval_only_config_and_errors(stage1, tmp_path):

@@ -66,8 +66,10 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
             assert list(cfg.mapping.grid.resolutions) == [0.2, 0.1]
             assert cfg.curriculum.init_from == str(tmp_path / "seed_0" / "stage1" / "checkpoints")
             assert cfg.env.env_id == "TabletopReach-v1" and cfg.eval.random_baseline
+            assert cfg.eval.video  # Map-RL's episodes are recorded
             assert stage.after == ("maps_ood", "seed_0/stage1")
         if stage.name == "seed_0/no_map":  # stage 1 continued from its newest checkpoint
+            assert not cfg.eval.video
             assert stage.seed_checkpoint == tmp_path / "seed_0" / "stage1" / "checkpoints"
             assert cfg.collector.total_frames == 70_000 and cfg.checkpoint.resume
         if stage.name == "maps_ood":
