@@ -2,7 +2,7 @@
 #   python recipes/evaluate/evaluate.py 'runs=[runs/stage1,runs/stage2]'
 #   python recipes/evaluate/evaluate.py 'glob=runs/*' reevaluate=true "eval_overrides=['eval.random_baseline=true']"
 #   python recipes/evaluate/evaluate.py 'runs=[{path: runs/a/checkpoints, method: Map-RL (online)}]'
-# Writes tables.md, results.json and a bar chart into its run dir, and prints the tables.
+# Writes tables.md, results.json, a bar chart and learning curves into its run dir, and prints the tables.
 
 runs: []                       # runs to tabulate: paths (run dir, its eval.json, a checkpoint file or a
                                # checkpoint folder) or {path, method?, task?, recipe?}; relative to the
@@ -23,6 +23,9 @@ output:
   tables: tables.md            # markdown tables (Table I: BC methods, Table II: RL methods)
   results: results.json        # every run read and every cell (values, mean, std, n)
   figure: bars.png             # bar chart: SR and ER per method per task, ID vs OOD
+  curves: curves.png           # learning curves from the runs' CSV logs: training reward (PPO) or loss
+                               # (BC), SR and ER per split, against frames or steps; mean over a
+                               # method's runs (seeds), their range shaded
   dpi: 100                     # resolution of the bar chart
 
 hydra:

@@ -4,8 +4,9 @@ For every run (a run dir, its eval.json, a checkpoint or a checkpoint folder), r
 or, with ``reevaluate=true`` or when it has none, evaluate its newest checkpoint with the recipe's
 eval-only mode in a subprocess (``python recipes/<ppo|bc>/<ppo|bc>.py eval.checkpoint=...``). Runs
 that share a method and a task (seeds) give mean ± std. Prints the markdown tables and writes
-``tables.md``, ``results.json`` and a bar chart (SR and ER per method per task, ID vs OOD) into the
-run dir.
+``tables.md``, ``results.json``, a bar chart (SR and ER per method per task, ID vs OOD) and the
+learning curves (training reward or loss, SR and ER against frames or steps, each method's mean
+over its runs with their range shaded, from the runs' CSV logs) into the run dir.
 
     python recipes/evaluate/evaluate.py 'runs=[runs/stage1,runs/stage2]'
     python recipes/evaluate/evaluate.py 'glob=runs/*' reevaluate=true
@@ -26,6 +27,8 @@ def main(cfg: DictConfig) -> None:
     from utils import (
         EvaluateError,
         aggregate,
+        collect_curves,
+        curve_panels,
         expand_runs,
         format_tables,
         locate,
@@ -37,6 +40,7 @@ def main(cfg: DictConfig) -> None:
         write_text,
     )
 
+    from sbp_rl.curves import plot_curves
     from sbp_rl.runs import write_json
 
     base = Path(get_original_cwd())
@@ -83,10 +87,18 @@ def main(cfg: DictConfig) -> None:
     write_text(out / cfg.output.tables, tables)
     write_json(out / cfg.output.results, results_payload(results, cells, again))
     plot_bars(cells, out / cfg.output.figure, tasks, cfg.output.dpi)
+    curves, recipes = collect_curves(located, results, cfg.metrics.sr)
+    curves_line = "curves: none (no run has CSV logs)"
+    if curves:
+        panels, xlabel = curve_panels(recipes)
+        scale = {"sr_id": 100.0, "sr_ood": 100.0}
+        path = out / cfg.output.curves
+        plot_curves(curves, path, panels, xlabel, scale, columns=3, dpi=cfg.output.dpi)
+        curves_line = f"curves: {path}"
     print(tables)
     print(
         f"tables: {out / cfg.output.tables}\nresults: {out / cfg.output.results}\n"
-        f"figure: {out / cfg.output.figure}"
+        f"figure: {out / cfg.output.figure}\n{curves_line}"
     )
 
 

@@ -610,3 +610,72 @@ def plot_bars(
         return atomic_write(path, lambda tmp: fig.savefig(tmp), suffix=Path(path).suffix)
     finally:
         plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------- #
+# Learning curves
+# --------------------------------------------------------------------------------------------- #
+TRAIN_METRIC = {"ppo": "train/reward", "bc": "train/loss_act"}
+"""The training curve of each recipe: PPO's mean episode reward, BC's action loss."""
+
+
+def curve_panels(recipes: Sequence[str]) -> tuple[dict[str, str], str]:
+    """The panels of ``curves.png`` (key -> title) and its x label, for runs of ``recipes``."""
+    kinds = set(recipes)
+    train = {
+        frozenset({"ppo"}): "training reward",
+        frozenset({"bc"}): "training loss (ACT)",
+    }.get(frozenset(kinds), "training: reward (PPO) / loss (BC)")
+    xlabel = {frozenset({"ppo"}): "frames", frozenset({"bc"}): "optimisation steps"}.get(
+        frozenset(kinds), "frames (PPO) / optimisation steps (BC)"
+    )
+    panels = {
+        "train": train,
+        "sr_id": "SR (%) ID",
+        "sr_ood": "SR (%) OOD",
+        "er_id": "ER ID",
+        "er_ood": "ER OOD",
+    }
+    return panels, xlabel
+
+
+def collect_curves(
+    located: Sequence[Located], results: Sequence[Result], sr_metric: str = "success_once"
+) -> tuple[dict[str, dict[str, list]], list[str]]:
+    """Each run's curves from its CSV logs (``ppo_logging/`` or ``bc_logging/``, read by
+    :func:`sbp_rl.curves.read_scalar`), grouped like the tables: per row (``method``, or
+    ``method (task)`` when there are several tasks) and panel, one curve per run (seed). Runs
+    without logs (a lone checkpoint) are left out.
+
+    Returns:
+        tuple: the curves, and the recipe of each run that has any.
+    """
+    from sbp_rl.curves import read_scalar
+
+    several_tasks = len({r.task for r in results}) > 1
+    curves: dict[str, dict[str, list]] = {}
+    recipes = []
+    for loc, result in zip(located, results, strict=True):
+        logged = [
+            r
+            for r in RECIPES
+            if loc.run_dir is not None and (loc.run_dir / f"{r}_logging").is_dir()
+        ]
+        if not logged:
+            continue
+        recipe = logged[0]
+        metrics = {
+            "train": TRAIN_METRIC[recipe],
+            "sr_id": f"eval/id/{sr_metric}",
+            "sr_ood": f"eval/ood/{sr_metric}",
+            "er_id": "eval/id/reward",
+            "er_ood": "eval/ood/reward",
+        }
+        found = {key: read_scalar(loc.run_dir, metric) for key, metric in metrics.items()}
+        if not any(found.values()):
+            continue
+        recipes.append(recipe)
+        label = f"{result.method} ({result.task})" if several_tasks else result.method
+        for key, points in found.items():
+            curves.setdefault(label, {}).setdefault(key, []).append(points)
+    return curves, recipes

@@ -704,21 +704,11 @@ def format_table(results: Mapping[str, MethodResult], sr_metric: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def read_curve(run_dir: Path, metric: str) -> list[tuple[int, float]]:
-    """``(frames, value)`` rows of a run's CSV log of ``metric`` (``eval/id/reward`` ...)."""
-    rows: list[tuple[int, float]] = []
-    for path in sorted(run_dir.glob(f"ppo_logging/*/scalars/{metric}.csv")):
-        for line in path.read_text().splitlines():
-            frames, value = line.split(",")[:2]
-            rows.append((int(float(frames)), float(value)))
-    return sorted(dict(rows).items())
-
-
-def curves(
-    cfg: DictConfig, out: Path, stages: Sequence[Stage]
-) -> dict[str, list[list[tuple[int, float]]]]:
+def curves(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, dict[str, list]]:
     """Per method and metric (``sr_id`` ...), one ``(frames, value)`` curve per seed. Map-RL's
     curves continue its stage-1 run's (stage-2 frames are counted after the stage-1 ones)."""
+    from sbp_rl.curves import read_scalar
+
     sr = cfg.eval.sr_metric
     metrics = {
         "sr_id": f"eval/id/{sr}",
@@ -726,7 +716,7 @@ def curves(
         "er_id": "eval/id/reward",
         "er_ood": "eval/ood/reward",
     }
-    out_curves: dict[str, list[list[tuple[int, float]]]] = {}
+    out_curves: dict[str, dict[str, list]] = {}
     for stage in stages:
         run = stage.name.rsplit("/", 1)[-1]
         if run not in ("privileged", "no_map", "map_offline", "image_rl"):
@@ -736,56 +726,18 @@ def curves(
         stage1 = stage.run_dir.parent / "stage1"
         n1 = int(cfg.ppo.stage1_frames)
         for key, metric in metrics.items():
-            points = read_curve(stage.run_dir, metric)
+            points = read_scalar(stage.run_dir, metric)
             if run == "map_offline":  # stage 2 counts its frames from 0: after stage 1's
-                head = [(f, v) for f, v in read_curve(stage1, metric) if f <= n1]
+                head = [(f, v) for f, v in read_scalar(stage1, metric) if f <= n1]
                 points = head + [(f + n1, v) for f, v in points]
             elif run == "no_map":  # stage 1's run continued; where its logs went, both folders
-                points = sorted(dict(read_curve(stage1, metric) + points).items())
-            out_curves.setdefault(f"{NAMES[run]}|{key}", []).append(points)
+                points = sorted(dict(read_scalar(stage1, metric) + points).items())
+            out_curves.setdefault(NAMES[run], {}).setdefault(key, []).append(points)
     return out_curves
 
 
-def plot_curves(data: Mapping[str, list[list[tuple[int, float]]]], path: Path) -> None:
-    """SR and ER (rows) on ID and OOD scenes (columns) against frames: the seeds' mean per
-    method, their range shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
-    panels = {"sr_id": (0, 0), "sr_ood": (0, 1), "er_id": (1, 0), "er_ood": (1, 1)}
-    methods = list(dict.fromkeys(k.split("|")[0] for k in data))
-    for i, method in enumerate(methods):
-        for key, (r, c) in panels.items():
-            seeds = [s for s in data.get(f"{method}|{key}", []) if s]
-            if not seeds:
-                continue
-            frames = sorted(set.intersection(*({f for f, _ in s} for s in seeds)))
-            if not frames:
-                continue
-            values = np.array([[dict(s)[f] for f in frames] for s in seeds])
-            scale = 100.0 if key.startswith("sr") else 1.0
-            ax = axes[r, c]
-            ax.plot(frames, values.mean(0) * scale, color=f"C{i}", label=method)
-            if len(seeds) > 1:
-                ax.fill_between(
-                    frames, values.min(0) * scale, values.max(0) * scale, color=f"C{i}", alpha=0.2
-                )
-    for key, (r, c) in panels.items():
-        ax = axes[r, c]
-        ax.set_title(
-            ("SR (%)" if key.startswith("sr") else "ER") + (" ID" if key.endswith("id") else " OOD")
-        )
-        ax.grid(alpha=0.3)
-        if r == 1:
-            ax.set_xlabel("frames")
-    axes[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+CURVE_PANELS = {"sr_id": "SR (%) ID", "sr_ood": "SR (%) OOD", "er_id": "ER ID", "er_ood": "ER OOD"}
+"""The report's curves: SR and ER on the ID and OOD scenes."""
 
 
 def write_report(
@@ -794,6 +746,7 @@ def write_report(
     """``results.json``, ``tables.md`` and ``curves.png`` in ``out`` (and ``report_dir``); returns
     the table."""
     from sbp_rl._io import atomic_write
+    from sbp_rl.curves import plot_curves
 
     results = collect_results(cfg, out, stages)
     table = format_table(results, cfg.eval.sr_metric)
@@ -808,7 +761,12 @@ def write_report(
             lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2) + "\n"),
         )
         atomic_write(folder / "tables.md", lambda tmp: Path(tmp).write_text(table))
-        plot_curves(curves(cfg, out, stages), folder / "curves.png")
+        plot_curves(
+            curves(cfg, out, stages),
+            folder / "curves.png",
+            CURVE_PANELS,
+            scale={"sr_id": 100.0, "sr_ood": 100.0},
+        )
     return table
 
 

@@ -248,9 +248,50 @@ def run_evaluate(run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
     )
 
 
+def write_log(run: Path, recipe: str, metric: str, rows) -> None:
+    path = run / f"{recipe}_logging" / "exp" / "scalars" / f"{metric}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{step},{value}\n" for step, value in rows))
+
+
+def test_curves_group_runs_like_the_tables(tmp_path):
+    """Seeds of a method pool into one row; the training curve is the recipe's own metric; a run
+    without logs is left out; several tasks name each row's task."""
+    runs = []
+    for i, sr in enumerate((0.2, 0.4)):
+        run = make_run(tmp_path / f"seed{i}", "Map-RL (offline)", TASK_A, metrics(sr, 4.0))
+        write_log(run, "ppo", "train/reward", [(2000, 1.0 + i), (4000, 2.0 + i)])
+        write_log(run, "ppo", "eval/id/success_once", [(4000, sr)])
+        runs.append(run)
+    bc = make_run(tmp_path / "bc", "Map-BC", TASK_A, metrics(0.5, 3.0))
+    write_log(bc, "bc", "train/loss_act", [(10, 0.9), (20, 0.5)])
+    runs.append(bc)
+    runs.append(make_run(tmp_path / "bare", "Image-RL", TASK_A, metrics(0.1, 2.0)))
+    located = [U.locate(s) for s in U.expand_runs([str(r) for r in runs], None, Path("/"))]
+    results = [U.read_eval_json(loc.eval_json, config=None) for loc in located]
+    curves, recipes = U.collect_curves(located, results)
+    assert sorted(curves) == ["Map-BC", "Map-RL (offline)"] and sorted(recipes) == [
+        "bc",
+        "ppo",
+        "ppo",
+    ]
+    assert curves["Map-RL (offline)"]["train"] == [
+        [(2000, 1.0), (4000, 2.0)],
+        [(2000, 2.0), (4000, 3.0)],
+    ]
+    assert curves["Map-RL (offline)"]["sr_id"] == [[(4000, 0.2)], [(4000, 0.4)]]
+    assert curves["Map-BC"]["train"] == [[(10, 0.9), (20, 0.5)]]
+    panels, xlabel = U.curve_panels(recipes)
+    assert panels["train"] == "training: reward (PPO) / loss (BC)" and "steps" in xlabel
+    assert U.curve_panels(["ppo"]) == ({**panels, "train": "training reward"}, "frames")
+    results[2] = U.Result(results[2].source, "Map-BC", TASK_B, results[2].metrics)
+    assert "Map-BC (OutOfViewPick-v1)" in U.collect_curves(located, results)[0]
+
+
 def test_recipe_writes_tables_results_and_figure(tmp_path):
     for i, sr in enumerate((0.2, 0.4)):
-        make_run(tmp_path / "runs" / f"seed{i}", "Map-RL (offline)", TASK_A, metrics(sr, 4.0))
+        run = make_run(tmp_path / "runs" / f"seed{i}", "Map-RL (offline)", TASK_A, metrics(sr, 4.0))
+        write_log(run, "ppo", "eval/id/success_once", [(2000, sr / 2), (4000, sr)])
     make_run(tmp_path / "img", "Image-RL", TASK_A, metrics(0.1, 2.0, random=(0.0, 1.0)))
     out = tmp_path / "report"
     proc = run_evaluate(out, f"glob={tmp_path}/runs/*", f"runs=[{tmp_path}/img]")
@@ -265,6 +306,8 @@ def test_recipe_writes_tables_results_and_figure(tmp_path):
     cell = next(c for c in results["cells"] if c["method"] == "Map-RL (offline)")
     assert cell["n"] == 2 and cell["values"] == [0.2, 0.4]
     assert (out / "bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"curves: {out / 'curves.png'}" in proc.stdout
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.glob(".*tmp*")), "no temporary files left behind"
 
     bad = make_run(tmp_path / "bad", "Image-RL", TASK_A, {"eval/id/reward": 1.0})

@@ -235,7 +235,7 @@ def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     assert data["methods"]["Map-RL (offline)"]["sr_ood"] == [0.6, 0.8]
     assert "| Map-RL (offline) | 2 | 70.0 ± 127.1 |" in table  # t(1) = 12.706: 12.706 * 0.1
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 0
-    curves = Q.curves(cfg, out, stages)["Map-RL (offline)|er_id"][0]
+    curves = Q.curves(cfg, out, stages)["Map-RL (offline)"]["er_id"][0]
     assert curves == [(10000, 1.0), (20000, 2.0), (40000, 1.0)]  # stage 2 after the 30k of stage 1
 
 
