@@ -148,7 +148,8 @@ def main(cfg: DictConfig) -> None:
                 load_map_bank(parts, cfg, split)
             videos = video_paths(cfg, name, step)
             with timeit(f"eval/{name}"):
-                stats = evaluate(policy, env, *args, m, videos=videos)
+                bar = f"eval {name}" if cfg.logger.progress_bar else None
+                stats = evaluate(policy, env, *args, m, videos=videos, progress=bar)
             if split != cfg.env.split:
                 load_map_bank(parts, cfg, cfg.env.split)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})

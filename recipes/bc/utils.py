@@ -556,6 +556,7 @@ def evaluate(
     max_steps: int,
     ensemble_m: float | None,
     videos: Sequence[Path] = (),
+    progress: str | None = None,
 ) -> dict[str, float]:
     """Success rate and episode reward of the deterministic policy (``policy=None``: random).
 
@@ -563,12 +564,14 @@ def evaluate(
     elsewhere); the executed action is ACT's temporal ensemble of every chunk that covers the step
     (``ensemble_m`` its temperature; ``None`` executes each chunk's first action). The global RNG
     is restored afterwards. The first ``len(videos)`` episodes are recorded
-    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files.
+    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files. With
+    ``progress`` (its description) a tqdm bar counts the episodes.
 
     Returns:
         dict: ``success_once``, ``success_at_end``, ``reward`` (episode return),
         ``episode_length``, ``episodes``.
     """
+    import tqdm
     from torchrl.envs.utils import step_mdp
 
     from sbp_rl.envs.episode_video import EpisodeVideo
@@ -577,7 +580,14 @@ def evaluate(
     tallies = []
     ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)
     device = next(iter(policy.parameters())).device if policy is not None else None
-    with torch.random.fork_rng(devices=[]), torch.no_grad():
+    bar = tqdm.tqdm(
+        total=len(seeds) * episodes_per_seed,
+        desc=progress,
+        unit="episode",
+        leave=False,
+        disable=progress is None,
+    )
+    with torch.random.fork_rng(devices=[]), torch.no_grad(), bar:
         for seed in seeds:
             torch.manual_seed(seed)
             env.set_seed(int(seed))
@@ -607,6 +617,7 @@ def evaluate(
                 tallies.append(tally)
                 if video is not None:
                     video.write(videos[k])
+                bar.update()
     return summarize_episodes(tallies)
 
 

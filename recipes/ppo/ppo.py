@@ -199,7 +199,8 @@ def main(cfg: DictConfig) -> None:
             args = (env, list(cfg.eval.seeds), cfg.eval.episodes_per_seed, cfg.eval.max_steps)
             videos = video_paths(cfg, name, collected_frames)
             with timeit(f"eval/{name}"):
-                stats = evaluate(actor, *args, videos=videos)
+                bar = f"eval {name}" if cfg.logger.progress_bar else None
+                stats = evaluate(actor, *args, videos=videos, progress=bar)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
             if logger is not None:
                 for k, path in enumerate(videos):

@@ -801,18 +801,22 @@ def evaluate(
     episodes_per_seed: int,
     max_steps: int,
     videos: Sequence[Path] = (),
+    progress: str | None = None,
 ) -> dict[str, float]:
     """Success rate and episode reward of ``policy``, averaged over seeds x episodes (x sub-envs).
 
     The policy acts deterministically (:class:`ExplorationType.DETERMINISTIC`); each sub-env
     counts its first episode after each reset. The global RNG is restored afterwards, so that
     evaluating never changes the training run. The first ``len(videos)`` episodes are recorded
-    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files.
+    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files. With
+    ``progress`` (its description) a tqdm bar counts the episodes.
 
     Returns:
         dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
         step), ``reward`` (episode return), ``episode_length``, ``episodes``.
     """
+    import tqdm
+
     from sbp_rl.envs.episode_video import EpisodeVideo
 
     tallies = []
@@ -820,6 +824,13 @@ def evaluate(
         torch.random.fork_rng(devices=[]),
         torch.no_grad(),
         set_exploration_type(ExplorationType.DETERMINISTIC),
+        tqdm.tqdm(
+            total=len(seeds) * episodes_per_seed,
+            desc=progress,
+            unit="episode",
+            leave=False,
+            disable=progress is None,
+        ) as bar,
     ):
         for seed in seeds:
             torch.manual_seed(seed)
@@ -830,6 +841,7 @@ def evaluate(
                 tallies.append(_episode(policy, env, max_steps, video))
                 if video is not None:
                     video.write(videos[k])
+                bar.update()
     return summarize_episodes(tallies)
 
 

@@ -98,6 +98,8 @@ class Stage:
         after (tuple[str, ...]): names of the stages it reads the outputs of.
         seed_checkpoint (Path | None): a checkpoint folder whose newest file is copied into
             ``run_dir/checkpoints`` before a fresh start (a run that continues another).
+        frames (int | None): the frames a PPO training stage collects in all (its progress is
+            read from its CSV logs); ``None``: its log's last line shows the progress.
     """
 
     name: str
@@ -108,6 +110,7 @@ class Stage:
     resumable: bool = False
     after: tuple[str, ...] = ()
     seed_checkpoint: Path | None = None
+    frames: int | None = None
 
     def key(self, upstream: str = "") -> str:
         """Digest of the command (interpreter left out) and of the stages it depends on."""
@@ -326,6 +329,8 @@ def _ppo(
     seed_checkpoint: Path | None = None,
 ) -> Stage:
     """A recipes/ppo stage; every one reads the maps (and the decoder), so it follows them."""
+    trains = not any(a.startswith("eval.checkpoint=") for a in args)
+    totals = [int(a.split("=", 1)[1]) for a in args if a.startswith("collector.total_frames=")]
     return Stage(
         name,
         what,
@@ -335,6 +340,7 @@ def _ppo(
         resumable=True,
         after=("maps_ood", *after),
         seed_checkpoint=seed_checkpoint,
+        frames=totals[-1] if trains and totals else None,
     )
 
 
@@ -516,10 +522,13 @@ def _die_with_parent() -> None:
         pass  # not Linux: an interrupted job still ends its stage (see _run_owned)
 
 
-def _run_owned(command: list[str], out: Any, cwd: Path | None) -> int:
-    """Run ``command`` in its own process group and wait; if this job is interrupted (Ctrl-C,
-    SIGTERM) or killed, the whole group (the recipe and its collector workers) is ended too, so
-    that no orphan keeps writing a stage that a rerun resumes."""
+def _run_owned(
+    command: list[str], out: Any, cwd: Path | None, progress: Callable[[], None] | None = None
+) -> int:
+    """Run ``command`` in its own process group and wait, calling ``progress`` every second or
+    two; if this job is interrupted (Ctrl-C, SIGTERM) or killed, the whole group (the recipe and
+    its collector workers) is ended too, so that no orphan keeps writing a stage that a rerun
+    resumes."""
     proc = subprocess.Popen(
         command,
         stdout=out,
@@ -529,10 +538,70 @@ def _run_owned(command: list[str], out: Any, cwd: Path | None) -> int:
         preexec_fn=_die_with_parent,
     )
     try:
-        return proc.wait()
+        while True:
+            try:
+                return proc.wait(timeout=1.5)
+            except subprocess.TimeoutExpired:
+                if progress is not None:
+                    progress()
     except BaseException:
         _end_group(proc)
         raise
+
+
+class StageProgress:
+    """What a running stage has done, shown while it runs: its collected frames out of all
+    (from its CSV logs' ``time/fps`` steps) for a PPO training stage, its log's last line
+    otherwise. On a terminal a tqdm bar; in a log file a plain line every ``interval`` seconds."""
+
+    def __init__(self, stage: Stage, log: Path, interval: float = 60.0) -> None:
+        import tqdm
+
+        self.stage, self.log, self.interval = stage, log, interval
+        self.start = self.last = time.perf_counter()
+        self.bar = None
+        if sys.stdout.isatty():
+            self.bar = tqdm.tqdm(
+                total=stage.frames, desc=f"    {stage.name}", unit=" frames", leave=False
+            )
+
+    def frames(self) -> int:
+        from sbp_rl.curves import read_scalar
+
+        rows = read_scalar(self.stage.run_dir, "time/fps")
+        return rows[-1][0] if rows else 0
+
+    def last_line(self) -> str:
+        try:
+            with open(self.log, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
+                tail = f.read().decode(errors="replace")
+        except OSError:
+            return ""
+        lines = [ln.strip() for ln in tail.replace("\r", "\n").splitlines() if ln.strip()]
+        return lines[-1][-90:] if lines else ""
+
+    def __call__(self) -> None:
+        now = time.perf_counter()
+        if self.bar is not None:
+            if self.stage.frames:
+                self.bar.update(max(0, self.frames() - self.bar.n))
+            else:
+                self.bar.set_postfix_str(self.last_line()[-60:], refresh=True)
+            return
+        if now - self.last < self.interval:
+            return
+        self.last = now
+        done = (
+            f"{self.frames()} / {self.stage.frames} frames"
+            if self.stage.frames
+            else self.last_line()
+        )
+        print(f"    {self.stage.name}, {now - self.start:.0f} s: {done}", flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _end_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
@@ -571,7 +640,11 @@ def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> flo
     with open(log, "a") as f:  # a resumed stage keeps the output of its interrupted run
         f.write(f"==== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(stage.command)}\n")
         f.flush()
-        returncode = _run_owned(list(stage.command), f, cwd)
+        progress = StageProgress(stage, log)
+        try:
+            returncode = _run_owned(list(stage.command), f, cwd, progress)
+        finally:
+            progress.close()
     seconds = time.perf_counter() - start
     missing = [str(p) for p in stage.outputs if not p.is_file()]
     if returncode != 0 or missing:

@@ -207,6 +207,27 @@ def write_eval(path: Path, sr: float, er: float, random: bool = False) -> None:
     path.write_text(json.dumps(data))
 
 
+def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path, capsys):
+    """The job is never silent while a stage runs (outside a terminal: a line per interval)."""
+    cfg = config()
+    stages = {s.name: s for s in Q.ppo_stages(cfg, tmp_path, "python")}
+    stage = stages["seed_0/map_offline"]
+    assert stage.frames == 60_000 and stages["seed_0/no_map"].frames == 70_000
+    fps = stage.run_dir / "ppo_logging" / "x" / "scalars" / "time" / "fps.csv"
+    fps.parent.mkdir(parents=True)
+    fps.write_text("2000,150.0\n4000,151.0\n")
+    log = tmp_path / "stage.log"
+    log.write_text("fitting scene 3 / 20\rfitting scene 4 / 20\n")
+    Q.StageProgress(stage, log, interval=0.0)()
+    maps = Q.Stage("maps_ood", "maps", ("python",), tmp_path / "maps", ())
+    Q.StageProgress(maps, log, interval=0.0)()
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("    seed_0/map_offline, ") and lines[0].endswith(
+        ": 4000 / 60000 frames"
+    )
+    assert lines[1].endswith(": fitting scene 4 / 20")
+
+
 def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     cfg = config(
         "seeds=[0,1]",
