@@ -5,7 +5,9 @@ embeddings and back-project the patches (the dataset D). Pre-train one grid per 
 shared decoder, then fit the new scenes with that decoder frozen. Save one map file per scene
 (``save_map``: the priors of ``LatentMapTransform``), the decoder, a summary (held-out cosine
 similarity, localisation error of named objects, timings; JSON + printed table) and pictures (PCA
-colours of the decoded vertex features, language-query heat maps, PLY clouds).
+colours of the decoded vertex features, language-query heat maps, PLY clouds). The fit losses,
+each scene's held-out cosine and localisation errors, and the pictures also go to the TorchRL
+logger (``logger.*``: CSV always, W&B or TensorBoard beside it).
 
     python recipes/build_maps/build_maps.py
     python recipes/build_maps/build_maps.py scenes.pretrain_ids=[0,1] scan.num_views=8
@@ -51,7 +53,7 @@ from sbp_rl.mapping import (
 from sbp_rl.mapping.config import MAP_FILE, map_file_name
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import HashGridMap
-from sbp_rl.runs import resolve_device, resolve_path, write_json
+from sbp_rl.runs import make_logger, resolve_device, resolve_path, write_json
 
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
@@ -64,6 +66,7 @@ def main(cfg: DictConfig) -> None:
     generator = torch.Generator().manual_seed(cfg.seed)
     device = resolve_device(cfg.fit.device)
     timings: dict[str, float] = {}
+    logger = make_logger(cfg, "MAPS", f"{cfg.logger.exp_name}_{cfg.env.split}", "maps_logging")
 
     # ----------------------------------------------------------------------------------------- #
     # Environment and encoder
@@ -150,9 +153,11 @@ def main(cfg: DictConfig) -> None:
         )
         with tqdm(total=steps[group], desc=f"fit {group}", unit="step") as bar:
 
-            def progress(step: int, loss: float, bar=bar) -> None:
+            def progress(step: int, loss: float, bar=bar, group=group) -> None:
                 bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
                 bar.update(1)
+                if logger is not None and step % cfg.logger.log_interval == 0:
+                    logger.log_scalar(f"fit/{group}/loss", loss, step=step)
 
             result = fit_maps(
                 grids[group],
@@ -215,6 +220,14 @@ def main(cfg: DictConfig) -> None:
                 "true_position": {k: positions[sid][a].tolist() for k, a in targets.items()},
             }
         )
+        if logger is not None:
+            logger.log_metrics(
+                {
+                    "maps/held_out_cosine": cosine,
+                    **{f"maps/localisation_error_m/{k}": v for k, v in errors.items()},
+                },
+                step=sid,
+            )
         rows.append(
             {
                 "scene": sid,
@@ -250,11 +263,14 @@ def main(cfg: DictConfig) -> None:
             title=f"{cfg.env.task} {stem} ({scene.group}): PCA of decoded features",
         )
         write_ply(figures / f"pca_{stem}.ply", coords, colors)
+        if logger is not None:
+            logger.log_image(f"maps/pca_{stem}", figures / f"pca_{stem}.png", step=scene.scene_id)
         for i, (name, actor) in enumerate(targets.items()):
             coords, sim = vertex_similarity(grid, decoder, queries[i].to(device), scene.slot)
             report = next(r for r in scene_reports if r["scene_id"] == scene.scene_id)
+            query_png = figures / f"query_{slug(name)}_{stem}.png"
             render_points_png(
-                figures / f"query_{slug(name)}_{stem}.png",
+                query_png,
                 coords,
                 similarity_colors(sim),
                 viewpoints=viewpoints,
@@ -266,6 +282,8 @@ def main(cfg: DictConfig) -> None:
                     "true": positions[scene.scene_id][actor],
                 },
             )
+            if logger is not None:
+                logger.log_image(f"maps/{query_png.stem}", query_png, step=scene.scene_id)
     timings["pictures_s"] = time.perf_counter() - t
 
     # ----------------------------------------------------------------------------------------- #
@@ -287,6 +305,9 @@ def main(cfg: DictConfig) -> None:
         "timings": timings,
     }
     write_json(cfg.output.summary_file, summary)
+    if logger is not None:
+        logger.log_metrics({f"time/{k}": v for k, v in timings.items()}, step=0)
+        logger.finish()
     print(format_table(rows))
     print(format_table([{"timing": k, "value": v} for k, v in timings.items()]))
     print(f"maps, decoder, summary and pictures in {Path.cwd()}")

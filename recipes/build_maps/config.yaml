@@ -71,6 +71,14 @@ pictures:
   point_size: 14.0  # marker area of a vertex, points^2
   dpi: 80  # resolution of the PNGs
 
+logger:
+  backend: csv  # CSV is always written (maps_logging/); wandb or tensorboard adds that logger; empty: none
+  exp_name: sbp_maps  # experiment name (the split and a unique suffix are added)
+  project: sbp-rl  # wandb project
+  group: build_maps  # wandb group
+  offline: true  # wandb offline (dry-run under the run dir)
+  log_interval: 10  # log the fit loss every this many steps
+
 output:
   maps_dir: maps  # map files, one per scene: <maps_dir>/<split>/scene_<scene id, 3 digits>.pt
   decoder_file: decoder.pt  # the decoder (pre-trained, or the loaded one)

@@ -15,7 +15,7 @@ from sbp_rl.envs.tasks.scene_splits import task_splits
 from sbp_rl.mapping import DecoderFileError, load_decoder
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap
 from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
-from sbp_rl.runs import ConfigError, resolve_path
+from sbp_rl.runs import ConfigError, check_values, resolve_path
 
 ENCODERS = ("oracle",)
 
@@ -173,6 +173,11 @@ def check_config(cfg: DictConfig) -> Plan:
         unknown = sorted(set(_int_list("pictures.scene_ids", drawn)) - {p.scene_id for p in scenes})
         if unknown:
             raise ConfigError(f"pictures.scene_ids {unknown} are not scenes of this run")
+    if cfg.logger.backend not in (None, "", "csv", "wandb", "tensorboard"):
+        raise ConfigError(
+            f"logger.backend must be csv, wandb, tensorboard or empty, got {cfg.logger.backend!r}"
+        )
+    check_values(cfg, {"logger.log_interval": (int, 1, None)})
     return Plan(scenes, scene_kwargs, grid_config, encoder.name, encoder.embed_dim)
 
 

@@ -13,6 +13,7 @@ import torch
 from hydra.errors import ConfigCompositionException
 from torchrl.envs import TransformedEnv
 
+from sbp_rl.curves import read_scalar
 from sbp_rl.envs.tasks.scene_splits import tabletop_scene_set
 from sbp_rl.mapping import load_decoder, load_map, save_decoder
 from sbp_rl.modules.decoder import LatentDecoder
@@ -111,6 +112,14 @@ def test_tiny_run_writes_maps_decoder_summary_and_pictures(tiny_run):
     assert {"scan_s", "fit_pretrain_s", "fit_new_s", "render_ms_per_view_median", "total_s"} <= set(
         timings
     )
+    # the TorchRL logger has the fit losses, each scene's scores and the pictures
+    (logged,) = (run_dir / "maps_logging").iterdir()
+    cosines = read_scalar(run_dir, "maps/held_out_cosine")
+    assert cosines == [
+        (s["scene_id"], pytest.approx(s["held_out_cosine"])) for s in summary["scenes"]
+    ]
+    assert read_scalar(run_dir, "fit/pretrain/loss")[0][0] == 0
+    assert "maps/pca_train_002" in (logged / "images.txt").read_text()
 
 
 @pytest.mark.maniskill
@@ -156,6 +165,8 @@ def test_config_errors_name_the_problem(tmp_path):
         (["grid.resolutions=[0.02,0.08]"], "grid: resolutions must be strictly decreasing"),
         (["pictures.scene_ids=[9]"], r"pictures.scene_ids \[9\] are not scenes of this run"),
         (["scenes.pretrain_ids=[]"], "nothing trains the decoder"),
+        (["logger.log_interval=0"], "logger.log_interval"),
+        (["logger.backend=mlflow"], "logger.backend must be"),
     ):
         with pytest.raises(utils.ConfigError, match=match):
             check(config(*overrides))
