@@ -1,4 +1,14 @@
-"""The ``sbp-rl`` command: thin entry points that parse arguments and call library functions."""
+"""The ``sbp-rl`` command: the recipes by name, and small tools.
+
+    sbp-rl ppo env.env_id=TabletopReach-v1 collector.total_frames=20000   # any recipe, Hydra overrides
+    sbp-rl quickstart                                                    # the main job
+    sbp-rl ppo --help                                                    # purpose, guide, every option
+    sbp-rl render --env-id PickCube-v1                                   # one RGB-D frame to a PNG
+
+``sbp-rl <recipe> ...`` runs ``recipes/<recipe>/<recipe>.py ...`` (shipped inside the package as
+``sbp_rl/recipes``) with this interpreter, from the current folder, exactly as ``python
+recipes/<recipe>/<recipe>.py ...`` does in a source checkout.
+"""
 
 from __future__ import annotations
 
@@ -72,9 +82,73 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+RECIPES = {
+    "ppo": ("ppo", "docs/ppo.md"),
+    "bc": ("bc", "docs/bc.md"),
+    "build-maps": ("build_maps", "docs/mapping.md"),
+    "collect-demos": ("collect_demos", "docs/collect_demos.md"),
+    "evaluate": ("evaluate", "docs/evaluate.md"),
+    "quickstart": ("quickstart", "docs/quickstart.md"),
+}
+"""``sbp-rl`` command -> (the recipe's folder under ``recipes/``, its guide)."""
+
+
+def recipes_dir() -> Path:
+    """The recipes' folder: ``sbp_rl/recipes`` (the source checkout's ``recipes/``, shipped in the
+    package), or ``$SBP_RL_RECIPES`` when set."""
+    folder = Path(os.environ.get("SBP_RL_RECIPES") or Path(__file__).resolve().parent / "recipes")
+    folder = folder.resolve()
+    if not (folder / "ppo" / "ppo.py").is_file():
+        raise FileNotFoundError(
+            f"sbp-rl: no recipes in {str(folder)!r} (expected ppo/ppo.py there): reinstall the "
+            "package, or set SBP_RL_RECIPES to a checkout's recipes/ folder"
+        )
+    return folder
+
+
+def recipe_script(command: str) -> Path:
+    """The script of an ``sbp-rl`` recipe command (``build-maps`` -> ``build_maps/build_maps.py``)."""
+    name = RECIPES[command][0]
+    return recipes_dir() / name / f"{name}.py"
+
+
+def recipe_help(command: str) -> str:
+    """What ``sbp-rl <recipe> --help`` prints: the recipe's purpose and usage (its docstring), its
+    guide, and every option with its comment (its config file as written)."""
+    import ast
+
+    script = recipe_script(command)
+    doc = ast.get_docstring(ast.parse(script.read_text())) or ""
+    config = (script.parent / "config.yaml").read_text()
+    guide = RECIPES[command][1]
+    return (
+        f"sbp-rl {command} [key=value ...]: {script}\n\n{doc}\n\nGuide: {guide} (in the "
+        f"repository)\n\nOptions (Hydra overrides, key=value; {script.parent / 'config.yaml'}):"
+        f"\n\n{config}"
+    )
+
+
+def run_recipe(command: str, args: list[str]) -> int:
+    """Run a recipe with Hydra overrides ``args`` in a child interpreter; its exit code."""
+    import subprocess
+
+    if any(a in ("-h", "--help") for a in args):
+        print(recipe_help(command))
+        return 0
+    return subprocess.call([sys.executable, str(recipe_script(command)), *args])
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sbp-rl", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="sbp-rl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
+    for command, (name, guide) in RECIPES.items():
+        sub.add_parser(
+            command,
+            add_help=False,
+            help=f"run recipes/{name} with Hydra overrides (--help: its options; guide {guide})",
+        )
     render = sub.add_parser("render", help="render one RGB-D frame of a ManiSkill task to a PNG")
     render.add_argument("--env-id", default="PickCube-v1", help="ManiSkill task id")
     render.add_argument(
@@ -87,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the ``sbp-rl`` command line."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in RECIPES:  # the rest is the recipe's: Hydra overrides and flags
+        return run_recipe(argv[0], argv[1:])
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = build_parser().parse_args(argv)
     return args.func(args)
