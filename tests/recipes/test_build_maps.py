@@ -204,3 +204,30 @@ def test_a_config_error_stops_the_script_before_any_work(tmp_path, monkeypatch, 
     assert "scenes [150] do not exist in split 'train'" in err
     assert not (tmp_path / "maps").exists() and not (tmp_path / "summary.json").exists()
     assert "scan:" not in err  # no scanning started
+
+
+@pytest.mark.maniskill
+def test_the_readmes_latent_map_example_runs_on_maps_where_the_main_job_writes_them(
+    tiny_run, tmp_path
+):
+    """The README's "A latent map on any RGB-D env" block, as written, on this run's maps laid
+    out as the main job lays out its own (outputs/quickstart/maps, .../build_maps_train)."""
+    import subprocess
+
+    run_dir, _ = tiny_run
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    block = readme.split("## A latent map on any RGB-D env\n\n```python\n")[1].split("```")[0]
+    quickstart = tmp_path / "outputs" / "quickstart"
+    quickstart.mkdir(parents=True)
+    (quickstart / "maps").symlink_to(run_dir / "maps")
+    (quickstart / "build_maps_train").symlink_to(run_dir)
+    check = '\nassert td["next", "map", "latent"].shape[:2] == (20, td["next", "map", "mask"].shape[-1])'
+    proc = subprocess.run(
+        [sys.executable, "-c", block + check],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
