@@ -1,8 +1,10 @@
 """Atomic, resumable training checkpoints: one ``torch.save`` dict per file, plus RNG states.
 
 A checkpoint is a plain dict (model and optimiser state dicts, counters, RNG states as tensors,
-plain Python values) wrapped with a format tag and version, read back with
-``weights_only=True`` so that no file can run code when it is loaded. :func:`save_checkpoint`
+plain Python values) wrapped with a format tag, a version and the SHA-256 of its serialised bytes,
+read back with ``weights_only=True`` so that no file can run code when it is loaded, and refused
+when its bytes no longer match their checksum (``torch.save`` files carry none: a flipped bit in
+a weight loads silently). :func:`save_checkpoint`
 writes it to a temporary file in the target folder and renames it into place with
 :func:`os.replace`, so a reader (or a resumed run after a crash) sees either the previous file or
 the complete new one, never a torn write. Files are named ``<prefix>_<step>.pt`` so that
@@ -15,6 +17,8 @@ global generators (CUDA too when available), which is what a loop needs to conti
 from __future__ import annotations
 
 import glob
+import hashlib
+import io
 import os
 import random
 import re
@@ -41,7 +45,8 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = "sbp-rl/checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: the state is stored as ``torch.save`` bytes with their SHA-256; 1 (still read): as it is."""
 
 
 class CheckpointError(RuntimeError):
@@ -162,7 +167,15 @@ def save_checkpoint(
         raise ValueError(f"keep must be >= 1 or None, got {keep}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "state": state}
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    data = buffer.getvalue()
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "state_bytes": data,
+    }
     atomic_torch_save(payload, path)
     match = re.match(r"^(.*)_(\d+)\.pt$", path.name)
     if match:  # a writer killed mid-write (kill -9) left its temporary file: one run per folder
@@ -188,11 +201,13 @@ def load_checkpoint(
 
     The file is read with ``weights_only=True``: tensors, plain Python values and containers
     only, so a crafted file cannot run code. Checkpoints written before the RNG states were
-    stored that way (a pickled NumPy array) are refused with that reason.
+    stored that way (a pickled NumPy array) are refused with that reason, and so is a file whose
+    state no longer matches its SHA-256 (a corrupted copy, a disk fault).
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        CheckpointError: the file is unreadable, not an sbp-rl checkpoint, or of a newer version.
+        CheckpointError: the file is unreadable, corrupt, not an sbp-rl checkpoint, or of a newer
+            version.
     """
     path = Path(path)
     if not path.is_file():
@@ -206,4 +221,16 @@ def load_checkpoint(
         map_location=map_location,
         weights_only=True,
     )
-    return payload["state"]
+    if payload["version"] < 2:
+        return payload["state"]
+    data, digest = payload.get("state_bytes"), payload.get("sha256")
+    if not isinstance(data, bytes) or hashlib.sha256(data).hexdigest() != digest:
+        raise CheckpointError(
+            f"checkpoint {os.fspath(path)!r} is corrupt: its state does not match its SHA-256"
+        )
+    try:
+        return torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except Exception as err:
+        raise CheckpointError(
+            f"cannot read checkpoint {os.fspath(path)!r} ({type(err).__name__}: {err})"
+        ) from err

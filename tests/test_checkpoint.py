@@ -41,6 +41,40 @@ def test_a_crafted_checkpoint_runs_no_code(tmp_path):
     assert not marker.exists()
 
 
+def test_a_crafted_state_inside_a_checksummed_checkpoint_runs_no_code(tmp_path):
+    import hashlib
+    import io
+
+    marker = tmp_path / "owned"
+    buffer = io.BytesIO()
+    torch.save({"x": _Payload(marker)}, buffer, pickle_protocol=pickle.HIGHEST_PROTOCOL)
+    data = buffer.getvalue()
+    payload = {
+        "format": "sbp-rl/checkpoint",
+        "version": 2,
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "state_bytes": data,
+    }
+    path = tmp_path / "checkpoint_000000001.pt"
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="cannot read checkpoint"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_a_corrupted_checkpoint_is_refused_and_an_older_format_still_loads(tmp_path):
+    """A flipped bit in a weight loads silently from a bare torch.save file; not from these."""
+    path = save_checkpoint(tmp_path / "checkpoint_000000001.pt", {"w": torch.arange(50_000.0)})
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="is corrupt: its state does not match its SHA-256"):
+        load_checkpoint(path)
+    old = tmp_path / "checkpoint_000000002.pt"
+    torch.save({"format": "sbp-rl/checkpoint", "version": 1, "state": {"step": 2}}, old)
+    assert load_checkpoint(old) == {"step": 2}
+
+
 def test_rng_states_round_trip_through_a_checkpoint(tmp_path):
     random.seed(1)
     np.random.seed(2)
