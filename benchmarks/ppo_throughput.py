@@ -7,7 +7,8 @@ Collection is where the map costs: offline maps are encoded once per scene and w
 (the policy's bank), online maps are refitted every ``T`` steps from rendered frames. Training
 adds the map token's forward and backward on each minibatch's distinct scenes.
 
-    python benchmarks/ppo_throughput.py                 # about 4 minutes on 2 CPU cores
+    python benchmarks/ppo_throughput.py                 # about 20 minutes on 2 CPU cores (the online
+                                                        # run trains at about 10 frames/s)
     python benchmarks/ppo_throughput.py --frames 20000
 """
 
