@@ -200,6 +200,16 @@ def test_resume_continues_identically(stage1, tmp_path):
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == kept
 
 
+def test_an_evaluation_between_batches_leaves_training_unchanged(stage1, tmp_path):
+    """Evaluating draws from the RNG and steps its own envs (under ``fork_rng``): the weights
+    after the next batch are those of a run that did not evaluate then (the stage-1 fixture)."""
+    run_recipe(tmp_path, *EVAL, "eval.interval_frames=40")
+    assert [r.split(",")[0] for r in csv_rows(tmp_path, "eval/id/reward")] == ["40", "80"]
+    evaluated, reference = final_state(tmp_path), final_state(stage1)
+    for key, value in reference["model"].items():
+        torch.testing.assert_close(evaluated["model"][key], value, rtol=0, atol=0, msg=key)
+
+
 def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
     maps = tmp_path / "maps"
     write_maps(tiny_cfg(), maps)
