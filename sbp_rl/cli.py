@@ -129,13 +129,16 @@ def recipe_help(command: str) -> str:
 
 
 def run_recipe(command: str, args: list[str]) -> int:
-    """Run a recipe with Hydra overrides ``args`` in a child interpreter; its exit code."""
-    import subprocess
-
+    """Run a recipe with Hydra overrides ``args``: this process becomes ``python <script> args``
+    (``os.execv``), so signals, exit codes and the terminal are the recipe's own; ``--help``
+    prints :func:`recipe_help` instead."""
     if any(a in ("-h", "--help") for a in args):
         print(recipe_help(command))
         return 0
-    return subprocess.call([sys.executable, str(recipe_script(command)), *args])
+    script = str(recipe_script(command))
+    sys.stdout.flush()
+    os.execv(sys.executable, [sys.executable, script, *args])
+    return 0  # not reached
 
 
 def build_parser() -> argparse.ArgumentParser:

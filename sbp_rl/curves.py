@@ -19,7 +19,8 @@ Curve = Sequence[tuple[int, float]]
 def read_scalar(run_dir: str | Path, metric: str) -> list[tuple[int, float]]:
     """``(step, value)`` rows of ``metric`` (e.g. ``"eval/id/reward"``) in a run dir's CSV logs,
     sorted by step, from every experiment folder of every ``*_logging`` folder (a resumed or
-    continued run may log into more than one); a step logged twice keeps its last value.
+    continued run may log into more than one); a step logged in two folders keeps the value of
+    the folder that sorts last.
 
     Examples:
         >>> import tempfile
@@ -64,22 +65,18 @@ def plot_curves(
 
     scale = dict(scale or {})
     rows = -(-len(panels) // columns)
-    fig, axes = plt.subplots(
-        rows, columns, figsize=(5 * columns, 3.5 * rows), sharex=True, squeeze=False
-    )
+    fig, axes = plt.subplots(rows, columns, figsize=(5 * columns, 3.5 * rows), squeeze=False)
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
     for i, (label, by_panel) in enumerate(curves.items()):
         for ax, key in zip(axes.flat, panels, strict=False):
-            seeds = [s for s in by_panel.get(key, []) if s]
+            seeds = [dict(s) for s in by_panel.get(key, []) if s]
             if not seeds:
                 continue
-            steps = sorted(set.intersection(*({step for step, _ in s} for s in seeds)))
+            steps = sorted(set.intersection(*(set(s) for s in seeds)))
             if not steps:
                 continue
-            values = np.array([[dict(s)[step] for step in steps] for s in seeds]) * scale.get(
-                key, 1.0
-            )
+            values = np.array([[s[step] for step in steps] for s in seeds]) * scale.get(key, 1.0)
             ax.plot(steps, values.mean(0), color=f"C{i}", label=label, marker="o", markersize=3)
             if len(seeds) > 1:
                 ax.fill_between(steps, values.min(0), values.max(0), color=f"C{i}", alpha=0.2)

@@ -149,7 +149,7 @@ def main(cfg: DictConfig) -> None:
             videos = video_paths(cfg, name, step)
             with timeit(f"eval/{name}"):
                 bar = f"eval {name}" if cfg.logger.progress_bar else None
-                stats = evaluate(policy, env, *args, m, videos=videos, progress=bar)
+                stats = evaluate(policy, env, *args, m, videos=videos, progress=bar, camera=camera)
             if split != cfg.env.split:
                 load_map_bank(parts, cfg, cfg.env.split)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})

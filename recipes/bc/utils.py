@@ -557,6 +557,7 @@ def evaluate(
     ensemble_m: float | None,
     videos: Sequence[Path] = (),
     progress: str | None = None,
+    camera: str | None = None,
 ) -> dict[str, float]:
     """Success rate and episode reward of the deterministic policy (``policy=None``: random).
 
@@ -564,8 +565,9 @@ def evaluate(
     elsewhere); the executed action is ACT's temporal ensemble of every chunk that covers the step
     (``ensemble_m`` its temperature; ``None`` executes each chunk's first action). The global RNG
     is restored afterwards. The first ``len(videos)`` episodes are recorded
-    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files. With
-    ``progress`` (its description) a tqdm bar counts the episodes.
+    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo` of ``camera``, the env's first by
+    default, beside the overview; sub-env 0) into those mp4 files. With ``progress`` (its
+    description) a tqdm bar counts the episodes.
 
     Returns:
         dict: ``success_once``, ``success_at_end``, ``reward`` (episode return),
@@ -597,7 +599,7 @@ def evaluate(
                 tally = EpisodeTally(n)
                 ensemble.reset()
                 k = len(tallies)
-                video = EpisodeVideo(env) if k < len(videos) else None
+                video = EpisodeVideo(env, camera) if k < len(videos) else None
                 if video is not None:
                     video.capture()
                 for _ in range(max_steps):
@@ -610,7 +612,7 @@ def evaluate(
                         td.set("action", act.reshape(*chunk.shape[:-2], -1).to(env.device))
                     td = env.step(td)
                     if video is not None:
-                        video.capture()
+                        video.capture_step(td["next"])
                     if tally.update(td["next"]):
                         break
                     td = step_mdp(td)

@@ -18,7 +18,7 @@ from typing import Any
 
 from sbp_rl._io import atomic_write
 
-ROOT = Path(__file__).resolve().parents[2]
+RECIPE_ROOT = Path(__file__).resolve().parents[1]  # recipes/ (in a wheel: sbp_rl/recipes)
 """The repository root (``recipes/<recipe>/<recipe>.py`` live below it)."""
 
 TABLES: dict[str, tuple[str, ...]] = {
@@ -264,7 +264,7 @@ def eval_command(
     """
     if recipe not in RECIPES:
         raise EvaluateError(f"recipe must be one of {RECIPES}, got {recipe!r}")
-    script = ROOT / "recipes" / recipe / f"{recipe}.py"
+    script = RECIPE_ROOT / recipe / f"{recipe}.py"
     return [
         python or sys.executable,
         str(script),

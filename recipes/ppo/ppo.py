@@ -200,7 +200,8 @@ def main(cfg: DictConfig) -> None:
             videos = video_paths(cfg, name, collected_frames)
             with timeit(f"eval/{name}"):
                 bar = f"eval {name}" if cfg.logger.progress_bar else None
-                stats = evaluate(actor, *args, videos=videos, progress=bar)
+                camera = cfg.model.camera if cfg.model.use_image else None  # the policy's view
+                stats = evaluate(actor, *args, videos=videos, progress=bar, camera=camera)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
             if logger is not None:
                 for k, path in enumerate(videos):

@@ -802,14 +802,16 @@ def evaluate(
     max_steps: int,
     videos: Sequence[Path] = (),
     progress: str | None = None,
+    camera: str | None = None,
 ) -> dict[str, float]:
     """Success rate and episode reward of ``policy``, averaged over seeds x episodes (x sub-envs).
 
     The policy acts deterministically (:class:`ExplorationType.DETERMINISTIC`); each sub-env
     counts its first episode after each reset. The global RNG is restored afterwards, so that
     evaluating never changes the training run. The first ``len(videos)`` episodes are recorded
-    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo`, sub-env 0) into those mp4 files. With
-    ``progress`` (its description) a tqdm bar counts the episodes.
+    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo` of ``camera``, the env's first by
+    default, beside the overview; sub-env 0) into those mp4 files. With ``progress`` (its
+    description) a tqdm bar counts the episodes.
 
     Returns:
         dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
@@ -837,7 +839,7 @@ def evaluate(
             env.set_seed(int(seed))
             for _ in range(episodes_per_seed):
                 k = len(tallies)
-                video = EpisodeVideo(env) if k < len(videos) else None
+                video = EpisodeVideo(env, camera) if k < len(videos) else None
                 tallies.append(_episode(policy, env, max_steps, video))
                 if video is not None:
                     video.write(videos[k])
@@ -846,6 +848,8 @@ def evaluate(
 
 
 def _episode(policy, env: EnvBase, max_steps: int, video=None) -> EpisodeTally:
+    from torchrl.envs.utils import step_mdp
+
     td = env.reset()
     device = td.device if td.device is not None else torch.device("cpu")
     tally = EpisodeTally(max(1, env.batch_size.numel()), device)
@@ -853,9 +857,12 @@ def _episode(policy, env: EnvBase, max_steps: int, video=None) -> EpisodeTally:
         video.capture()
     for _ in range(max_steps):
         td = policy(td)
-        td, td_next = env.step_and_maybe_reset(td)
-        if video is not None:
-            video.capture()  # the state the action led to (before any reset)
+        if video is None:
+            td, td_next = env.step_and_maybe_reset(td)
+        else:  # the same, with the frame of the state the action led to, before any reset
+            td = env.step(td)
+            video.capture_step(td["next"])
+            td_next = env.maybe_reset(step_mdp(td))
         if tally.update(td["next"]):
             break
         td = td_next

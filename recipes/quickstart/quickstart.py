@@ -54,7 +54,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbp_rl.mapping.config import MAP_FILE
 
-ROOT = Path(__file__).resolve().parents[2]
+RECIPES = Path(__file__).resolve().parents[1]  # recipes/ (in a wheel: sbp_rl/recipes)
+ROOT = RECIPES.parent  # the checkout (its git commit goes into results.json)
 MARKER = ".quickstart_stage.json"
 METHODS = (
     "privileged",
@@ -113,9 +114,15 @@ class Stage:
     frames: int | None = None
 
     def key(self, upstream: str = "") -> str:
-        """Digest of the command (interpreter left out) and of the stages it depends on."""
-        text = json.dumps([upstream, *self.command[1:]])
+        """Digest of the command (interpreter and what leaves results alone, such as videos,
+        left out) and of the stages it depends on."""
+        kept = [a for a in self.command[1:] if not a.startswith(UNKEYED)]
+        text = json.dumps([upstream, *kept])
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+UNKEYED = ("eval.video=", "eval.video_episodes=")
+"""Overrides that change no result: a finished stage is kept when only they differ."""
 
 
 def override(key: str, value: Any) -> str:
@@ -153,7 +160,7 @@ def _plain(node: Any) -> Any:
 
 def recipe(name: str) -> str:
     """Path of ``recipes/<name>/<name>.py``."""
-    return str(ROOT / "recipes" / name / f"{name}.py")
+    return str(RECIPES / name / f"{name}.py")
 
 
 def check_methods(cfg: DictConfig) -> list[str]:
@@ -543,7 +550,12 @@ def _run_owned(
                 return proc.wait(timeout=1.5)
             except subprocess.TimeoutExpired:
                 if progress is not None:
-                    progress()
+                    try:
+                        progress()
+                    except (
+                        Exception
+                    ):  # a half-written log line: showing progress never ends a stage
+                        pass
     except BaseException:
         _end_group(proc)
         raise
@@ -560,7 +572,7 @@ class StageProgress:
         self.stage, self.log, self.interval = stage, log, interval
         self.start = self.last = time.perf_counter()
         self.bar = None
-        if sys.stdout.isatty():
+        if sys.stderr.isatty():  # tqdm's stream
             self.bar = tqdm.tqdm(
                 total=stage.frames, desc=f"    {stage.name}", unit=" frames", leave=False
             )

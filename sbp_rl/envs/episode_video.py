@@ -40,7 +40,7 @@ class EpisodeVideo:
         >>> video.capture()
         >>> for _ in range(2):
         ...     td = env.rand_step()
-        ...     video.capture()
+        ...     video.capture_step(td["next"])
         >>> len(video), video.frames[0].shape
         (3, (64, 128, 3))
         >>> video.write(Path(tempfile.mkdtemp()) / "episode.mp4").stat().st_size > 0
@@ -66,9 +66,19 @@ class EpisodeVideo:
         self.camera = camera if camera is not None else names[0]
         self.height = height
         self.frames: list[np.ndarray] = []
+        self.finished = False
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def capture_step(self, next_td: Any) -> None:
+        """After a step: capture its frame unless sub-env 0's episode ended at an earlier step
+        (``next_td`` is the step's ``"next"`` entry; its ``done`` ends the recording)."""
+        if self.finished:
+            return
+        self.capture()
+        done = next_td.get("done", None)
+        self.finished = done is not None and bool(done.reshape(-1)[0])
 
     def capture(self) -> None:
         """Render both cameras now and keep the frame."""

@@ -3,6 +3,7 @@ markers, the map layout, and failures that name their stage."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -67,6 +68,10 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
             assert cfg.curriculum.init_from == str(tmp_path / "seed_0" / "stage1" / "checkpoints")
             assert cfg.env.env_id == "TabletopReach-v1" and cfg.eval.random_baseline
             assert cfg.eval.video  # Map-RL's episodes are recorded
+            # ... which changes no result: a finished stage of a job without videos is kept
+            plain = tuple(a for a in stage.command if not a.startswith("eval.video="))
+            assert len(plain) < len(stage.command)
+            assert dataclasses.replace(stage, command=plain).key("x") == stage.key("x")
             assert stage.after == ("maps_ood", "seed_0/stage1")
         if stage.name == "seed_0/no_map":  # stage 1 continued from its newest checkpoint
             assert not cfg.eval.video
@@ -226,6 +231,12 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
         ": 4000 / 60000 frames"
     )
     assert lines[1].endswith(": fitting scene 4 / 20")
+
+    def broken() -> None:
+        raise ValueError("a half-written CSV line")
+
+    code = "import time; time.sleep(2)"  # showing progress never ends the stage
+    assert Q._run_owned([sys.executable, "-c", code], None, None, broken) == 0
 
 
 def test_report_has_the_results_shape_tables_and_curves(tmp_path):
