@@ -33,7 +33,7 @@ from sbp_rl.mapping.config import (
     map_path,
 )
 from sbp_rl.modules.map_bank import MapBankToken
-from sbp_rl.runs import ConfigError, nested_key, resolve_path
+from sbp_rl.runs import ConfigError, check_values, nested_key, resolve_path
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before the data, a model or an env exists
@@ -254,6 +254,40 @@ def _check_maps(cfg: DictConfig, decoder: nn.Module, splits: Sequence[str | None
         check_map_files(cfg.mapping, map_files(cfg, split).values(), split, expect)
 
 
+VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
+    "seed": (int, 0, None),
+    "env.num_envs": (int, 1, None),
+    "env.max_episode_steps": (int, 1, None),
+    "env.camera_size": (int, 1, None),
+    "data.num_episodes": (int, 1, None),
+    "data.batch_size": (int, 1, None),
+    "model.image.out_dim": (int, 1, None),
+    "model.task_embedding.dim": (int, 0, None),
+    "model.map_token.dim": (int, 1, None),
+    "model.act.chunk_size": (int, 1, None),
+    "model.act.d_model": (int, 1, None),
+    "model.act.num_heads": (int, 1, None),
+    "model.act.num_encoder_layers": (int, 1, None),
+    "model.act.num_decoder_layers": (int, 1, None),
+    "model.act.dim_feedforward": (int, 1, None),
+    "model.act.dropout": (float, 0.0, 1.0),
+    "loss.decay": (float, 0.0, None),
+    "loss.beta": (float, 0.0, None),
+    "optim.total_steps": (int, 1, None),
+    "optim.lr": (float, 0.0, None),
+    "optim.weight_decay": (float, 0.0, None),
+    "optim.max_grad_norm": (float, 0.0, None),
+    "eval.interval_steps": (int, 0, None),
+    "eval.episodes_per_seed": (int, 1, None),
+    "eval.max_steps": (int, 1, None),
+    "eval.ensemble_m": (float, 0.0, None),
+    "eval.video_episodes": (int, 1, None),
+    "checkpoint.interval": (int, 1, None),
+    "checkpoint.keep": (int, 1, None),
+}
+"""Numeric keys: type and range, checked before anything else (:func:`check_config`)."""
+
+
 def check_config(cfg: DictConfig, *, train: bool = True) -> None:
     """Raise :class:`ConfigError` naming the first problem of ``cfg`` (nothing is built).
 
@@ -261,6 +295,7 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
     every entry the method reads); for Map-BC every map file of the training and evaluated
     splits (present, matching the grid, the encoder and the decoder).
     """
+    check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps", "data.num_episodes"])
     m = cfg.model
     if m.method not in METHODS:
         raise ConfigError(f"model.method must be one of {list(METHODS)}, got {m.method!r}")
@@ -301,12 +336,6 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
         not cfg.eval.seeds or cfg.eval.episodes_per_seed < 1
     ):
         raise ConfigError("eval.seeds must be non-empty and eval.episodes_per_seed >= 1")
-    if OmegaConf.select(cfg, "eval.video", default=False) and not (
-        isinstance(cfg.eval.video_episodes, int) and cfg.eval.video_episodes >= 1
-    ):
-        raise ConfigError(
-            f"eval.video_episodes must be an int >= 1, got {cfg.eval.video_episodes!r}"
-        )
     if cfg.checkpoint.interval < 1 or cfg.checkpoint.keep < 1:
         raise ConfigError("checkpoint.interval and checkpoint.keep must be >= 1")
     if train:

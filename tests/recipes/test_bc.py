@@ -286,6 +286,10 @@ def test_config_errors_name_the_problem(demos, tmp_path):
         with pytest.raises(ConfigCompositionException, match="model.act.layers"):
             compose("config", overrides=["model.act.layers=2"])
     fails("model.method must be one of", "model.method=rnn")
+    fails(r"optim.lr must be a number >= 0.0, got 'abc'", "optim.lr=abc")
+    fails(r"data.batch_size must be an integer >= 1, got 0", "data.batch_size=0")
+    fails(r"model.act.dropout must be a number in \[0.0, 1.0\], got 1.5", "model.act.dropout=1.5")
+    fails(r"eval.video_episodes must be an integer >= 1", "eval.video_episodes=0")
     fails(r"missing map file .*scene_107\.pt", "mapping.scene_ids=[0,1,107]")
     leaves = r"leaves scenes \[2, 3, 4, 5, 6, '...'\] of split 'train'"
     fails(leaves, "mapping.scene_ids=[0,1]", "eval.at_end=true")
