@@ -42,7 +42,8 @@ mapping:                       # offline maps of Map-BC (the names of recipes/bu
     path: null                 # decoder file (sbp_rl.mapping.decoder_file); null: seeded random weights
     seed: 0                    # init seed when path is null
     hidden_dim: 240            # width of its hidden layers (path null; a file brings its own)
-    num_layers: 3              # number of linear layers (path null; a file brings its own)
+    num_layers: 3              # number of linear layers (path null; a file brings its own; the
+                               # paper's has 5, LatentDecoder.paper)
 
 model:
   method: map_bc               # map_bc (Map-BC), image_bc (Image-BC), point_cloud (Point Cloud), uplifted (Uplifted)

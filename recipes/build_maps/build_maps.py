@@ -133,6 +133,7 @@ def main(cfg: DictConfig) -> None:
             encoder.embed_dim,
             cfg.decoder.hidden_dim,
             cfg.decoder.num_layers,
+            init=cfg.decoder.init,
             device=device,
         )
     grids: dict[str, HashGridMap] = {}

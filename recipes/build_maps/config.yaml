@@ -48,10 +48,12 @@ grid:
   table_size: 524288  # rows per hashed level (a power of two; unused when hashed is false)
   init_scale: 1.0e-4  # grid rows start uniform in [-init_scale, init_scale]
 
-decoder:
+decoder:  # the paper's: hidden_dim=240 num_layers=5 init=kaiming (LatentDecoder.paper); these
+          # defaults are smaller, for a CPU (a departure)
   load: null  # path of a decoder file to reuse (no pre-training: set scenes.pretrain_ids=[])
-  hidden_dim: 128  # width of the decoder's hidden layers
-  num_layers: 3  # linear layers of the decoder
+  hidden_dim: 128  # width of the decoder's hidden layers (the paper: 240)
+  num_layers: 3  # linear layers of the decoder (the paper: 5, i.e. four hidden layers)
+  init: default  # default (nn.Linear's) or kaiming (Kaiming-normal weights, zero biases: the paper's)
 
 fit:
   pretrain_steps: 600  # optimiser steps of the joint pre-training (grids + decoder)

@@ -53,7 +53,8 @@ mapping:
     path: null                 # pre-trained decoder file (sbp_rl.mapping.decoder_file); null: random weights
     seed: 0                    # init seed when path is null (the same weights in every process)
     hidden_dim: 240            # width of its hidden layers (path null; a file brings its own)
-    num_layers: 3              # number of linear layers (path null; a file brings its own)
+    num_layers: 3              # number of linear layers (path null; a file brings its own; the
+                               # paper's has 5, LatentDecoder.paper)
 
 model:
   use_image: false             # image features E_I(o) from the policy camera (needs an rgb obs_mode)

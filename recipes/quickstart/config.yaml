@@ -32,7 +32,8 @@ maps:                          # recipes/build_maps, once per split (the OOD map
     bounds_max: [0.3, 0.4, 0.18]     # upper corner (m)
     resolutions: [0.2, 0.1]    # voxel size per level, coarse to fine (m): 216 finest vertices
     features_per_level: 8      # latent features per level (d = 16)
-  decoder:
+  decoder:                     # far smaller than the paper's (240 wide, five linear layers,
+                               # LatentDecoder.paper): a departure, for 120 maps on a CPU
     hidden_dim: 32             # decoder width
     num_layers: 2              # decoder linear layers
   overrides: []                # more build_maps overrides, e.g. ['fit.batch_size=2048']

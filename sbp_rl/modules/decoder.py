@@ -25,8 +25,15 @@ class LatentDecoder(nn.Module):
         num_layers (int): number of linear layers (>= 1). Defaults to ``3``.
 
     Keyword Args:
+        init (str): ``"default"`` (PyTorch's ``nn.Linear`` initialisation) or ``"kaiming"``
+            (Kaiming-normal weights for ReLU, zero biases, as the authors' release). Defaults to
+            ``"default"``.
         device (torch.device, optional): device of the weights. Defaults to ``None``.
         dtype (torch.dtype, optional): dtype of the weights. Defaults to ``None``.
+
+    :meth:`paper` builds the paper's decoder (LayerNorm + ReLU, hidden 240; four hidden layers and
+    Kaiming initialisation in the authors' release); the defaults here (three linear layers) and
+    the recipes' smaller CPU settings are departures from it, named in their configs.
 
     Examples:
         >>> import torch
@@ -46,10 +53,13 @@ class LatentDecoder(nn.Module):
         hidden_dim: int = 240,
         num_layers: int = 3,
         *,
+        init: str = "default",
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        if init not in ("default", "kaiming"):
+            raise ValueError(f"init must be 'default' or 'kaiming', got {init!r}.")
         for name, value in (("in_dim", in_dim), ("out_dim", out_dim), ("hidden_dim", hidden_dim)):
             if int(value) < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}.")
@@ -65,6 +75,29 @@ class LatentDecoder(nn.Module):
             if i < self.num_layers - 1:
                 layers += [nn.LayerNorm(dims[i + 1], **factory), nn.ReLU()]
         self.net = nn.Sequential(*layers)
+        if init == "kaiming":
+            for layer in self.net:
+                if isinstance(layer, nn.Linear):
+                    nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+                    nn.init.zeros_(layer.bias)
+
+    @classmethod
+    def paper(
+        cls,
+        in_dim: int,
+        out_dim: int,
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> LatentDecoder:
+        """The paper's decoder: four hidden layers of 240 (LayerNorm + ReLU), Kaiming-initialised.
+
+        Examples:
+            >>> d = LatentDecoder.paper(16, 384)
+            >>> d.hidden_dim, d.num_layers, sum(isinstance(m, nn.LayerNorm) for m in d.net)
+            (240, 5, 4)
+        """
+        return cls(in_dim, out_dim, 240, 5, init="kaiming", device=device, dtype=dtype)
 
     def forward(self, latents: Tensor) -> Tensor:
         """Decode ``[..., in_dim]`` latents into ``[..., out_dim]`` embeddings."""

@@ -21,6 +21,29 @@ def test_architecture_and_shapes():
         LatentDecoder(8, 4, num_layers=0)
 
 
+def test_the_papers_decoder_preset():
+    """LayerNorm + ReLU after each of four hidden layers of 240, Kaiming-normal weights for ReLU
+    (std sqrt(2 / fan_in)) and zero biases."""
+    torch.manual_seed(0)
+    d = LatentDecoder.paper(64, 768)
+    linears = [m for m in d.net if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [
+        (64, 240),
+        (240, 240),
+        (240, 240),
+        (240, 240),
+        (240, 768),
+    ]
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in d.net) == 4
+    for m in linears:
+        assert m.bias.eq(0).all()
+        assert abs(m.weight.std().item() / (2 / m.in_features) ** 0.5 - 1) < 0.05
+    default = LatentDecoder(64, 768, 240, 5)
+    assert not default.net[0].bias.eq(0).all()  # nn.Linear's own initialisation
+    with pytest.raises(ValueError, match="init must be 'default' or 'kaiming'"):
+        LatentDecoder(4, 4, init="xavier")
+
+
 def test_fingerprint_tracks_weights_and_architecture():
     torch.manual_seed(0)
     dec = LatentDecoder(16, 8, hidden_dim=32)
