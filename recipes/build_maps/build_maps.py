@@ -110,6 +110,7 @@ def main(cfg: DictConfig) -> None:
                 exclude_ids=exclude,
                 far=cfg.dataset.far,
                 min_valid_fraction=cfg.dataset.min_valid_fraction,
+                max_excluded_fraction=cfg.dataset.max_excluded_fraction,
             )
             held_out = torch.randperm(cfg.scan.num_views, generator=generator)[
                 : cfg.scan.held_out_views

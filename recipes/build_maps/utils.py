@@ -177,7 +177,10 @@ def check_config(cfg: DictConfig) -> Plan:
         raise ConfigError(
             f"logger.backend must be csv, wandb, tensorboard or empty, got {cfg.logger.backend!r}"
         )
-    check_values(cfg, {"logger.log_interval": (int, 1, None)})
+    check_values(
+        cfg,
+        {"logger.log_interval": (int, 1, None), "dataset.max_excluded_fraction": (float, 0.0, 1.0)},
+    )
     return Plan(scenes, scene_kwargs, grid_config, encoder.name, encoder.embed_dim)
 
 

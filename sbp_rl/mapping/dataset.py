@@ -72,6 +72,7 @@ def build_dataset(
     exclude_ids: Tensor | Sequence[int] | None = None,
     far: float | None = None,
     min_valid_fraction: float = 0.5,
+    max_excluded_fraction: float = 0.0,
     views_per_batch: int = 8,
 ) -> MappingDataset:
     """Encode every view of ``scan`` and back-project its patches: the dataset ``D`` of a scene.
@@ -95,6 +96,11 @@ def build_dataset(
         far (float, optional): depths beyond this are invalid, metres. Defaults to no limit.
         min_valid_fraction (float): share of a patch's pixels that must be valid. Defaults to
             ``0.5``.
+        max_excluded_fraction (float): largest share of a patch's pixels that may be of an
+            excluded id; the patch's target is its embedding, pooled over all its pixels.
+            Defaults to ``0.0`` (a patch that shows the robot at all is left out; ``1.0``
+            keeps it, its target then blending the robot in, which measured better maps of
+            the tabletop scenes: docs/results/rl).
         views_per_batch (int): views encoded at once. Defaults to ``8``.
 
     Returns:
@@ -122,6 +128,7 @@ def build_dataset(
             bounds_min=bounds_min,
             bounds_max=bounds_max,
             min_valid_fraction=min_valid_fraction,
+            max_excluded_fraction=max_excluded_fraction,
         )
         keep = patches.valid & torch.isfinite(emb).all(-1)
         views = torch.arange(start, start + emb.shape[0], device=device)

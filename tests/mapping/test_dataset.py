@@ -57,6 +57,12 @@ def test_build_dataset_bounds_and_exclusion_options():
     assert torch.isclose(far.points[:, 2], torch.tensor(BOX_HEIGHT)).all()  # floor is 1 m away
     with pytest.raises(ValueError, match="views_per_batch"):
         build_dataset(scan, encoder, bounds_min=LO, bounds_max=HI, views_per_batch=0)
+    # 3-px patches straddle the robot's edge: dropped by default, kept (while enough of their
+    # pixels have depth) with max_excluded_fraction=1.0
+    coarse, odd = SegmentationPatchEncoder(patch=3), mock_scan(2, size=30)
+    dropped = build_dataset(odd, coarse, bounds_min=LO, bounds_max=HI)
+    kept = build_dataset(odd, coarse, bounds_min=LO, bounds_max=HI, max_excluded_fraction=1.0)
+    assert len(dropped) < len(kept)
 
 
 def test_dataset_views_and_scenes():

@@ -166,6 +166,10 @@ def test_config_errors_name_the_problem(tmp_path):
         (["pictures.scene_ids=[9]"], r"pictures.scene_ids \[9\] are not scenes of this run"),
         (["scenes.pretrain_ids=[]"], "nothing trains the decoder"),
         (["logger.log_interval=0"], "logger.log_interval"),
+        (
+            ["dataset.max_excluded_fraction=1.5"],
+            r"dataset.max_excluded_fraction must be a number in",
+        ),
         (["logger.backend=mlflow"], "logger.backend must be"),
     ):
         with pytest.raises(utils.ConfigError, match=match):
