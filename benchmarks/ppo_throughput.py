@@ -93,8 +93,9 @@ def write_maps(folder: Path) -> None:
 def fps(run_dir: Path, metric: str) -> float:
     """A run's CSV metric: the last value of ``time/fps`` (the run's average so far), the mean
     of any other over the batches after the first."""
-    (path,) = run_dir.glob(f"ppo_logging/*/scalars/{metric}.csv")
-    values = [float(line.split(",")[1]) for line in path.read_text().split()]
+    from sbp_rl.curves import read_scalar
+
+    values = [value for _, value in read_scalar(run_dir, metric)]
     return values[-1] if metric == "time/fps" else sum(values[1:]) / max(1, len(values) - 1)
 
 

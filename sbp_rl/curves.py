@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from sbp_rl._io import atomic_write
+
 __all__ = ["plot_curves", "read_scalar"]
 
 Curve = Sequence[tuple[int, float]]
@@ -55,7 +57,7 @@ def plot_curves(
     seed; ``scale`` multiplies a panel's values (100 for a rate shown in percent).
 
     Returns:
-        Path: ``path``, the png written.
+        Path: ``path``, the png written (atomically).
     """
     import matplotlib
 
@@ -88,7 +90,7 @@ def plot_curves(
     if first.get_legend_handles_labels()[0]:
         first.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi), suffix=".png")
+    finally:
+        plt.close(fig)

@@ -90,15 +90,19 @@ class EpisodeVideo:
         )
 
     def write(self, path: str | Path, fps: int = 10) -> Path:
-        """Write the frames as an H.264 mp4 file at ``path`` (its folder is made); returns it."""
+        """Write the frames as an H.264 mp4 file at ``path`` atomically (its folder is made);
+        returns it."""
         import imageio.v2 as imageio
+
+        from sbp_rl._io import atomic_write
 
         if not self.frames:
             raise ValueError("EpisodeVideo.write: no frames captured")
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        imageio.mimwrite(path, self.frames, fps=fps, macro_block_size=1)
-        return path
+
+        def write(tmp: str) -> None:
+            imageio.mimwrite(tmp, self.frames, fps=fps, macro_block_size=1)
+
+        return atomic_write(path, write, suffix=".mp4")
 
 
 def _first(image: Any) -> np.ndarray:
