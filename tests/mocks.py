@@ -236,18 +236,26 @@ class MockRGBDEnv(EnvBase):
 
 
 class SegmentationPatchEncoder(PatchEncoder):
-    """A fixed random embedding per segmentation id, averaged over ``patch x patch`` pixels (counts calls)."""
+    """A fixed random embedding per segmentation id, averaged over ``patch x patch`` pixels (counts
+    calls); with ``pools_pixel_mask`` the average is over a ``pixel_mask``'s pixels, as the oracle's."""
 
     needs_segmentation = True
 
-    def __init__(self, embed_dim: int = 8, patch: int = 4, num_ids: int = 8, seed: int = 0):
+    def __init__(
+        self,
+        embed_dim: int = 8,
+        patch: int = 4,
+        num_ids: int = 8,
+        seed: int = 0,
+        pools_pixel_mask: bool = False,
+    ):
         super().__init__()
         g = torch.Generator().manual_seed(seed)
         self.register_buffer(
             "table",
             torch.nn.functional.normalize(torch.randn(num_ids, embed_dim, generator=g), dim=-1),
         )
-        self.patch, self.calls = patch, 0
+        self.patch, self.calls, self.pools_pixel_mask = patch, 0, pools_pixel_mask
 
     @property
     def embed_dim(self) -> int:
@@ -260,10 +268,13 @@ class SegmentationPatchEncoder(PatchEncoder):
     def patch_grid(self, height: int, width: int) -> tuple[int, int]:
         return height // self.patch, width // self.patch
 
-    def forward(self, rgb: torch.Tensor, segmentation: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, rgb, segmentation=None, pixel_mask=None) -> torch.Tensor:
+        self._check_inputs(rgb, segmentation, pixel_mask)
         self.calls += 1
         emb = self.table[segmentation[..., 0].long()]  # [..., H, W, k]
+        if pixel_mask is not None:
+            emb = emb * pixel_mask[..., None]
         *lead, h, w, k = emb.shape
         p = self.patch
-        emb = emb.reshape(*lead, h // p, p, w // p, p, k).mean((-4, -2))
+        emb = emb.reshape(*lead, h // p, p, w // p, p, k).sum((-4, -2))
         return torch.nn.functional.normalize(emb, dim=-1)

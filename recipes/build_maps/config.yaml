@@ -31,9 +31,9 @@ dataset:
   far: 3.0  # depths beyond this are invalid, metres
   min_valid_fraction: 0.5  # share of a patch's pixels that must be valid (depth, not robot, in box)
   exclude_robot: true  # drop the robot's pixels (its links' segmentation ids)
-  max_excluded_fraction: 0.0  # largest share of robot pixels a kept patch may show (its target is
-                              # pooled over all its pixels); 1.0 kept the tabletop maps' objects
-                              # better placed (docs/results/rl)
+  max_excluded_fraction: null  # largest share of robot pixels a kept patch may show; null: 1.0 for
+                               # the oracle (it pools each patch over the other pixels, so its target
+                               # shows no robot), 0.0 for a ViT (its token mixes the robot in)
 
 encoder:
   name: oracle  # patch encoder; "oracle": the segmentation's object names embedded by all-MiniLM-L6-v2

@@ -180,6 +180,7 @@ def check_config(cfg: DictConfig) -> Plan:
     check_values(
         cfg,
         {"logger.log_interval": (int, 1, None), "dataset.max_excluded_fraction": (float, 0.0, 1.0)},
+        optional=["dataset.max_excluded_fraction"],
     )
     return Plan(scenes, scene_kwargs, grid_config, encoder.name, encoder.embed_dim)
 

@@ -72,12 +72,14 @@ def build_dataset(
     exclude_ids: Tensor | Sequence[int] | None = None,
     far: float | None = None,
     min_valid_fraction: float = 0.5,
-    max_excluded_fraction: float = 0.0,
+    max_excluded_fraction: float | None = None,
     views_per_batch: int = 8,
 ) -> MappingDataset:
     """Encode every view of ``scan`` and back-project its patches: the dataset ``D`` of a scene.
 
-    Each view goes through ``encoder`` (``[h, w, k]`` embeddings); each patch gets the world point
+    Each view goes through ``encoder`` (:meth:`~sbp_rl.modules.patch_encoders.PatchEncoder.encode`,
+    ``[h, w, k]`` embeddings, each pooled over the patch's non-excluded pixels when the encoder
+    can); each patch gets the world point
     of :func:`sbp_rl.geometry.backproject_patches` (patch-centre ray at the median depth of its
     valid pixels). A patch is kept when enough of its pixels have a real depth (``<= far``), are not
     of an excluded id (by default the robot's links, ``scan.exclude_ids``) and lie in the box, its
@@ -96,11 +98,10 @@ def build_dataset(
         far (float, optional): depths beyond this are invalid, metres. Defaults to no limit.
         min_valid_fraction (float): share of a patch's pixels that must be valid. Defaults to
             ``0.5``.
-        max_excluded_fraction (float): largest share of a patch's pixels that may be of an
-            excluded id; the patch's target is its embedding, pooled over all its pixels.
-            Defaults to ``0.0`` (a patch that shows the robot at all is left out; ``1.0``
-            keeps it, its target then blending the robot in, which measured better maps of
-            the tabletop scenes: docs/results/rl).
+        max_excluded_fraction (float, optional): largest share of a patch's pixels that may be
+            of an excluded id. Defaults to ``1.0`` for an encoder that pools over the other
+            pixels alone (``encoder.pools_pixel_mask``: such a patch's target shows no robot),
+            else ``0.0`` (a ViT token mixes the robot in, so a patch that shows it is left out).
         views_per_batch (int): views encoded at once. Defaults to ``8``.
 
     Returns:
@@ -109,13 +110,15 @@ def build_dataset(
     if views_per_batch < 1:
         raise ValueError(f"views_per_batch must be >= 1, got {views_per_batch}")
     exclude = scan.exclude_ids if exclude_ids is None else torch.as_tensor(exclude_ids).long()
+    if max_excluded_fraction is None:
+        max_excluded_fraction = 1.0 if encoder.pools_pixel_mask else 0.0
     rgb, depth, seg = scan.image("rgb"), scan.image("depth"), scan.image("segmentation")
     intrinsic, extrinsic = scan.image("intrinsic_cv"), scan.image("extrinsic_cv")
     parts = []
     for start in range(0, len(scan), views_per_batch):
         sl = slice(start, start + views_per_batch)
         with torch.no_grad():
-            emb = encoder(rgb[sl], seg[sl] if encoder.needs_segmentation else None)
+            emb = encoder.encode(rgb[sl], seg[sl], exclude)
         device = emb.device
         patches = backproject_patches(
             depth[sl].to(device),

@@ -16,7 +16,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from sbp_rl.geometry import gather_patches
+from sbp_rl.geometry import gather_patches, segmentation_mask
 from sbp_rl.modules.text import TextEncoder
 
 __all__ = ["OracleSemanticEncoder", "PatchEncoder"]
@@ -26,13 +26,19 @@ class PatchEncoder(nn.Module, abc.ABC):
     """Images to patch embeddings: ``rgb [..., H, W, 3] -> [..., h, w, k]``.
 
     Subclasses define :attr:`embed_dim`, :attr:`name`, :meth:`patch_grid` and :meth:`forward`,
-    and set :attr:`needs_segmentation` when :meth:`forward` reads the segmentation.
+    set :attr:`needs_segmentation` when :meth:`forward` reads the segmentation, and
+    :attr:`pools_pixel_mask` when it can pool each patch over a subset of its pixels.
+    :meth:`encode` is what the mapping code calls: it passes each encoder what it can use.
 
     Attributes:
         needs_segmentation (bool): whether :meth:`forward` needs ``segmentation``.
+        pools_pixel_mask (bool): whether :meth:`forward` takes ``pixel_mask`` and pools each
+            patch over the pixels it keeps (a patch that shows some robot then gets the
+            embedding of the rest alone). A ViT's patch token mixes all its pixels and cannot.
     """
 
     needs_segmentation: bool = False
+    pools_pixel_mask: bool = False
 
     @property
     @abc.abstractmethod
@@ -49,7 +55,9 @@ class PatchEncoder(nn.Module, abc.ABC):
         """The ``(h, w)`` patch grid produced for ``height x width`` images."""
 
     @abc.abstractmethod
-    def forward(self, rgb: Tensor, segmentation: Tensor | None = None) -> Tensor:
+    def forward(
+        self, rgb: Tensor, segmentation: Tensor | None = None, pixel_mask: Tensor | None = None
+    ) -> Tensor:
         """Encode images.
 
         Args:
@@ -57,28 +65,78 @@ class PatchEncoder(nn.Module, abc.ABC):
                 ManiSkill gives them.
             segmentation (Tensor, optional): ``[..., H, W, 1]`` integer ids; required when
                 :attr:`needs_segmentation`.
+            pixel_mask (Tensor, optional): ``[..., H, W]`` bool, the pixels each patch is pooled
+                over; only when :attr:`pools_pixel_mask`.
 
         Returns:
             Tensor: ``[..., h, w, k]`` with ``(h, w) = patch_grid(H, W)``.
         """
 
-    def _check_inputs(self, rgb: Tensor, segmentation: Tensor | None) -> None:
+    def encode(
+        self,
+        rgb: Tensor,
+        segmentation: Tensor | None = None,
+        exclude_ids: Tensor | None = None,
+    ) -> Tensor:
+        """:meth:`forward` with the segmentation only if it is needed, and the pixels of
+        ``exclude_ids`` (the robot's links) left out of each patch when :attr:`pools_pixel_mask`.
+
+        Args:
+            rgb (Tensor): ``[..., H, W, 3]``.
+            segmentation (Tensor, optional): ``[..., H, W, 1]`` integer ids.
+            exclude_ids (Tensor, optional): 1-D ids whose pixels no patch is pooled over (needs
+                ``segmentation``).
+
+        Returns:
+            Tensor: ``[..., h, w, k]``.
+
+        Examples:
+            >>> enc = OracleSemanticEncoder({1: "robot", 16: "table"}, patch_size=2)
+            >>> seg = torch.full((2, 2, 1), 16)
+            >>> seg[0, 0] = 1  # a robot pixel in the patch
+            >>> rgb = torch.zeros(2, 2, 3, dtype=torch.uint8)
+            >>> table = enc.text_encoder.encode(["table"])[0]
+            >>> mixed, clean = enc.encode(rgb, seg), enc.encode(rgb, seg, torch.tensor([1]))
+            >>> bool(mixed[0, 0] @ table < 0.99), round(float(clean[0, 0] @ table), 4)
+            (True, 1.0)
+        """
+        mask = None
+        if self.pools_pixel_mask and exclude_ids is not None:
+            if segmentation is None:
+                raise ValueError("exclude_ids needs segmentation ([..., H, W, 1] ids)")
+            mask = ~segmentation_mask(segmentation, exclude_ids)
+        seg = segmentation if self.needs_segmentation else None
+        if mask is None:
+            return self(rgb, seg)
+        return self(rgb, seg, mask)
+
+    def _check_inputs(
+        self, rgb: Tensor, segmentation: Tensor | None, pixel_mask: Tensor | None = None
+    ) -> None:
         if not isinstance(rgb, Tensor) or rgb.ndim < 3 or rgb.shape[-1] != 3:
             shape = list(rgb.shape) if isinstance(rgb, Tensor) else type(rgb).__name__
             raise ValueError(f"rgb must have shape [..., H, W, 3] (channels-last), got {shape}")
         if rgb.dtype != torch.uint8 and not rgb.is_floating_point():
             raise TypeError(f"rgb must be uint8 or floating, got {rgb.dtype}")
-        if segmentation is None:
-            if self.needs_segmentation:
-                raise ValueError(f"{type(self).__name__} needs segmentation ([..., H, W, 1] ids)")
+        if segmentation is None and self.needs_segmentation:
+            raise ValueError(f"{type(self).__name__} needs segmentation ([..., H, W, 1] ids)")
+        if segmentation is not None:
+            if segmentation.shape[:-1] != rgb.shape[:-1] or segmentation.shape[-1] != 1:
+                raise ValueError(
+                    f"segmentation must have shape {list(rgb.shape[:-1]) + [1]} to match rgb, "
+                    f"got {list(segmentation.shape)}"
+                )
+            if segmentation.is_floating_point() or segmentation.dtype == torch.bool:
+                raise TypeError(f"segmentation must hold integer ids, got {segmentation.dtype}")
+        if pixel_mask is None:
             return
-        if segmentation.shape[:-1] != rgb.shape[:-1] or segmentation.shape[-1] != 1:
+        if not self.pools_pixel_mask:
+            raise ValueError(f"{type(self).__name__} cannot pool over a pixel_mask")
+        if pixel_mask.dtype != torch.bool or pixel_mask.shape != rgb.shape[:-1]:
             raise ValueError(
-                f"segmentation must have shape {list(rgb.shape[:-1]) + [1]} to match rgb, "
-                f"got {list(segmentation.shape)}"
+                f"pixel_mask must be bool of shape {list(rgb.shape[:-1])} to match rgb, "
+                f"got {pixel_mask.dtype} {list(pixel_mask.shape)}"
             )
-        if segmentation.is_floating_point() or segmentation.dtype == torch.bool:
-            raise TypeError(f"segmentation must hold integer ids, got {segmentation.dtype}")
 
 
 class OracleSemanticEncoder(PatchEncoder):
@@ -90,7 +148,8 @@ class OracleSemanticEncoder(PatchEncoder):
     so a patch on an object's edge lies between the two names, as a ViT feature would) or the
     embedding of its most frequent name (``pooling="majority"``; ties go to the name of the
     lowest id, unknown counting as id 0). Id ``0`` (no object) and ids missing from
-    ``id_to_name`` get the embedding of ``unknown_name``, unless ``id_to_name`` names them.
+    ``id_to_name`` get the embedding of ``unknown_name``, unless ``id_to_name`` names them. A
+    ``pixel_mask`` leaves pixels (the robot's, through :meth:`encode`) out of their patch's pool.
 
     The names are embedded on the first :meth:`forward` (or :meth:`build`) into a lookup table
     buffer ``table`` ``[1 + n_names, k]`` (row 0 unknown, then one row per distinct name, so ids
@@ -128,6 +187,7 @@ class OracleSemanticEncoder(PatchEncoder):
     """
 
     needs_segmentation = True
+    pools_pixel_mask = True
 
     def __init__(
         self,
@@ -230,18 +290,21 @@ class OracleSemanticEncoder(PatchEncoder):
         self.table = table.to(device=self.table.device, dtype=self.table.dtype)
         return self
 
-    def forward(self, rgb: Tensor, segmentation: Tensor | None = None) -> Tensor:
+    def forward(
+        self, rgb: Tensor, segmentation: Tensor | None = None, pixel_mask: Tensor | None = None
+    ) -> Tensor:
         """Patch embeddings ``[..., h, w, k]`` from ``segmentation`` (``rgb`` gives the shape).
 
         Args:
             rgb (Tensor): ``[..., H, W, 3]`` (only its shape is used).
             segmentation (Tensor): ``[..., H, W, 1]`` integer ids.
+            pixel_mask (Tensor, optional): ``[..., H, W]`` bool: only these pixels count.
 
         Returns:
             Tensor: ``[..., h, w, k]``, unit norm per patch (zero for a patch of only unknown
-            pixels when ``unknown_name`` is ``None``).
+            pixels when ``unknown_name`` is ``None``, or with no pixel in ``pixel_mask``).
         """
-        self._check_inputs(rgb, segmentation)
+        self._check_inputs(rgb, segmentation, pixel_mask)
         self.build()
         lead = segmentation.shape[:-3]
         height, width = segmentation.shape[-3:-1]
@@ -251,8 +314,12 @@ class OracleSemanticEncoder(PatchEncoder):
         rows = self.row_of_id[ids]
         n_rows = self.table.shape[0]
         cells, real = gather_patches(rows.reshape(-1, height, width), (h, w))  # [N, h, w, L]
+        real = real.expand_as(cells)
+        if pixel_mask is not None:
+            kept, _ = gather_patches(pixel_mask.to(ids.device).reshape(-1, height, width), (h, w))
+            real = real & kept
         patch = torch.arange(cells.shape[0] * h * w, device=ids.device).view(-1, h, w, 1)
-        flat = (patch * n_rows + cells)[real.expand_as(cells)]
+        flat = (patch * n_rows + cells)[real]
         counts = torch.bincount(flat, minlength=patch.numel() * n_rows).view(-1, h, w, n_rows)
         if self.pooling == "mean":
             out = counts.to(self.table.dtype) @ self.table

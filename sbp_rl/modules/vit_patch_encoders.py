@@ -130,15 +130,18 @@ class _ViTPatchEncoder(PatchEncoder):
         return tokens[:, getattr(self.trunk, "num_prefix_tokens", 1) :]
 
     @torch.no_grad()
-    def forward(self, rgb: Tensor, segmentation: Tensor | None = None) -> Tensor:
-        """Patch tokens ``[..., h, w, k]`` of ``rgb`` ``[..., H, W, 3]`` (``segmentation`` unused).
+    def forward(
+        self, rgb: Tensor, segmentation: Tensor | None = None, pixel_mask: Tensor | None = None
+    ) -> Tensor:
+        """Patch tokens ``[..., h, w, k]`` of ``rgb`` ``[..., H, W, 3]`` (``segmentation`` unused;
+        a ``pixel_mask`` is refused: a token mixes all of its patch's pixels).
 
         The image is resized (antialiased, the model's interpolation) to ``(h * p, w * p)`` with
         ``(h, w) = patch_grid(H, W)`` and normalised with the model's mean and std; token
         ``(i, j)`` covers the cell ``(i, j)`` of :func:`sbp_rl.geometry.patch_centres`. The
         tokens are not normalised.
         """
-        self._check_inputs(rgb, segmentation)
+        self._check_inputs(rgb, segmentation, pixel_mask)
         grid = self.patch_grid(rgb.shape[-3], rgb.shape[-2])
         tokens = self._tokens(self._preprocess(rgb, grid))
         return tokens.reshape(*rgb.shape[:-3], *grid, tokens.shape[-1])

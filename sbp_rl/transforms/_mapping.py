@@ -82,7 +82,10 @@ class LatentMapTransform(Transform):
     exactly ``K = steps_per_update`` :class:`~sbp_rl.modules.RowSparseAdam` steps on ``psi`` only,
     minimising ``1 - cos(D_theta(F_psi(x)), y)`` with the decoder frozen. No update is built from
     a frame taken while the env grasps (``pause_while_grasped``) or with no valid point, and no
-    pixel with an excluded segmentation id (the robot's links by default) enters ``D_tau``.
+    pixel with an excluded segmentation id (the robot's links by default) enters ``D_tau``: a
+    patch's target is pooled over its other pixels when the encoder can
+    (``encoder.pools_pixel_mask``, the oracle), and a patch that shows the robot is left out
+    when it cannot (a ViT token), as :func:`~sbp_rl.mapping.dataset.build_dataset` does offline.
     All updating envs take their optimiser steps together; each map's loss is the mean over its
     own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
     touches; with a frozen :class:`~sbp_rl.modules.decoder.LatentDecoder` they use its
@@ -574,7 +577,7 @@ class LatentMapTransform(Transform):
                 x.index_select(0, sel).to(device) for x in (rgb, depth, seg, k, ext)
             )
             with torch.no_grad():
-                emb = self.encoder(rgb, seg if self.encoder.needs_segmentation else None)
+                emb = self.encoder.encode(rgb, seg, exclude)
                 patch = backproject_patches(
                     depth,
                     k,
@@ -586,6 +589,7 @@ class LatentMapTransform(Transform):
                     bounds_min=self.config.bounds_min,
                     bounds_max=self.config.bounds_max,
                     min_valid_fraction=self.min_valid_fraction,
+                    max_excluded_fraction=1.0 if self.encoder.pools_pixel_mask else 0.0,
                 )
             ok = patch.valid.flatten(1) & torch.isfinite(emb).all(-1).flatten(1)
             pts = patch.points.flatten(1, 2).to(self.grid.table.dtype)

@@ -65,6 +65,26 @@ def test_build_dataset_bounds_and_exclusion_options():
     assert len(dropped) < len(kept)
 
 
+def test_patches_that_show_the_robot_keep_a_target_pooled_over_the_rest():
+    # 3-px patches on 30-px frames straddle the robot block's edge.
+    odd = mock_scan(2, size=30)
+    pooling = SegmentationPatchEncoder(patch=3, pools_pixel_mask=True)
+    mixing = SegmentationPatchEncoder(patch=3)
+    kept = build_dataset(odd, pooling, bounds_min=LO, bounds_max=HI)  # default: 1.0 for pooling
+    dropped = build_dataset(odd, pooling, bounds_min=LO, bounds_max=HI, max_excluded_fraction=0.0)
+    assert len(kept) > len(dropped)
+    assert len(build_dataset(odd, mixing, bounds_min=LO, bounds_max=HI)) == len(dropped)
+
+    def robot_share(data):
+        """Norm of each target outside the span of the floor's and the box's embeddings."""
+        basis = torch.linalg.qr(pooling.table[[FLOOR, BOX]].T).Q  # [k, 2]
+        return (data.targets - data.targets @ basis @ basis.T).norm(dim=-1)
+
+    assert robot_share(kept).max() < 1e-5  # no target of a kept patch holds the robot
+    blended = build_dataset(odd, mixing, bounds_min=LO, bounds_max=HI, max_excluded_fraction=1.0)
+    assert robot_share(blended).max() > 0.1  # (what pooling over every pixel gives)
+
+
 def test_dataset_views_and_scenes():
     scan = mock_scan(4)
     data = build_dataset(scan, SegmentationPatchEncoder(patch=4), bounds_min=LO, bounds_max=HI)

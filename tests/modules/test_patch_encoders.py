@@ -46,6 +46,31 @@ def test_pixels_get_their_name_embedding(text):
         assert_close(y[1, col], e[3])
 
 
+@pytest.mark.parametrize("pooling", ["mean", "majority"])
+def test_pixel_mask_leaves_pixels_out_of_their_patch(text, pooling):
+    enc = make(text, patch_size=2, pooling=pooling)
+    seg = torch.full((2, 2, 4, 4, 1), 16)
+    seg[:, :, :2, :2] = 18  # top-left patch: cube, with one "robot" pixel (id 3) below
+    seg[:, :, 1, 1] = 3
+    seg[:, :, 2:, 2:] = 3  # bottom-right patch: all robot
+    keep = seg[..., 0] != 3
+    e = dict(zip(["cube", "background"], text.encode(["cube", "background"]), strict=True))
+    masked = enc(rgb_like(seg), seg, keep)
+    assert_close(masked[..., 0, 0, :], e["cube"].expand(2, 2, -1))
+    # A patch with no kept pixel: zero (mean) or the unknown name (majority), never the robot.
+    empty = torch.zeros(384) if pooling == "mean" else e["background"]
+    assert_close(masked[..., 1, 1, :], empty.expand(2, 2, -1))
+    whole = enc(rgb_like(seg), seg)
+    if pooling == "mean":  # pooled over every pixel, the robot (unknown) pixel pulls it away
+        assert (whole[..., 0, 0, :] @ e["cube"] < 0.99).all()
+    assert_close(masked[..., 0, 1, :], whole[..., 0, 1, :])  # patches without it are unchanged
+    assert_close(enc.encode(rgb_like(seg), seg, torch.tensor([3])), masked)
+    with pytest.raises(ValueError, match="pixel_mask must be bool of shape"):
+        enc(rgb_like(seg), seg, keep[0])
+    with pytest.raises(ValueError, match="exclude_ids needs segmentation"):
+        enc.encode(rgb_like(seg), None, torch.tensor([3]))
+
+
 def test_mean_and_majority_pooling(text):
     seg = torch.full((4, 4, 1), 16)
     seg[:2, :2] = 18

@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 from sbp_rl.modules.decoder import LatentDecoder
 from sbp_rl.modules.hash_grid import GridConfig, HashGridMap
 from sbp_rl.transforms import LatentMapTransform
-from tests.mocks import CAM, MockRGBDEnv, SegmentationPatchEncoder
+from tests.mocks import BOX, CAM, FLOOR, ROBOT, MockRGBDEnv, SegmentationPatchEncoder
 
 CONFIG = GridConfig((-0.5, -0.5, -0.1), (1.0, 0.5, 0.7), (0.2, 0.1), 4, False, None)
 K, T = 20, 5
@@ -242,6 +242,28 @@ def test_robot_pixels_never_enter_the_map(exclude):
         assert top < 0.45
     else:
         assert top > 0.45
+
+
+@pytest.mark.parametrize("pools", [True, False])
+def test_online_targets_never_pool_robot_pixels(pools):
+    encoder = SegmentationPatchEncoder(patch=3, pools_pixel_mask=pools)
+    base = MockRGBDEnv(obs_mode="rgbd", size=30)
+    env = TransformedEnv(
+        base,
+        LatentMapTransform(CONFIG, make_decoder(), encoder, cameras=[CAM], exclude_ids="robot"),
+    )
+    frames = env.reset().unsqueeze(0)
+    points, targets, valid = env.transform._dataset(frames, torch.tensor([0]))
+    seg = frames["sensor_data", CAM, "segmentation"][0, ..., 0]
+    patches = seg.unfold(0, 3, 3).unfold(1, 3, 3).reshape(-1, 9)
+    straddling = (patches == ROBOT).any(-1) & (patches != ROBOT).any(-1)
+    assert straddling.any()
+    # A patch that shows some robot is kept (when its depth allows) only when its target can be
+    # pooled over the other pixels; every kept target then lies in the span of floor and box.
+    assert valid[0, straddling].any() == pools
+    basis = torch.linalg.qr(encoder.table[[FLOOR, BOX]].T).Q
+    kept = targets[valid]
+    assert (kept - kept @ basis @ basis.T).norm(dim=-1).max() < 1e-5
 
 
 @pytest.mark.parametrize("clear", [True, False])
