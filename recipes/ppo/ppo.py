@@ -321,9 +321,17 @@ def main(cfg: DictConfig) -> None:
                 if "map_token" in parts:
                     log["train/map_gate"] = parts["fusion"].gate.mean().item()
                     log["train/map_token_effect"] = token_effect(parts, data.reshape(-1)[:500])
-                    mask_key = ("next", *_keys.MAP_MASK)
-                    if mask_key in data.keys(True):
+                    keys = set(data.keys(True))
+                    mask_key, latent = ("next", *_keys.MAP_MASK), _keys.MAP_LATENT
+                    if mask_key in keys:
                         log["train/map_observed"] = data[mask_key].float().mean().item()
+                    if latent in keys and ("next", *latent) in keys:  # online: share of steps
+                        changed = data.get(("next", *latent)) != data.get(
+                            latent
+                        )  # that refit the map
+                        log["train/map_updated"] = (
+                            changed.flatten(data.ndim).any(-1).float().mean().item()
+                        )
                 log["time/fps"] = run_frames / (time.perf_counter() - start)
                 log["time/collect_fps"] = frames / collect_time
 

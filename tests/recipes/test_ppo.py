@@ -236,6 +236,8 @@ def test_stage2_online_map_with_priors_multi_collector(stage1, tmp_path):
     assert 0.0 < gate < 0.1  # the gate starts nearly closed
     observed = float(csv_rows(run_dir, "train/map_observed")[0].split(",")[1])
     assert observed > 0.0  # the priors mark vertices as observed
+    updated = float(csv_rows(run_dir, "train/map_updated")[0].split(",")[1])
+    assert 0.0 < updated <= 0.5  # online refits change the map on some steps, not on all
     result = json.loads((run_dir / "eval.json").read_text())
     assert result["method"] == "Map-RL (online)"
     assert result["checkpoint"] == str(latest_checkpoint(run_dir / "checkpoints").resolve())

@@ -100,3 +100,45 @@ def test_a_delayed_update_maps_the_frame_of_its_own_step():
     finally:
         exact.close()
         delayed.close()
+
+
+@pytest.mark.parametrize("exclude", ["robot", None])
+def test_no_target_holds_the_robot_unless_asked(exclude):
+    env = make("rgb+depth+segmentation", exclude_ids=exclude)
+    try:
+        env.set_seed(0)
+        frames = env.reset().unsqueeze(0)
+        _, targets, valid = env.transform._dataset(frames, torch.tensor([0]))
+        encoder = env.transform.encoder
+        robot_rows = encoder.row_of_id[env.base_env.robot_segmentation_ids.cpu()].unique()
+        others = [r for r in range(encoder.table.shape[0]) if r not in robot_rows.tolist()]
+        basis = torch.linalg.qr(encoder.table[others].T).Q  # the scene's names, robot's left out
+        kept = targets[valid]
+        robot_share = (kept - kept @ basis @ basis.T).norm(dim=-1)
+        if exclude == "robot":  # every target pooled over non-robot pixels only
+            assert robot_share.max() < 1e-4
+        else:  # the arm in view puts its links' names into the targets
+            assert robot_share.max() > 0.5
+    finally:
+        env.close()
+
+
+def test_updates_take_k_steps_and_pause_while_the_env_grasps():
+    env = make("state")  # update_every=2, steps_per_update=3
+    try:
+        t, agent = env.transform, env.base_env.unwrapped.agent
+        env.set_seed(0)
+        td = env.reset()
+        for _ in range(2):
+            td["action"] = torch.zeros(8)
+            td = env.step(td)["next"]
+        step = t._optim.state[t.grid.table]["step"]
+        assert t.num_updates == 1 and int(step.max()) == 3  # K = 3 Adam steps on the touched rows
+        agent.is_grasping = lambda obj, **kwargs: torch.ones(1, dtype=torch.bool)
+        for _ in range(4):
+            td["action"] = torch.zeros(8)
+            td = env.step(td)["next"]
+            assert bool(td["is_grasped"])  # ManiSkill's evaluate() reports the grasp...
+        assert t.num_updates == 1  # ...and no update is built from its frames
+    finally:
+        env.close()
