@@ -264,7 +264,8 @@ def processes_using(path: Path) -> list[str]:
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray")
 def test_ray_backend_two_workers(tmp_path):
     """Two Ray workers on a local cluster: frames per iteration, weights reaching the workers
-    (the collected actions' log-probs are the current policy's), and a clean end."""
+    (the collected actions' log-probs are the current policy's), a clean end, and bitwise the
+    run of the multi-process backend (docs/ppo.md, docs/scaling.md)."""
     ray_tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths
     small = {
         "RAY_TMPDIR": str(ray_tmp),
@@ -277,8 +278,9 @@ def test_ray_backend_two_workers(tmp_path):
         "collector.ray.object_store_memory=100000000",
         "optim.lr=0.01",  # large steps: stale weights on the workers would show at once
     ]
+    ray_dir, multi_dir = tmp_path / "ray", tmp_path / "multi"
     try:
-        proc = run_recipe(tmp_path, *overrides, env=small)
+        proc = run_recipe(ray_dir, *overrides, env=small)
         for _ in range(50):  # the cluster's processes may take a moment to exit
             if not processes_using(ray_tmp):
                 break
@@ -288,12 +290,18 @@ def test_ray_backend_two_workers(tmp_path):
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert leftover == [] and started  # the local cluster was there, and is gone
-    state = final_state(tmp_path)
+    state = final_state(ray_dir)
     assert state["iteration"] == 2 and state["collected_frames"] == 80 and state["final"]
-    assert [r.split(",")[0] for r in csv_rows(tmp_path, "train/loss_objective")] == ["40", "80"]
-    ratios = [float(r.split(",")[1]) for r in csv_rows(tmp_path, "train/behaviour_log_ratio")]
+    assert [r.split(",")[0] for r in csv_rows(ray_dir, "train/loss_objective")] == ["40", "80"]
+    ratios = [float(r.split(",")[1]) for r in csv_rows(ray_dir, "train/behaviour_log_ratio")]
     assert len(ratios) == 2 and max(ratios) < 1e-4, ratios
     assert "Traceback" not in proc.stderr
+    run_recipe(multi_dir, *overrides[1:2], "collector.backend=multi", overrides[-1])
+    multi = final_state(multi_dir)
+    for key, value in multi["model"].items():
+        torch.testing.assert_close(state["model"][key], value, rtol=0, atol=0, msg=key)
+    for name in ("train/loss_objective", "train/reward"):
+        assert csv_rows(ray_dir, name) == csv_rows(multi_dir, name), name
 
 
 def test_stage2_offline_reads_scene_tokens_from_its_bank_and_evaluates_online(stage1, tmp_path):
