@@ -22,9 +22,9 @@ import time
 
 import torch
 
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.pointnet import PointNetAggregator
 
 
 def parse_args() -> argparse.Namespace:

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.benchmark import Timer
 
-from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
 
 CASES = ((41, 384), (41, 768), (256, 768), (1024, 1024))
 

@@ -30,9 +30,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sbp_rl.modules.decoder import LatentDecoder, cosine_loss
-from sbp_rl.modules.hash_grid import HASH_PRIMES, HashGridMap
-from sbp_rl.modules.row_adam import RowSparseAdam
+from sbp_rl.modules.latent_map.decoder import LatentDecoder, cosine_loss
+from sbp_rl.modules.latent_map.grid_config import HASH_PRIMES
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.row_adam import RowSparseAdam
 
 TABLE_SIZE = 2**21
 

@@ -22,12 +22,12 @@ from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES, tabletop_scene_s
 from sbp_rl.mapping.config import MAP_FILE
 from sbp_rl.mapping.decoder_file import load_decoder
 from sbp_rl.mapping.map_file import load_map
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.lattice_readout import LatticeReadout, table_slab_points
-from sbp_rl.modules.map_bank import MapBankToken
-from sbp_rl.modules.map_token import MapTokenEncoder
-from sbp_rl.modules.text import TextEncoder
+from sbp_rl.modules.encoders.text import TextEncoder
+from sbp_rl.modules.latent_map.lattice_readout import LatticeReadout, table_slab_points
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.pointnet import PointNetAggregator
+from sbp_rl.modules.policy.map_bank import MapBankToken
+from sbp_rl.modules.policy.map_token import MapTokenEncoder
 
 NAMES = ["red cube", "blue cylinder"]
 

@@ -25,8 +25,8 @@ from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES, tabletop_scene_s
 from sbp_rl.mapping.config import MAP_FILE
 from sbp_rl.mapping.decoder_file import load_decoder
 from sbp_rl.mapping.map_file import load_map
-from sbp_rl.modules.map_bank import MapBankToken
-from sbp_rl.modules.map_token import make_map_token_encoder
+from sbp_rl.modules.policy.map_bank import MapBankToken
+from sbp_rl.modules.policy.map_token import make_map_token_encoder
 
 
 def parse_args() -> argparse.Namespace:

@@ -21,9 +21,9 @@ import torch
 from torchrl.envs import TransformedEnv
 
 from sbp_rl.envs import ManiSkillEnv
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import GridConfig
-from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.transforms import LatentMapTransform
 
 TABLE = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)

@@ -72,7 +72,7 @@ def write_maps(folder: Path) -> None:
     from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES
     from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_file_name
     from sbp_rl.mapping.map_file import save_map
-    from sbp_rl.modules.hash_grid import HashGridMap
+    from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
     overrides = [o for o in COMMON if o.startswith("mapping.")]
     cfg = OmegaConf.load(ROOT / "recipes" / "ppo" / "config.yaml")

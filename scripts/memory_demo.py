@@ -25,9 +25,9 @@ from torchrl.envs import TransformedEnv
 from sbp_rl._io import atomic_write
 from sbp_rl.envs import ManiSkillEnv
 from sbp_rl.mapping import build_dataset, fit_maps, localize, sample_views, scan_scene
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
-from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.transforms import LatentMapTransform
 
 BOUNDS = ((-0.4, -0.4, -0.02), (0.4, 0.4, 0.3))

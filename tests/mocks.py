@@ -15,7 +15,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from sbp_rl.envs.camera_capture import CameraCapture
-from sbp_rl.modules.patch_encoders import PatchEncoder
+from sbp_rl.modules.encoders.patch import PatchEncoder
 
 CAM = "cam"
 FLOOR, BOX, ROBOT = 1, 2, 3

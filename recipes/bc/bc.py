@@ -58,7 +58,7 @@ def main(cfg: DictConfig) -> None:
         save_checkpoint,
         set_rng_state,
     )
-    from sbp_rl.modules.act import ACTLoss
+    from sbp_rl.objectives import ACTLoss
     from sbp_rl.run_lock import lock_run_dir
     from sbp_rl.runs import (
         ConfigError,

@@ -29,7 +29,7 @@ mapping:                       # offline maps of Map-BC (the names of recipes/bu
   map_file: "{split}/scene_{scene_id:03d}.pt"  # file of one scene, relative to map_dir (split: train for tasks
                                # without splits; scene 0 serves every episode of a task without scene ids)
   scene_ids: null              # scene ids held in the map bank per split; null: all ids of the split
-  grid:                        # the maps' geometry (sbp_rl.modules.hash_grid.GridConfig); every file must match it
+  grid:                        # the maps' geometry (sbp_rl.modules.latent_map.hash_grid.GridConfig); every file must match it
     bounds_min: [-0.5, -0.5, 0.0]   # lower corner of the mapped box (m)
     bounds_max: [0.5, 0.5, 0.5]     # upper corner (m)
     resolutions: [0.2, 0.1]         # voxel size per level, coarse to fine (m); the finest level's vertices are read

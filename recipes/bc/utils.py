@@ -32,7 +32,7 @@ from sbp_rl.mapping.config import (
     map_file_name,
     map_path,
 )
-from sbp_rl.modules.map_bank import MapBankToken
+from sbp_rl.modules.policy.map_bank import MapBankToken
 from sbp_rl.runs import ConfigError, check_values, nested_key, resolve_path
 
 # ------------------------------------------------------------------------------------------------
@@ -443,17 +443,17 @@ def make_bc_policy(
     - Point Cloud: those plus the egocentric point-cloud token;
     - Uplifted: the image's patch tokens at their 3D positions (3D RoPE), proprio, task embedding.
     """
-    from sbp_rl.modules.act import ACTPolicy
-    from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
-    from sbp_rl.modules.point_cloud import PointCloudEncoder, make_point_cloud_module
-    from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
-    from sbp_rl.modules.uplift import (
+    from sbp_rl.modules.baselines.point_cloud import PointCloudEncoder, make_point_cloud_module
+    from sbp_rl.modules.baselines.uplift import (
         UPLIFT_COORDS,
         UPLIFT_MASK,
         UPLIFT_TOKENS,
         UpliftedPatchTokens,
         make_uplift_module,
     )
+    from sbp_rl.modules.encoders.image import SmallCNN, make_image_encoder_module
+    from sbp_rl.modules.policy.act import ACTPolicy
+    from sbp_rl.modules.policy.task_embedding import TaskEmbedding, make_task_embedding_module
 
     mc, method = cfg.model, cfg.model.method
     parts = nn.ModuleDict()
@@ -525,7 +525,7 @@ def make_bc_policy(
 
 
 def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
-    from sbp_rl.modules.map_token import make_map_token_encoder
+    from sbp_rl.modules.policy.map_token import make_map_token_encoder
 
     decoder = make_decoder(cfg.mapping).to(device)
     return make_map_token_encoder(decoder, cfg.model.map_token, device=device)
@@ -606,7 +606,7 @@ def evaluate(
     from torchrl.envs.utils import step_mdp
 
     from sbp_rl.envs.episode_video import EpisodeVideo
-    from sbp_rl.modules.act import TemporalEnsemble
+    from sbp_rl.modules.policy.act import TemporalEnsemble
 
     tallies = []
     ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)

@@ -51,8 +51,8 @@ from sbp_rl.mapping import (
     write_ply,
 )
 from sbp_rl.mapping.config import MAP_FILE, map_file_name
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.runs import make_logger, resolve_device, resolve_path, write_json
 
 

@@ -38,7 +38,7 @@ mapping:
   pause_while_grasped: true    # no online updates while the robot holds an object
   clear_free_space: false      # online updates also push the space between the camera and each
                                # observed surface towards "nothing" (a moved object leaves its old place)
-  grid:                        # the map geometry (sbp_rl.modules.hash_grid.GridConfig); keep M small on CPU
+  grid:                        # the map geometry (sbp_rl.modules.latent_map.hash_grid.GridConfig); keep M small on CPU
     bounds_min: [-0.5, -0.5, 0.0]   # lower corner of the mapped box (m)
     bounds_max: [0.5, 0.5, 0.5]     # upper corner (m)
     resolutions: [0.2, 0.1]         # voxel size per level, coarse to fine (m); M = finest-level vertices

@@ -105,7 +105,7 @@ def shared_text_encoder(cfg: DictConfig) -> Any:
     """One text model for every env of this process (online oracle mapping), else ``None``."""
     if cfg.mapping.mode != "online":
         return None
-    from sbp_rl.modules.text import TextEncoder
+    from sbp_rl.modules.encoders.text import TextEncoder
 
     return TextEncoder()
 
@@ -329,7 +329,7 @@ def make_env(
 
     Plain dicts in, so that the factory pickles into collector workers
     (``functools.partial(make_env, ...)``). ``text_encoder`` (a
-    :class:`~sbp_rl.modules.text.TextEncoder`) lets the envs of one process share the text model
+    :class:`~sbp_rl.modules.encoders.text.TextEncoder`) lets the envs of one process share the text model
     of the oracle patch encoder; it pickles without its weights, so each worker loads its own.
 
     Transforms, in order: :class:`~torchrl.envs.StepCounter`, :class:`~torchrl.envs.RewardSum`,
@@ -337,7 +337,7 @@ def make_env(
     mapping) :class:`~sbp_rl.transforms.LatentMapTransform` and an
     :class:`~torchrl.envs.ExcludeTransform` of the depth and segmentation images it consumed.
     Offline maps are static per scene, so the env only passes the scene id on: the policy's
-    :class:`~sbp_rl.modules.map_bank.MapBankToken` holds the maps and encodes each scene once.
+    :class:`~sbp_rl.modules.policy.map_bank.MapBankToken` holds the maps and encodes each scene once.
     """
     from sbp_rl.envs.config import make_env as make_maniskill_env
 
@@ -378,7 +378,7 @@ def make_env(
 
 
 def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
-    from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+    from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
     from sbp_rl.transforms import LatentMapTransform
 
     if isinstance(priors, dict):
@@ -446,18 +446,18 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
     ``model.normalize_state``, ``task``, ``map_token`` in stage 2, ``fusion``, ``actor``, ``critic``) whose state-dict names do not depend on the stage, so a
     stage-1 checkpoint loads into a stage-2 model (only ``map_token.*`` is new there).
 
-    The stage-2 ``map_token`` is a :class:`~sbp_rl.modules.map_bank.MapBankToken`: with offline
+    The stage-2 ``map_token`` is a :class:`~sbp_rl.modules.policy.map_bank.MapBankToken`: with offline
     maps it holds every evaluated split's maps (banks ``id`` and ``ood``, see
     :func:`load_map_banks`) and encodes each scene once per weight update; with online maps it
     encodes the map each sample carries. Both read the same weights, so a policy trained on
     offline maps is evaluated on online ones unchanged.
     """
-    from sbp_rl.modules.fusion import GatedMapFusion
-    from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
-    from sbp_rl.modules.input_norm import InputNorm
-    from sbp_rl.modules.map_bank import MapBankToken
-    from sbp_rl.modules.ppo_heads import make_ppo_actor_critic
-    from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
+    from sbp_rl.modules.encoders.image import SmallCNN, make_image_encoder_module
+    from sbp_rl.modules.policy.fusion import GatedMapFusion
+    from sbp_rl.modules.policy.input_norm import InputNorm
+    from sbp_rl.modules.policy.map_bank import MapBankToken
+    from sbp_rl.modules.policy.ppo_heads import make_ppo_actor_critic
+    from sbp_rl.modules.policy.task_embedding import TaskEmbedding, make_task_embedding_module
 
     mc = cfg.model
     spec = env.observation_spec
@@ -548,7 +548,7 @@ def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
     bank = parts["map_token"]
     queries = None
     if token.queries:
-        from sbp_rl.modules.text import TextEncoder
+        from sbp_rl.modules.encoders.text import TextEncoder
 
         queries = TextEncoder()(list(token.queries))
     latent = None
@@ -580,7 +580,7 @@ def load_map_banks(cfg: DictConfig, bank: nn.Module) -> None:
 def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
     """The map-token encoder of ``model.map_token``; its centroids (if any) are in units of the
     grid's half extent, from the grid's centre."""
-    from sbp_rl.modules.map_token import make_map_token_encoder
+    from sbp_rl.modules.policy.map_token import make_map_token_encoder
 
     decoder = make_decoder(cfg.mapping).to(device)
     token = OmegaConf.to_container(cfg.model.map_token, resolve=True)

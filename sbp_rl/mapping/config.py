@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from sbp_rl.modules.hash_grid import GridConfig
+from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.runs import ConfigError, resolve_path
 
 __all__ = [
@@ -38,7 +38,7 @@ def _group(mapping: DictConfig | Mapping[str, Any]) -> DictConfig:
 
 
 def grid_config(mapping: DictConfig | Mapping[str, Any]) -> GridConfig:
-    """The :class:`~sbp_rl.modules.hash_grid.GridConfig` of ``mapping.grid``.
+    """The :class:`~sbp_rl.modules.latent_map.hash_grid.GridConfig` of ``mapping.grid``.
 
     Examples:
         >>> m = {"grid": {"bounds_min": [0, 0, 0], "bounds_max": [1, 1, 1], "resolutions": [0.5],
@@ -72,7 +72,7 @@ def encoder_identity(mapping: DictConfig | Mapping[str, Any]) -> tuple[str, int]
         >>> name.startswith("oracle-semantic/"), dim > 0
         (True, True)
     """
-    from sbp_rl.modules.text import TextEncoder
+    from sbp_rl.modules.encoders.text import TextEncoder
 
     kind = _group(mapping).encoder.type
     if kind != "oracle":
@@ -104,7 +104,7 @@ def make_decoder(mapping: DictConfig | Mapping[str, Any]) -> nn.Module:
         (4, False, True)
     """
     from sbp_rl.mapping.decoder_file import DecoderFileError, load_decoder
-    from sbp_rl.modules.decoder import LatentDecoder
+    from sbp_rl.modules.latent_map.decoder import LatentDecoder
 
     m = _group(mapping)
     grid = grid_config(m)

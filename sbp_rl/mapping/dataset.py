@@ -10,7 +10,7 @@ from torch import Tensor
 
 from sbp_rl.geometry import backproject_patches
 from sbp_rl.mapping.scan import Scan
-from sbp_rl.modules.patch_encoders import PatchEncoder
+from sbp_rl.modules.encoders.patch import PatchEncoder
 
 __all__ = ["MappingDataset", "build_dataset"]
 
@@ -77,7 +77,7 @@ def build_dataset(
 ) -> MappingDataset:
     """Encode every view of ``scan`` and back-project its patches: the dataset ``D`` of a scene.
 
-    Each view goes through ``encoder`` (:meth:`~sbp_rl.modules.patch_encoders.PatchEncoder.encode`,
+    Each view goes through ``encoder`` (:meth:`~sbp_rl.modules.encoders.patch.PatchEncoder.encode`,
     ``[h, w, k]`` embeddings, each pooled over the patch's non-excluded pixels when the encoder
     can); each patch gets the world point
     of :func:`sbp_rl.geometry.backproject_patches` (patch-centre ray at the median depth of its

@@ -1,4 +1,4 @@
-"""Versioned files of a pre-trained :class:`~sbp_rl.modules.decoder.LatentDecoder`.
+"""Versioned files of a pre-trained :class:`~sbp_rl.modules.latent_map.decoder.LatentDecoder`.
 
 A decoder only makes sense with the latents it was trained on (the grid's levels and features) and
 the embedding space it decodes into (the patch encoder), so the file records both next to the
@@ -21,8 +21,8 @@ from typing import Any
 import torch
 
 from sbp_rl._io import atomic_torch_save, load_versioned
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import GridConfig, _same
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.grid_config import GridConfig, same_values
 
 __all__ = ["DecoderFileError", "DecoderMismatchError", "load_decoder", "save_decoder"]
 
@@ -156,7 +156,7 @@ def load_decoder(
     differences = {}
     for key, want in (expect or {}).items():
         want = tuple(want) if isinstance(want, list | tuple) else want
-        if not _same(want, found[key]):
+        if not same_values(want, found[key]):
             differences[key] = (want, found[key])
     if differences:
         raise DecoderMismatchError(path, differences)

@@ -3,7 +3,7 @@
 Both are :func:`fit_maps`: the grid holds one map per scene (``HashGridMap(num_maps=S)``), every step
 draws the same number of points from every scene, and the loss is ``1 - cos(D_theta(F_psi(x)), y)``
 averaged over them. Pre-training (``train_decoder=True``) updates the grid with
-:class:`~sbp_rl.modules.row_adam.RowSparseAdam` and the shared decoder with
+:class:`~sbp_rl.modules.latent_map.row_adam.RowSparseAdam` and the shared decoder with
 :class:`torch.optim.Adam`; fitting new scenes (``train_decoder=False``) updates the grid only and
 leaves the decoder bit-identical.
 """
@@ -19,9 +19,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sbp_rl.mapping.dataset import MappingDataset
-from sbp_rl.modules.decoder import cosine_loss
-from sbp_rl.modules.hash_grid import HashGridMap
-from sbp_rl.modules.row_adam import RowSparseAdam
+from sbp_rl.modules.latent_map.decoder import cosine_loss
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.row_adam import RowSparseAdam
 
 __all__ = ["FitResult", "fit_maps", "reconstruction_cosine"]
 
@@ -85,7 +85,7 @@ def fit_maps(
         grid (HashGridMap): ``num_maps`` > every ``dataset.scene_ids``; its table must use
             row-sparse gradients (the default) or dense ones.
         decoder (nn.Module): latents ``[..., d]`` to embeddings ``[..., k]``
-            (:class:`~sbp_rl.modules.decoder.LatentDecoder`).
+            (:class:`~sbp_rl.modules.latent_map.decoder.LatentDecoder`).
         dataset (MappingDataset): training rows, on the grid's device.
 
     Keyword Args:
@@ -103,7 +103,7 @@ def fit_maps(
         FitResult: the loss of every step, the wall time and the points per map.
 
     Examples:
-        >>> from sbp_rl.modules.decoder import LatentDecoder
+        >>> from sbp_rl.modules.latent_map.decoder import LatentDecoder
         >>> _ = torch.manual_seed(0)
         >>> x = torch.rand(512, 3)
         >>> y = F.normalize(torch.stack([x[:, 0], 1 - x[:, 0], x[:, 1]], -1), dim=-1)

@@ -13,7 +13,7 @@ written atomically (a temporary file in the same folder, then ``os.replace``)::
 
 Typical use: save each fitted scene with :func:`save_map`; at start-up :func:`load_map` each
 scene's file once (checking it against the grid and the expected encoder / decoder) and keep the
-returned :class:`~sbp_rl.modules.hash_grid.SparseMap` on the grid's device; at every episode reset
+returned :class:`~sbp_rl.modules.latent_map.hash_grid.SparseMap` on the grid's device; at every episode reset
 ``grid.reset_maps([env_id], prior)`` copies it into that env's map slot.
 """
 
@@ -28,7 +28,9 @@ import torch
 from torch import Tensor
 
 from sbp_rl._io import atomic_torch_save
-from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap, _same
+from sbp_rl.modules.latent_map.grid_config import GridConfig, same_values
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.sparse_map import SparseMap
 
 __all__ = [
     "FORMAT",
@@ -82,14 +84,14 @@ def save_map(
         encoder_name (str): the patch encoder whose embeddings the map was fitted to.
         embed_dim (int): that encoder's embedding size.
         decoder (LatentDecoder | str, optional): the decoder the map was fitted with (or its
-            :meth:`~sbp_rl.modules.decoder.LatentDecoder.fingerprint`). Defaults to ``None``.
+            :meth:`~sbp_rl.modules.latent_map.decoder.LatentDecoder.fingerprint`). Defaults to ``None``.
 
     Returns:
         SparseMap: what was written (CPU tensors, with the metadata filled in).
 
     Examples:
         >>> import tempfile, torch
-        >>> from sbp_rl.modules.hash_grid import HashGridMap
+        >>> from sbp_rl.modules.latent_map.hash_grid import HashGridMap
         >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), resolutions=(0.5, 0.25), features_per_level=4)
         >>> grid.mark_observed(torch.rand(100, 3))
         >>> with tempfile.TemporaryDirectory() as d:
@@ -203,7 +205,7 @@ def load_map(
     differences = {
         k: (_plain(v), _plain(found[k]))
         for k, v in expected.items()
-        if not _same(_plain(v), _plain(found[k]))
+        if not same_values(_plain(v), _plain(found[k]))
     }
     if differences:
         raise MapMismatchError(path, differences)

@@ -1,7 +1,7 @@
 """Queries on a fitted map: decoded vertex features, similarity to a query embedding, localisation.
 
 A query embedding lives in the patch encoder's space: for the oracle semantic encoder it is the
-:class:`~sbp_rl.modules.text.TextEncoder` embedding of a name (``"red cube"``). The map answers
+:class:`~sbp_rl.modules.encoders.text.TextEncoder` embedding of a name (``"red cube"``). The map answers
 at the lattice vertices of its finest level: each vertex's latent ``F_psi(z)`` is decoded with
 ``D_theta`` and compared with the query by cosine similarity.
 
@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 __all__ = ["VertexFeatures", "decode_vertices", "localize", "vertex_similarity"]
 
@@ -69,7 +69,7 @@ def decode_vertices(
         VertexFeatures: coords, decoded features and lattice ids, in lattice order.
 
     Examples:
-        >>> from sbp_rl.modules.decoder import LatentDecoder
+        >>> from sbp_rl.modules.latent_map.decoder import LatentDecoder
         >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), (0.5,), features_per_level=2)
         >>> grid.mark_observed(torch.tensor([[0.1, 0.1, 0.1]]))
         >>> out = decode_vertices(grid, LatentDecoder(2, 5, hidden_dim=4))
@@ -174,7 +174,7 @@ def localize(
         the best vertex's cosine similarity; NaN when the map has no (observed) vertex.
 
     Examples:
-        >>> from sbp_rl.modules.decoder import LatentDecoder
+        >>> from sbp_rl.modules.latent_map.decoder import LatentDecoder
         >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), (0.5,), features_per_level=3, init_scale=0)
         >>> decoder = LatentDecoder(3, 3, num_layers=1)
         >>> with torch.no_grad():

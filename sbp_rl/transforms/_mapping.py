@@ -20,10 +20,13 @@ from torchrl.envs.transforms.utils import _get_reset
 from sbp_rl import _keys
 from sbp_rl.envs.camera_capture import CameraCapture
 from sbp_rl.geometry import backproject_patches, depth_to_metres, project
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, RowPlan, SparseMap
-from sbp_rl.modules.patch_encoders import PatchEncoder
-from sbp_rl.modules.row_adam import RowSparseAdam
+from sbp_rl.modules.encoders.patch import PatchEncoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.grid_config import GridConfig
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.row_adam import RowSparseAdam
+from sbp_rl.modules.latent_map.sparse_map import SparseMap
+from sbp_rl.modules.latent_map.trilinear import RowPlan
 
 __all__ = ["LatentMapTransform"]
 
@@ -88,8 +91,8 @@ class LatentMapTransform(Transform):
     when it cannot (a ViT token), as :func:`~sbp_rl.mapping.dataset.build_dataset` does offline.
     All updating envs take their optimiser steps together; each map's loss is the mean over its
     own points, so the result equals per-env steps. The K steps read only the rows ``D_tau``
-    touches; with a frozen :class:`~sbp_rl.modules.decoder.LatentDecoder` they use its
-    hand-written backward pass (:meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_objective`,
+    touches; with a frozen :class:`~sbp_rl.modules.latent_map.decoder.LatentDecoder` they use its
+    hand-written backward pass (:meth:`~sbp_rl.modules.latent_map.decoder.LatentDecoder.cosine_objective`,
     about 2x faster than autograd on CPU), any other decoder goes through autograd.
 
     Camera frames come from the step's observation when it holds every camera key, otherwise from
@@ -128,7 +131,7 @@ class LatentMapTransform(Transform):
         lr (float): learning rate of the map optimiser. Defaults to ``1e-2``.
         mode (str): ``"online"`` or ``"offline"`` (the prior as it is: no updates, no camera
             work). Defaults to ``"online"``.
-        priors: ``None`` (fresh maps), one :class:`~sbp_rl.modules.hash_grid.SparseMap` or map
+        priors: ``None`` (fresh maps), one :class:`~sbp_rl.modules.latent_map.hash_grid.SparseMap` or map
             file for every env, or a mapping / sequence from scene id to map (file).
         exclude_ids: ``"robot"`` (the env's ``robot_segmentation_ids``), a 1-D tensor of ids, or
             ``None``. Defaults to ``"robot"``.
@@ -154,9 +157,9 @@ class LatentMapTransform(Transform):
 
     Examples:
         >>> from torchrl.data import Composite
-        >>> from sbp_rl.modules.decoder import LatentDecoder
-        >>> from sbp_rl.modules.hash_grid import GridConfig
-        >>> from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+        >>> from sbp_rl.modules.latent_map.decoder import LatentDecoder
+        >>> from sbp_rl.modules.latent_map.hash_grid import GridConfig
+        >>> from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
         >>> grid = GridConfig((-1, -1, 0), (1, 1, 1), (0.24, 0.12), 32, False, None)
         >>> encoder = OracleSemanticEncoder({16: "table", 18: "cube"})
         >>> t = LatentMapTransform(grid, LatentDecoder(64, encoder.embed_dim), encoder, cameras=["base_camera"])

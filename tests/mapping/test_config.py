@@ -17,8 +17,8 @@ from sbp_rl.mapping.config import (
 )
 from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.mapping.map_file import save_map
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.runs import ConfigError
 
 

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from sbp_rl.mapping import DecoderFileError, DecoderMismatchError, load_decoder, save_decoder
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import GridConfig
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.grid_config import GridConfig
 
 CONFIG = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.2, 0.1), 4, False, None)
 

@@ -5,8 +5,8 @@ import torch
 import torch.nn.functional as F
 
 from sbp_rl.mapping import MappingDataset, fit_maps, reconstruction_cosine
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 LO, HI = (0.0, 0.0, 0.0), (1.0, 1.0, 0.25)
 RES = (0.2, 0.1, 0.05)

@@ -5,8 +5,8 @@ import torch
 
 from sbp_rl.mapping import map_file
 from sbp_rl.mapping.map_file import MapFileError, MapMismatchError, load_map, save_map
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 LO, HI = (-1.0, -1.0, 0.0), (1.0, 1.0, 1.0)
 

@@ -3,8 +3,8 @@ import torch
 import torch.nn.functional as F
 
 from sbp_rl.mapping import decode_vertices, localize, vertex_similarity
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 LO, HI, RES = (0.0, 0.0, 0.0), (1.0, 1.0, 0.5), (0.5, 0.25)
 

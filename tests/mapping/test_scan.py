@@ -6,9 +6,9 @@ import torch
 from sbp_rl.geometry import project
 from sbp_rl.mapping import build_dataset, fit_maps, localize, sample_views, scan_scene
 from sbp_rl.mapping.query import vertex_similarity
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
-from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 SIZE = 128
 LO, HI, RES = (-0.3, -0.3, -0.02), (0.3, 0.3, 0.2), (0.08, 0.04)

@@ -5,7 +5,8 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from sbp_rl.modules.act import ACTLoss, ACTPolicy, TemporalEnsemble, chunk_step_weights
+from sbp_rl.modules.policy.act import ACTPolicy, TemporalEnsemble, chunk_step_weights
+from sbp_rl.objectives import ACTLoss
 
 H, A = 16, 3
 DIMS = {"image_features": 6, "proprio": 4, "task_embedding": 2, "map_token": 5}

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from sbp_rl.modules.aggregators import PointNetAggregator, PointSet, check_point_set
+from sbp_rl.modules.points.pointnet import PointNetAggregator, PointSet, check_point_set
 
 
 def _points(batch=3, m=12, c=5, seed=0):

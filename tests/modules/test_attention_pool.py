@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from sbp_rl.modules.attention_pool import AttentionPool
+from sbp_rl.modules.points.attention_pool import AttentionPool
 
 
 def _set(seed=0):

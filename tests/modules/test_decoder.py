@@ -4,7 +4,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.testing import assert_close
 
-from sbp_rl.modules.decoder import LatentDecoder, cosine_loss
+from sbp_rl.modules.latent_map.decoder import LatentDecoder, cosine_loss
 
 
 def test_architecture_and_shapes():

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from sbp_rl.modules.encoding import SinusoidalEncoding
+from sbp_rl.modules.points.encoding import SinusoidalEncoding
 
 
 @pytest.mark.parametrize(

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from sbp_rl.modules.fusion import GatedMapFusion
+from sbp_rl.modules.policy.fusion import GatedMapFusion
 
 
 def _td(batch=4, seed=0):

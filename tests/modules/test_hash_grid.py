@@ -4,10 +4,13 @@ import pytest
 import torch
 from torch.testing import assert_close
 
-from sbp_rl.modules import hash_grid
-from sbp_rl.modules.decoder import LatentDecoder, cosine_loss
-from sbp_rl.modules.hash_grid import HASH_PRIMES, GridConfig, HashGridMap, SparseMap, empty_table
-from sbp_rl.modules.row_adam import RowSparseAdam
+from sbp_rl.modules.latent_map import trilinear
+from sbp_rl.modules.latent_map.decoder import LatentDecoder, cosine_loss
+from sbp_rl.modules.latent_map.grid_config import HASH_PRIMES, GridConfig
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.huge_pages import empty_table
+from sbp_rl.modules.latent_map.row_adam import RowSparseAdam
+from sbp_rl.modules.latent_map.sparse_map import SparseMap
 
 LO, HI = (-1.0, -1.0, 0.0), (1.0, 1.0, 1.0)
 
@@ -91,7 +94,7 @@ def reference_features(grid, points, map_ids, table=None):
 @pytest.mark.parametrize("few_bags", [0, 10**9])  # both ways of building the corner tables
 @pytest.mark.parametrize("hashed", [False, True])
 def test_matches_brute_force(hashed, few_bags, monkeypatch):
-    monkeypatch.setattr(hash_grid, "_FEW_BAGS", few_bags)
+    monkeypatch.setattr(trilinear, "_FEW_BAGS", few_bags)
     grid = make_grid(hashed)
     pts = sample_points(3, 300)
     feats, valid = grid(pts)

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sbp_rl.modules.image_encoders import DINOv2ImageEncoder, SmallCNN, make_image_encoder_module
+from sbp_rl.modules.encoders.image import DINOv2ImageEncoder, SmallCNN, make_image_encoder_module
 
 
 def _images(*lead, size=24, seed=0):

@@ -6,12 +6,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.hash_grid import HashGridMap
-from sbp_rl.modules.lattice_readout import LatticeReadout, table_slab_points
-from sbp_rl.modules.map_bank import MapBankToken
-from sbp_rl.modules.map_token import MapTokenEncoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.lattice_readout import LatticeReadout, table_slab_points
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.pointnet import PointNetAggregator
+from sbp_rl.modules.policy.map_bank import MapBankToken
+from sbp_rl.modules.policy.map_token import MapTokenEncoder
 
 
 class Decoder(torch.nn.Linear):

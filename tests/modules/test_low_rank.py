@@ -6,11 +6,11 @@ import pytest
 import torch
 from torch import nn
 
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.low_rank import LowRankFeatures
-from sbp_rl.modules.map_token import MapTokenEncoder
-from sbp_rl.modules.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.low_rank import LowRankFeatures
+from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.pointnet import PointNetAggregator
+from sbp_rl.modules.policy.map_token import MapTokenEncoder
 
 
 def decoded(hidden: int = 5, k: int = 24, shape=(3, 40)) -> torch.Tensor:

@@ -3,10 +3,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.map_token import MapTokenEncoder, make_map_token_module
-from sbp_rl.modules.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.pointnet import PointNetAggregator
+from sbp_rl.modules.policy.map_token import MapTokenEncoder, make_map_token_module
 
 LATENT, EMB = 4, 10
 
@@ -106,7 +106,7 @@ def test_tensordict_module_keys():
 
 
 def test_with_the_project_latent_decoder():
-    from sbp_rl.modules.decoder import LatentDecoder
+    from sbp_rl.modules.latent_map.decoder import LatentDecoder
 
     decoder = LatentDecoder(LATENT, EMB, hidden_dim=16)
     before = {k: v.clone() for k, v in decoder.state_dict().items()}
@@ -135,9 +135,9 @@ def test_cuda_matches_cpu():
 
 @pytest.mark.parametrize("aggregator", ["pointnet", "point_transformer"])
 def test_make_map_token_encoder_from_a_recipe_group(aggregator):
-    from sbp_rl.modules.decoder import LatentDecoder
-    from sbp_rl.modules.map_token import make_map_token_encoder
-    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+    from sbp_rl.modules.latent_map.decoder import LatentDecoder
+    from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
+    from sbp_rl.modules.policy.map_token import make_map_token_encoder
 
     token = {
         "dim": 6,

@@ -7,8 +7,8 @@ import torch
 from torch.testing import assert_close
 
 from sbp_rl import geometry as G
-from sbp_rl.modules.patch_encoders import OracleSemanticEncoder, PatchEncoder
-from sbp_rl.modules.text import TextEncoder
+from sbp_rl.modules.encoders.patch import OracleSemanticEncoder, PatchEncoder
+from sbp_rl.modules.encoders.text import TextEncoder
 
 NAMES = {16: "table", 17: "ground", 18: "cube"}
 

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 
 from sbp_rl.geometry import backproject
-from sbp_rl.modules.point_cloud import PointCloudEncoder, make_point_cloud_module
+from sbp_rl.modules.baselines.point_cloud import PointCloudEncoder, make_point_cloud_module
 
 H = W = 8
 K = torch.tensor([[4.0, 0.0, 4.0], [0.0, 4.0, 4.0], [0.0, 0.0, 1.0]])

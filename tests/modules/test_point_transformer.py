@@ -1,8 +1,8 @@
 import pytest
 import torch
 
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.point_transformer import (
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.point_transformer import (
     PointTransformerAggregator,
     TransitionDown,
     farthest_point_sample,

@@ -10,14 +10,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.fusion import GatedMapFusion
-from sbp_rl.modules.image_encoders import SmallCNN, make_image_encoder_module
-from sbp_rl.modules.map_token import MapTokenEncoder, make_map_token_module
-from sbp_rl.modules.point_transformer import PointTransformerAggregator
-from sbp_rl.modules.ppo_heads import make_ppo_actor, make_ppo_actor_critic, make_ppo_critic
-from sbp_rl.modules.task_embedding import TaskEmbedding, make_task_embedding_module
+from sbp_rl.modules.encoders.image import SmallCNN, make_image_encoder_module
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
+from sbp_rl.modules.points.pointnet import PointNetAggregator
+from sbp_rl.modules.policy.fusion import GatedMapFusion
+from sbp_rl.modules.policy.map_token import MapTokenEncoder, make_map_token_module
+from sbp_rl.modules.policy.ppo_heads import make_ppo_actor, make_ppo_actor_critic, make_ppo_critic
+from sbp_rl.modules.policy.task_embedding import TaskEmbedding, make_task_embedding_module
 
 
 def test_actor_respects_spec_bounds_and_returns_log_prob():

@@ -2,7 +2,7 @@ import pytest
 import torch
 from torch import nn
 
-from sbp_rl.modules.rope3d import RoPE3D, RoPETransformerEncoder, RoPETransformerEncoderLayer
+from sbp_rl.modules.points.rope3d import RoPE3D, RoPETransformerEncoder, RoPETransformerEncoderLayer
 
 
 def _qkp(n=7, dim=12, seed=0):

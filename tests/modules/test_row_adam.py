@@ -2,8 +2,8 @@ import pytest
 import torch
 from torch.testing import assert_close
 
-from sbp_rl.modules.hash_grid import HashGridMap
-from sbp_rl.modules.row_adam import RowSparseAdam
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.row_adam import RowSparseAdam
 
 LO, HI = (-1.0, -1.0, 0.0), (1.0, 1.0, 1.0)
 

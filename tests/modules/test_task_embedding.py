@@ -2,7 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sbp_rl.modules.task_embedding import (
+from sbp_rl.modules.policy.task_embedding import (
     CommandEmbedding,
     TaskEmbedding,
     make_task_embedding_module,
@@ -59,7 +59,7 @@ def test_task_embedding_module_keys():
 
 
 def test_command_embedding_with_the_project_text_encoder():
-    from sbp_rl.modules.text import TextEncoder
+    from sbp_rl.modules.encoders.text import TextEncoder
 
     text = TextEncoder()
     emb = CommandEmbedding.from_text_encoder(text, ["pick the red cube", "open the drawer"], 8)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch.testing import assert_close
 
-from sbp_rl.modules.text import TextEncoder
+from sbp_rl.modules.encoders.text import TextEncoder
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 
 from sbp_rl.geometry import backproject_patches
-from sbp_rl.modules.uplift import UpliftedPatchTokens, make_uplift_module
+from sbp_rl.modules.baselines.uplift import UpliftedPatchTokens, make_uplift_module
 
 K = torch.tensor([[8.0, 0.0, 8.0], [0.0, 8.0, 8.0], [0.0, 0.0, 1.0]])
 

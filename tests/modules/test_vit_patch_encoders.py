@@ -9,10 +9,10 @@ import torch
 from torch.testing import assert_close
 
 from sbp_rl import geometry as G
-from sbp_rl.modules import vit_patch_encoders as vit
-from sbp_rl.modules._vision_import import import_module
-from sbp_rl.modules.patch_encoders import PatchEncoder
-from sbp_rl.modules.vit_patch_encoders import DINOv2PatchEncoder, EVACLIPPatchEncoder
+from sbp_rl.modules.encoders import vit_patch as vit
+from sbp_rl.modules.encoders._vision_import import import_module
+from sbp_rl.modules.encoders.patch import PatchEncoder
+from sbp_rl.modules.encoders.vit_patch import DINOv2PatchEncoder, EVACLIPPatchEncoder
 
 TINY_DINO = {"depth": 1, "embed_dim": 48, "num_heads": 2}
 TINY_EVA = {

@@ -17,7 +17,7 @@ from torch import nn
 from sbp_rl.envs.tasks.scene_splits import task_splits
 from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_file_name
 from sbp_rl.mapping.map_file import save_map
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 ROOT = Path(__file__).resolve().parents[2]
 """The repository root (the recipes run from there)."""

@@ -20,7 +20,7 @@ from omegaconf import OmegaConf
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.mapping.config import grid_config
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from tests.recipes import recipe_helpers
 from tests.recipes.recipe_helpers import (
     TINY_MAPPING,
@@ -230,7 +230,7 @@ def test_methods_share_the_act_transformer_and_train(demos, method):
     }[method]
     assert act.token_keys == tokens
     assert (type(act.encoder).__name__ == "RoPETransformerEncoder") == (method == "uplifted")
-    from sbp_rl.modules.act import ACTLoss
+    from sbp_rl.objectives import ACTLoss
 
     loss = ACTLoss(policy, decay=cfg.loss.decay)(samples[:6])["loss_act"]
     loss.backward()

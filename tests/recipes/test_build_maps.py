@@ -16,8 +16,8 @@ from torchrl.envs import TransformedEnv
 from sbp_rl.curves import read_scalar
 from sbp_rl.envs.tasks.scene_splits import tabletop_scene_set
 from sbp_rl.mapping import load_decoder, load_map, save_decoder
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.transforms import LatentMapTransform
 from tests.mocks import CAM, MockRGBDEnv
 from tests.recipes import recipe_helpers

@@ -21,7 +21,7 @@ import torch
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.mapping.config import encoder_identity
 from sbp_rl.mapping.decoder_file import save_decoder
-from sbp_rl.modules.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
 from sbp_rl.runs import eval_only_config
 from tests.recipes import recipe_helpers
 from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, run_script, write_scene_maps

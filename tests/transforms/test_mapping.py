@@ -10,8 +10,9 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import GridConfig, HashGridMap
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.grid_config import GridConfig
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.transforms import LatentMapTransform
 from tests.mocks import BOX, CAM, FLOOR, ROBOT, MockRGBDEnv, SegmentationPatchEncoder
 

@@ -6,9 +6,9 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from sbp_rl.envs import ManiSkillEnv
-from sbp_rl.modules.decoder import LatentDecoder
-from sbp_rl.modules.hash_grid import GridConfig
-from sbp_rl.modules.patch_encoders import OracleSemanticEncoder
+from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
+from sbp_rl.modules.latent_map.decoder import LatentDecoder
+from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.transforms import LatentMapTransform
 
 pytestmark = pytest.mark.maniskill

@@ -133,7 +133,7 @@ class CommandEmbedding(nn.Module):
 
         Args:
             text_encoder (Callable[[list[str]], torch.Tensor]): maps ``n`` strings to ``[n, k]``
-                (e.g. :class:`sbp_rl.modules.text.TextEncoder`).
+                (e.g. :class:`sbp_rl.modules.encoders.text.TextEncoder`).
             commands (Sequence[str]): the command of each task id.
             dim (int): output size ``E``.
         """

@@ -4,7 +4,7 @@ A :class:`PatchEncoder` turns ManiSkill's channels-last images into one embeddin
 ``h x w`` patch grid. The grid's cells are those of :func:`sbp_rl.geometry.patch_centres`, so
 ``geometry.backproject_patches(depth, K, encoder.patch_grid(H, W), ...)`` gives each embedding
 its world point. The ViT encoders (DINOv2, EVA-CLIP) live in
-:mod:`sbp_rl.modules.vit_patch_encoders`.
+:mod:`sbp_rl.modules.encoders.vit_patch`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from sbp_rl.geometry import gather_patches, segmentation_mask
-from sbp_rl.modules.text import TextEncoder
+from sbp_rl.modules.encoders.text import TextEncoder
 
 __all__ = ["OracleSemanticEncoder", "PatchEncoder"]
 
@@ -143,7 +143,7 @@ class OracleSemanticEncoder(PatchEncoder):
     """Ground-truth semantic patch embeddings: each pixel embeds its object's name.
 
     The simulator's segmentation gives every pixel an actor/link id; the id's name (from
-    ``id_to_name``) is embedded once with a :class:`~sbp_rl.modules.text.TextEncoder`, and a
+    ``id_to_name``) is embedded once with a :class:`~sbp_rl.modules.encoders.text.TextEncoder`, and a
     patch gets the **mean of its pixels' unit embeddings, renormalised** (``pooling="mean"``,
     so a patch on an object's edge lies between the two names, as a ViT feature would) or the
     embedding of its most frequent name (``pooling="majority"``; ties go to the name of the
@@ -156,14 +156,14 @@ class OracleSemanticEncoder(PatchEncoder):
     sharing a name, or all unknown ids, count together), reached through ``row_of_id``
     ``[max_id + 2]`` (id -> row; the last entry serves every id above ``max_id``). After that a
     frame costs a gather, a histogram of rows per patch and one small matrix product. The same
-    :class:`~sbp_rl.modules.text.TextEncoder` embeds language queries (``"red cube"``) into
+    :class:`~sbp_rl.modules.encoders.text.TextEncoder` embeds language queries (``"red cube"``) into
     this space, so maps built with this encoder answer queries with no image model at all.
 
     Args:
         id_to_name (Mapping[int, str]): segmentation id -> object name, e.g.
             ``{16: "table", 17: "ground", 18: "cube"}``.
         text_encoder (TextEncoder, optional): the text model. Defaults to a new
-            :class:`~sbp_rl.modules.text.TextEncoder` (all-MiniLM-L6-v2, 384-d).
+            :class:`~sbp_rl.modules.encoders.text.TextEncoder` (all-MiniLM-L6-v2, 384-d).
         patch_size (int): pixels per patch side; the grid is ``(H // p, W // p)`` cells
             (uneven by at most a pixel when ``H`` is not a multiple). Defaults to ``8``.
         pooling (str): ``"mean"`` or ``"majority"``. Defaults to ``"mean"``.

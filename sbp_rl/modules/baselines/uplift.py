@@ -3,7 +3,7 @@
 A small CNN turns one camera frame into an ``h x w`` feature map; each cell becomes a token, placed
 at the world point of its patch (the patch-centre ray at the median depth of the patch's valid
 pixels, :func:`sbp_rl.geometry.backproject_patches`). Cells without enough valid depth are masked.
-A transformer with 3D rotary position encoding (:mod:`sbp_rl.modules.rope3d`) then attends over
+A transformer with 3D rotary position encoding (:mod:`sbp_rl.modules.points.rope3d`) then attends over
 the tokens by their relative positions.
 """
 
@@ -28,7 +28,7 @@ from sbp_rl._keys import (
     camera_key,
 )
 from sbp_rl.geometry import backproject_patches
-from sbp_rl.modules.image_encoders import _stride2_convs, _to_float_nchw
+from sbp_rl.modules.encoders.pixels import stride2_convs, to_float_nchw
 
 __all__ = ["UpliftedPatchTokens", "make_uplift_module"]
 
@@ -36,7 +36,7 @@ __all__ = ["UpliftedPatchTokens", "make_uplift_module"]
 class UpliftedPatchTokens(nn.Module):
     """One token per cell of a CNN feature map, with the 3D position of the cell's patch.
 
-    The CNN is :class:`~sbp_rl.modules.image_encoders.SmallCNN`'s stack of stride-2 3x3
+    The CNN is :class:`~sbp_rl.modules.encoders.image.SmallCNN`'s stack of stride-2 3x3
     convolutions (each followed by ReLU) without its pooling, so an ``H x W`` image gives a
     ``ceil(H / 2^L) x ceil(W / 2^L)`` grid for ``L = len(channels)``; a linear layer and LayerNorm
     map each cell to ``out_dim``.
@@ -80,7 +80,7 @@ class UpliftedPatchTokens(nn.Module):
         self.out_dim = out_dim
         self.far = far
         self.min_valid_fraction = min_valid_fraction
-        self.convs = nn.Sequential(*_stride2_convs(channels, **factory))
+        self.convs = nn.Sequential(*stride2_convs(channels, **factory))
         self.head = nn.Sequential(
             nn.Linear(channels[-1], out_dim, **factory), nn.LayerNorm(out_dim, **factory)
         )
@@ -109,7 +109,7 @@ class UpliftedPatchTokens(nn.Module):
                 f"UpliftedPatchTokens: rgb {list(rgb.shape)} and depth {list(depth.shape)} must "
                 "share [..., H, W]."
             )
-        x, lead = _to_float_nchw(rgb, self.head[0].weight.dtype)
+        x, lead = to_float_nchw(rgb, self.head[0].weight.dtype)
         fmap = self.convs(x)  # [B, C, h, w]
         grid = (int(fmap.shape[-2]), int(fmap.shape[-1]))
         tokens = self.head(fmap.flatten(-2).transpose(-1, -2))  # [B, N, out_dim]

@@ -2,12 +2,12 @@
 
 An aggregator maps ``(coords [..., M, 3], features [..., M, C], mask [..., M])`` to a
 :class:`PointSet` of (possibly fewer) points with new features; an
-:class:`~sbp_rl.modules.attention_pool.AttentionPool` then pools that set into one token.
+:class:`~sbp_rl.modules.points.attention_pool.AttentionPool` then pools that set into one token.
 Padded points (``mask == False``) never influence any valid output: their inputs are zeroed on
 entry, they are never sampled nor used as neighbours, and their outputs are zeroed.
 
-:class:`PointNetAggregator` lives here; :class:`~sbp_rl.modules.point_transformer.PointTransformerAggregator`
-in :mod:`sbp_rl.modules.point_transformer`.
+:class:`PointNetAggregator` lives here; :class:`~sbp_rl.modules.points.point_transformer.PointTransformerAggregator`
+in :mod:`sbp_rl.modules.points.point_transformer`.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from sbp_rl.modules.encoding import SinusoidalEncoding
-from sbp_rl.modules.low_rank import LowRankFeatures
+from sbp_rl.modules.points.encoding import SinusoidalEncoding
+from sbp_rl.modules.points.low_rank import LowRankFeatures
 
-__all__ = ["PointNetAggregator", "PointSet", "check_point_set"]
+__all__ = ["PointNetAggregator", "PointSet", "check_point_set", "zero_padding"]
 
 
 class PointSet(NamedTuple):
@@ -71,7 +71,7 @@ def check_point_set(
         )
 
 
-def _sanitize(
+def zero_padding(
     coords: torch.Tensor, features: torch.Tensor, mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero the coordinates and features of padded points (they may hold anything, even NaN)."""
@@ -84,9 +84,9 @@ class PointNetAggregator(nn.Module):
     """A shared per-point MLP over ``concat(encoding(coords), features)``, masked.
 
     Each point is processed independently (PointNet, Qi et al. 2017, without its global max:
-    the pooling is left to :class:`~sbp_rl.modules.attention_pool.AttentionPool`). The output
+    the pooling is left to :class:`~sbp_rl.modules.points.attention_pool.AttentionPool`). The output
     set has the input's points; padded points get zero features. Features may come as
-    :class:`~sbp_rl.modules.low_rank.LowRankFeatures` (a bank of static maps' decoded vertices):
+    :class:`~sbp_rl.modules.points.low_rank.LowRankFeatures` (a bank of static maps' decoded vertices):
     the first layer then folds into their basis, and costs ``r`` instead of ``feature_dim`` per
     point and unit.
 
@@ -145,7 +145,7 @@ class PointNetAggregator(nn.Module):
         return self.out_dim
 
     accepts_low_rank = True
-    """:meth:`forward` takes :class:`~sbp_rl.modules.low_rank.LowRankFeatures` as they are."""
+    """:meth:`forward` takes :class:`~sbp_rl.modules.points.low_rank.LowRankFeatures` as they are."""
 
     def forward(
         self, coords: torch.Tensor, features: torch.Tensor | LowRankFeatures, mask: torch.Tensor
@@ -163,13 +163,13 @@ class PointNetAggregator(nn.Module):
         """
         check_point_set(coords, features, mask, self.feature_dim, type(self).__name__)
         if isinstance(features, LowRankFeatures):
-            coords, coeff = _sanitize(coords, features.coeff, mask)
+            coords, coeff = zero_padding(coords, features.coeff, mask)
             first = self.mlp[0]
             w_enc, w_feat = first.weight.split([self.encoding.out_dim, self.feature_dim], dim=-1)
             hidden = nn.functional.linear(self.encoding(coords), w_enc, first.bias)
             hidden = hidden + LowRankFeatures(coeff, features.basis, features.mean).linear(w_feat)
             out = self.mlp[1:](hidden)
         else:
-            coords, features = _sanitize(coords, features, mask)
+            coords, features = zero_padding(coords, features, mask)
             out = self.mlp(torch.cat([self.encoding(coords), features], dim=-1))
         return PointSet(coords, out.masked_fill(~mask.unsqueeze(-1), 0.0), mask)

@@ -7,7 +7,7 @@ from collections.abc import Callable, Iterable, Sequence
 import torch
 from torch import Tensor
 
-from sbp_rl.modules.hash_grid import empty_table
+from sbp_rl.modules.latent_map.huge_pages import empty_table
 
 __all__ = ["RowSparseAdam"]
 
@@ -16,7 +16,7 @@ class RowSparseAdam(torch.optim.Optimizer):
     """Adam that updates only the rows present in each step's gradient (lazy Adam).
 
     A parameter of shape ``[*rows, c]`` (at least 2-D, contiguous) is a set of rows of size ``c``;
-    for a :class:`~sbp_rl.modules.hash_grid.HashGridMap` table ``[num_maps, R, c]`` a row is one
+    for a :class:`~sbp_rl.modules.latent_map.hash_grid.HashGridMap` table ``[num_maps, R, c]`` a row is one
     ``(map, row)`` pair. A sparse COO gradient with ``sparse_dim = dim - 1`` (what the grid's
     backward produces) touches the rows it lists; a dense gradient touches every row. A step costs
     in proportion to the rows touched, not to the size of the table.
@@ -152,7 +152,7 @@ class RowSparseAdam(torch.optim.Optimizer):
 
         Equal to ``num_steps`` rounds of ``loss.backward(); step()`` when each round's gradient
         touches exactly ``rows`` (e.g. the same points every round: :meth:`HashGridMap.plan
-        <sbp_rl.modules.hash_grid.HashGridMap.plan>`), but the rows, their moments and step counts
+        <sbp_rl.modules.latent_map.hash_grid.HashGridMap.plan>`), but the rows, their moments and step counts
         are gathered once, stepped as small dense tensors and written back once, so a step costs
         the loss and a few ops on ``[R, c]``, not a sparse gradient of the whole table.
 
@@ -162,7 +162,7 @@ class RowSparseAdam(torch.optim.Optimizer):
             loss_fn (Callable): maps the gathered rows ``[R, c]`` (a leaf that requires grad) to a
                 scalar loss; with ``returns_grad``, maps the rows (no grad) to the loss and its
                 gradient ``[R, c]`` computed by hand (e.g. with
-                :meth:`~sbp_rl.modules.decoder.LatentDecoder.cosine_objective`).
+                :meth:`~sbp_rl.modules.latent_map.decoder.LatentDecoder.cosine_objective`).
             num_steps (int): optimiser steps.
 
         Keyword Args:

@@ -17,52 +17,13 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from sbp_rl._keys import IMAGE_FEATURES, RGB, camera_key
-from sbp_rl.modules._vision_import import import_module
+from sbp_rl.modules.encoders._vision_import import import_module
+from sbp_rl.modules.encoders.pixels import stride2_convs, to_float_nchw
 
 __all__ = ["DINOv2ImageEncoder", "SmallCNN", "make_image_encoder_module"]
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def _to_unit_float(colours: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """uint8 colours to ``dtype`` in ``[0, 1]``; floating-point ones are taken as already there."""
-    if colours.dtype == torch.uint8:
-        return colours.to(dtype) / 255.0
-    if colours.is_floating_point():
-        return colours.to(dtype)
-    raise ValueError(f"images must be uint8 or floating point, got {colours.dtype}.")
-
-
-def _to_float_nchw(images: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Size]:
-    """``[..., H, W, 3]`` (uint8 or float in [0, 1]) to float ``[N, 3, H, W]`` and the leading shape."""
-    if images.ndim < 3 or images.shape[-1] != 3:
-        raise ValueError(f"images must have shape [..., H, W, 3], got {list(images.shape)}.")
-    lead = images.shape[:-3]
-    x = images.reshape(-1, *images.shape[-3:]).permute(0, 3, 1, 2)
-    return _to_unit_float(x, dtype), lead
-
-
-def _stride2_convs(
-    channels: Sequence[int],
-    *,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype | None = None,
-) -> list[nn.Module]:
-    """3x3 stride-2 convolutions from RGB to ``channels[i]`` channels, each followed by ReLU.
-
-    Each halves the image side, rounding up: an ``H x W`` image gives
-    ``ceil(H / 2^L) x ceil(W / 2^L)`` cells after ``L = len(channels)`` layers.
-    """
-    if not channels:
-        raise ValueError("channels must name at least one convolution.")
-    layers: list[nn.Module] = []
-    width = 3
-    for ch in channels:
-        layers += [nn.Conv2d(width, ch, 3, stride=2, padding=1, device=device, dtype=dtype)]
-        layers.append(nn.ReLU())
-        width = ch
-    return layers
 
 
 class SmallCNN(nn.Module):
@@ -99,7 +60,7 @@ class SmallCNN(nn.Module):
         super().__init__()
         factory = {"device": device, "dtype": dtype}
         self.out_dim = out_dim
-        layers = _stride2_convs(channels, **factory)
+        layers = stride2_convs(channels, **factory)
         layers += [nn.AdaptiveAvgPool2d(pool_size), nn.Flatten()]
         self.convs = nn.Sequential(*layers)
         self.head = nn.Sequential(
@@ -113,7 +74,7 @@ class SmallCNN(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Encode ``[..., H, W, 3]`` images into ``[..., out_dim]`` features."""
-        x, lead = _to_float_nchw(images, self.head[0].weight.dtype)
+        x, lead = to_float_nchw(images, self.head[0].weight.dtype)
         return self.head(self.convs(x)).reshape(*lead, self.out_dim)
 
 
@@ -259,7 +220,7 @@ class DINOv2ImageEncoder(nn.Module):
     @torch.no_grad()
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Encode ``[..., H, W, 3]`` images into ``[..., out_dim]`` frozen features."""
-        x, lead = _to_float_nchw(images, self.mean.dtype)
+        x, lead = to_float_nchw(images, self.mean.dtype)
         if x.shape[-2:] != (self.image_size, self.image_size):
             x = F.interpolate(x, size=(self.image_size,) * 2, mode="bilinear", align_corners=False)
         x = (x - self.mean) / self.std

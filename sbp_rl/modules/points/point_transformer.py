@@ -17,8 +17,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from sbp_rl.modules.aggregators import PointSet, _sanitize, check_point_set
-from sbp_rl.modules.encoding import SinusoidalEncoding
+from sbp_rl.modules.points.encoding import SinusoidalEncoding
+from sbp_rl.modules.points.pointnet import PointSet, check_point_set, zero_padding
 
 __all__ = [
     "PointTransformerAggregator",
@@ -450,7 +450,7 @@ class PointTransformerAggregator(nn.Module):
         coords = coords.reshape(-1, *coords.shape[-2:])
         features = features.reshape(-1, *features.shape[-2:])
         mask = mask.reshape(-1, mask.shape[-1])
-        coords, features = _sanitize(coords, features, mask)
+        coords, features = zero_padding(coords, features, mask)
         x = self.embed(torch.cat([self.encoding(coords), features], dim=-1))
         x = x.masked_fill(~mask.unsqueeze(-1), 0.0)
         for down, blocks in zip(self.downs, self.stages, strict=True):

@@ -184,7 +184,7 @@ def make_ppo_actor_critic(
 
     Args:
         encoder (TensorDictModuleBase): e.g. a ``TensorDictSequential`` of the map-token,
-            image-encoder, task-embedding modules and the :class:`~sbp_rl.modules.fusion.GatedMapFusion`.
+            image-encoder, task-embedding modules and the :class:`~sbp_rl.modules.policy.fusion.GatedMapFusion`.
         embedding_dim (int): size of the embedding the encoder writes.
         action_spec (TensorSpec): the env's ``action_spec_unbatched``.
 

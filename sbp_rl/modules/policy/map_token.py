@@ -12,11 +12,11 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from sbp_rl._keys import MAP_COORDS, MAP_LATENT, MAP_MASK, MAP_TOKEN
-from sbp_rl.modules.aggregators import PointSet
-from sbp_rl.modules.attention_pool import AttentionPool
-from sbp_rl.modules.hash_grid import GridConfig
-from sbp_rl.modules.lattice_readout import LatticeReadout, table_slab_points
-from sbp_rl.modules.low_rank import LowRankFeatures
+from sbp_rl.modules.latent_map.grid_config import GridConfig
+from sbp_rl.modules.latent_map.lattice_readout import LatticeReadout, table_slab_points
+from sbp_rl.modules.points.attention_pool import AttentionPool
+from sbp_rl.modules.points.low_rank import LowRankFeatures
+from sbp_rl.modules.points.pointnet import PointSet
 
 __all__ = ["MapTokenEncoder", "make_map_token_encoder", "make_map_token_module"]
 
@@ -34,11 +34,11 @@ class MapTokenEncoder(nn.Module):
 
     Args:
         decoder (nn.Module): any module mapping ``[..., d]`` latents to ``[..., k]`` embeddings
-            (e.g. :class:`sbp_rl.modules.decoder.LatentDecoder`); frozen in place.
+            (e.g. :class:`sbp_rl.modules.latent_map.decoder.LatentDecoder`); frozen in place.
         aggregator (nn.Module): a point aggregator taking ``(coords, features [..., M, k], mask)``
-            and returning a :class:`~sbp_rl.modules.aggregators.PointSet`
-            (:class:`~sbp_rl.modules.aggregators.PointNetAggregator`,
-            :class:`~sbp_rl.modules.point_transformer.PointTransformerAggregator`).
+            and returning a :class:`~sbp_rl.modules.points.pointnet.PointSet`
+            (:class:`~sbp_rl.modules.points.pointnet.PointNetAggregator`,
+            :class:`~sbp_rl.modules.points.point_transformer.PointTransformerAggregator`).
         pool (AttentionPool): pools the aggregated set into the token.
 
     Keyword Args:
@@ -73,7 +73,7 @@ class MapTokenEncoder(nn.Module):
 
     Examples:
         >>> import torch
-        >>> from sbp_rl.modules.aggregators import PointNetAggregator
+        >>> from sbp_rl.modules.points.pointnet import PointNetAggregator
         >>> enc = MapTokenEncoder(
         ...     torch.nn.Linear(4, 8), PointNetAggregator(8, out_dim=16), AttentionPool(16, out_dim=12)
         ... )
@@ -187,7 +187,7 @@ class MapTokenEncoder(nn.Module):
     ) -> torch.Tensor:
         """The token from already decoded vertex embeddings ``features [..., M, k]`` (the frozen
         decoder's output, e.g. kept by a bank of static maps, which may hold them as
-        :class:`~sbp_rl.modules.low_rank.LowRankFeatures`), and the semantic heads' centroids
+        :class:`~sbp_rl.modules.points.low_rank.LowRankFeatures`), and the semantic heads' centroids
         ``[..., 3 * C]`` (:meth:`semantic_centroids`) when they are known (they are computed
         from ``features`` otherwise, which a ``lattice`` reading the latents cannot)."""
         low_rank = isinstance(features, LowRankFeatures)
@@ -374,7 +374,7 @@ def make_map_token_module(
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from sbp_rl.modules.aggregators import PointNetAggregator
+        >>> from sbp_rl.modules.points.pointnet import PointNetAggregator
         >>> enc = MapTokenEncoder(torch.nn.Linear(4, 8), PointNetAggregator(8, 16), AttentionPool(16))
         >>> module = make_map_token_module(enc)
         >>> td = TensorDict(
@@ -404,7 +404,7 @@ def make_map_token_encoder(
             ``"point_transformer"``), ``num_heads`` (attention-pool heads), optionally
             ``normalize``, ``centroids`` (heads), ``centroid_scale``, ``learn_queries``,
             ``coord_center``, ``coord_scale`` and ``centroid_lattice`` (``spacing`` and
-            ``heights`` of a :func:`~sbp_rl.modules.lattice_readout.table_slab_points` slab
+            ``heights`` of a :func:`~sbp_rl.modules.latent_map.lattice_readout.table_slab_points` slab
             where the heads read the map; needs ``grid``) (see
             :class:`MapTokenEncoder`; ``dim`` counts the centroids' coordinates), and the chosen
             aggregator's group: ``pointnet`` (``hidden_dims``, ``out_dim``) or ``point_transformer``
@@ -416,15 +416,15 @@ def make_map_token_encoder(
             ``None``.
 
     Examples:
-        >>> from sbp_rl.modules.decoder import LatentDecoder
+        >>> from sbp_rl.modules.latent_map.decoder import LatentDecoder
         >>> token = {"dim": 8, "aggregator": "pointnet", "num_heads": 2,
         ...          "pointnet": {"hidden_dims": [16], "out_dim": 16}}
         >>> enc = make_map_token_encoder(LatentDecoder(4, 12, 16, 2), token)
         >>> enc(torch.randn(3, 20, 4), torch.randn(3, 20, 3), torch.ones(3, 20, dtype=torch.bool)).shape
         torch.Size([3, 8])
     """
-    from sbp_rl.modules.aggregators import PointNetAggregator
-    from sbp_rl.modules.point_transformer import PointTransformerAggregator
+    from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
+    from sbp_rl.modules.points.pointnet import PointNetAggregator
 
     k = decoder.out_dim
     if token["aggregator"] == "pointnet":

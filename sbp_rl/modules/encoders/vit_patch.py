@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sbp_rl.modules._vision_import import import_module
-from sbp_rl.modules.patch_encoders import PatchEncoder
+from sbp_rl.modules.encoders._vision_import import import_module
+from sbp_rl.modules.encoders.patch import PatchEncoder
 
 __all__ = ["DINOv2PatchEncoder", "EVACLIPPatchEncoder"]
 

@@ -10,368 +10,28 @@ are combined from per-axis terms into ``[P * L, 8]`` int32 (never ``(N, 8, 3)`` 
 coordinates); the weighted gather is one ``F.embedding_bag(mode="sum")`` over all levels and
 maps; the backward sorts the touched row ids once and reduces each row's contributions with a
 second ``embedding_bag``, so the gradient is row-sparse (unique rows + summed row gradients) and
-never a dense tensor the size of the table.
+never a dense tensor the size of the table (the kernels: :mod:`sbp_rl.modules.latent_map.trilinear`).
 """
 
 from __future__ import annotations
 
-import ctypes
-import logging
 import math
-import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.autograd.function import once_differentiable
 
-__all__ = ["GridConfig", "HashGridMap", "RowPlan", "SparseMap", "empty_table"]
+from sbp_rl.modules.latent_map.grid_config import HASH_PRIMES, GridConfig, floats3
+from sbp_rl.modules.latent_map.huge_pages import empty_table
+from sbp_rl.modules.latent_map.sparse_map import SparseMap
+from sbp_rl.modules.latent_map.trilinear import RowPlan, TrilinearGather, corner_table
 
-_log = logging.getLogger(__name__)
+__all__ = ["HashGridMap", "MapIds"]
 
-# Instant-NGP's spatial-hash primes (Mueller et al. 2022, eq. 4): h(x) = (XOR_i x_i * pi_i) mod T.
-HASH_PRIMES = (1, 2654435761, 805459861)
 _INT32_MAX = 2**31 - 1
-# Below this many bags, corner tables are built with 3 broadcast ops instead of 12 contiguous ones.
-_FEW_BAGS = 512
-_FLOAT_TOL = 1e-9
 
 MapIds = Tensor | Sequence[int] | int | None
-
-
-_MADV_HUGEPAGE = 14  # Linux
-_HUGE_PAGE = 2**21
-_HUGE_PAGE_MIN_BYTES = 2**25
-
-
-def empty_table(
-    *shape: int, dtype: torch.dtype, device: torch.device | str | None = None
-) -> Tensor:
-    """An uninitialised tensor; on Linux CPU, large ones are backed by transparent huge pages.
-
-    Rows of a hashed table are read and written at random, so with 4 KiB pages nearly every row
-    access misses the TLB; asking for 2 MiB pages (``madvise(MADV_HUGEPAGE)``, before the memory
-    is first touched) made the forward of a 1 GiB table ~3x faster on a 2-core VM. Tensors under
-    32 MiB, other devices and other systems get a plain ``torch.empty``; the advice is a hint and
-    failures are ignored.
-
-    Examples:
-        >>> empty_table(4, 3, dtype=torch.float32).shape
-        torch.Size([4, 3])
-    """
-    out = torch.empty(shape, dtype=dtype, device=device)
-    nbytes = out.numel() * out.element_size()
-    if (
-        out.device.type == "cpu"
-        and sys.platform.startswith("linux")
-        and nbytes >= _HUGE_PAGE_MIN_BYTES
-    ):
-        start = -(-out.data_ptr() // _HUGE_PAGE) * _HUGE_PAGE  # whole huge pages inside `out`
-        end = (out.data_ptr() + nbytes) // _HUGE_PAGE * _HUGE_PAGE
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            if end > start and libc.madvise(
-                ctypes.c_void_p(start), ctypes.c_size_t(end - start), _MADV_HUGEPAGE
-            ):
-                _log.debug("madvise(MADV_HUGEPAGE) failed, errno %d", ctypes.get_errno())
-        except (OSError, AttributeError) as err:  # no libc / no madvise
-            _log.debug("no transparent huge pages: %s", err)
-    return out
-
-
-def _floats3(name: str, value: Sequence[float]) -> tuple[float, float, float]:
-    vals = tuple(float(v) for v in value)
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{name} must be 3 finite numbers (x, y, z), got {value!r}.")
-    return vals  # type: ignore[return-value]
-
-
-def _same(a: Any, b: Any) -> bool:
-    if isinstance(a, float | int) and isinstance(b, float | int) and not isinstance(a, bool):
-        return math.isclose(float(a), float(b), rel_tol=_FLOAT_TOL, abs_tol=_FLOAT_TOL)
-    if isinstance(a, tuple | list) and isinstance(b, tuple | list):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-    return a == b
-
-
-@dataclass(frozen=True)
-class GridConfig:
-    """The geometry and storage layout of a :class:`HashGridMap` (everything but ``num_maps``).
-
-    Two grids with equal configs have the same rows, vertices and features, so a map exported
-    from one can be loaded into the other.
-
-    Args:
-        bounds_min (tuple[float, float, float]): lower corner of the box, in metres.
-        bounds_max (tuple[float, float, float]): upper corner of the box, in metres.
-        resolutions (tuple[float, ...]): voxel size of each level, coarse to fine, in metres.
-        features_per_level (int): feature size ``c`` of every level.
-        hashed (bool): rows are a spatial hash of the vertex coordinates.
-        table_size (int, optional): rows per level when ``hashed``; ``None`` for dense grids.
-
-    Examples:
-        >>> cfg = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)
-        >>> cfg.differences(GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (0.24, 0.12), 32, False, None))
-        {'bounds_max': ((1.0, 1.0, 1.0), (1.0, 1.0, 2.0))}
-    """
-
-    bounds_min: tuple[float, float, float]
-    bounds_max: tuple[float, float, float]
-    resolutions: tuple[float, ...]
-    features_per_level: int
-    hashed: bool
-    table_size: int | None
-
-    def __post_init__(self) -> None:
-        """Refuse a geometry no grid can have, naming the field (every grid, map file and
-        recipe config goes through here)."""
-        lo, hi, res = self.bounds_min, self.bounds_max, self.resolutions
-        if not all(math.isfinite(v) for v in (*lo, *hi)):
-            raise ValueError(f"bounds must be finite, got {lo} and {hi}")
-        if not all(h > low for low, h in zip(lo, hi, strict=True)):
-            raise ValueError(f"bounds_max {hi} must exceed bounds_min {lo} on every axis")
-        if not res or not all(math.isfinite(r) and r > 0 for r in res):
-            raise ValueError(f"resolutions must be positive numbers, got {res}")
-        if any(b >= a for a, b in zip(res, res[1:], strict=False)):
-            raise ValueError(f"resolutions must be strictly decreasing (coarse to fine), got {res}")
-        if isinstance(self.features_per_level, bool) or int(self.features_per_level) < 1:
-            raise ValueError(f"features_per_level must be >= 1, got {self.features_per_level}")
-        t = self.table_size
-        if self.hashed and (t is None or t < 1 or t & (t - 1)):
-            raise ValueError(f"table_size must be a power of two when hashed, got {t}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain Python values (lists, floats, ints, bools), e.g. for a file or a log."""
-        return {
-            "bounds_min": list(self.bounds_min),
-            "bounds_max": list(self.bounds_max),
-            "resolutions": list(self.resolutions),
-            "features_per_level": self.features_per_level,
-            "hashed": self.hashed,
-            "table_size": self.table_size,
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> GridConfig:
-        """Inverse of :meth:`to_dict`."""
-        return cls(
-            bounds_min=_floats3("bounds_min", data["bounds_min"]),
-            bounds_max=_floats3("bounds_max", data["bounds_max"]),
-            resolutions=tuple(float(r) for r in data["resolutions"]),
-            features_per_level=int(data["features_per_level"]),
-            hashed=bool(data["hashed"]),
-            table_size=None if data["table_size"] is None else int(data["table_size"]),
-        )
-
-    @property
-    def cells(self) -> tuple[tuple[int, int, int], ...]:
-        """Voxels per axis and level: ``ceil(extent / res)`` (tolerant to float noise)."""
-        extent = [h - lo for lo, h in zip(self.bounds_min, self.bounds_max, strict=True)]
-        return tuple(
-            tuple(max(1, math.ceil(e / r - 1e-6)) for e in extent)  # type: ignore[misc]
-            for r in self.resolutions
-        )
-
-    @property
-    def lattice_shapes(self) -> tuple[tuple[int, int, int], ...]:
-        """Vertices per axis and level (voxels + 1)."""
-        return tuple(tuple(n + 1 for n in c) for c in self.cells)  # type: ignore[misc]
-
-    @property
-    def vertices_per_level(self) -> tuple[int, ...]:
-        """Lattice vertices per level."""
-        return tuple(math.prod(s) for s in self.lattice_shapes)
-
-    @property
-    def rows_per_level(self) -> tuple[int, ...]:
-        """Table rows per level: ``table_size`` when hashed, else one per lattice vertex."""
-        if self.hashed:
-            return (int(self.table_size),) * len(self.resolutions)  # type: ignore[arg-type]
-        return self.vertices_per_level
-
-    def differences(self, other: GridConfig) -> dict[str, tuple[Any, Any]]:
-        """Fields that differ, as ``{name: (self's value, other's value)}`` (floats to 1e-9)."""
-        out = {}
-        for name in self.__dataclass_fields__:
-            a, b = getattr(self, name), getattr(other, name)
-            if not _same(a, b):
-                out[name] = (a, b)
-        return out
-
-
-@dataclass(frozen=True)
-class SparseMap:
-    """The observed part of one map: per-level row ids and row values, plus observed vertices.
-
-    A compact, device-movable snapshot that :meth:`HashGridMap.reset_maps` writes into a map slot
-    (rows not listed get a fresh initialisation). Keep it in memory (``.to(device, dtype)`` once)
-    to apply the same prior at every episode reset.
-
-    Args:
-        config (GridConfig): the grid the rows belong to.
-        rows (tuple[Tensor, ...]): per level, int64 ``[n_l]`` sorted unique row ids inside that
-            level's table (lattice vertex ids for dense grids, hash buckets for hashed grids).
-        values (tuple[Tensor, ...]): per level, ``[n_l, c]`` row values.
-        observed (tuple[Tensor, ...]): per level, int64 ``[m_l]`` sorted unique ids of the observed
-            lattice vertices (dense lattice order, see :meth:`HashGridMap.vertex_coords`).
-        encoder_name (str, optional): which patch encoder the latents encode. Defaults to ``None``.
-        embed_dim (int, optional): that encoder's embedding size. Defaults to ``None``.
-        decoder_fingerprint (str, optional): :meth:`LatentDecoder.fingerprint` of the decoder
-            the map was fitted with. Defaults to ``None``.
-
-    Examples:
-        >>> import torch
-        >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), resolutions=(0.5,), features_per_level=2)
-        >>> grid.mark_observed(torch.tensor([[0.1, 0.1, 0.1]]))
-        >>> sparse = grid.export_sparse(0)
-        >>> sparse.rows[0].tolist(), sparse.num_rows
-        ([0, 1, 3, 4, 9, 10, 12, 13], 8)
-    """
-
-    config: GridConfig
-    rows: tuple[Tensor, ...]
-    values: tuple[Tensor, ...]
-    observed: tuple[Tensor, ...]
-    encoder_name: str | None = None
-    embed_dim: int | None = None
-    decoder_fingerprint: str | None = field(default=None)
-
-    @property
-    def num_rows(self) -> int:
-        """Total number of stored rows over all levels."""
-        return sum(int(r.numel()) for r in self.rows)
-
-    def to(
-        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
-    ) -> SparseMap:
-        """A copy with tensors on ``device`` and values in ``dtype`` (ids stay int64)."""
-        return SparseMap(
-            config=self.config,
-            rows=tuple(r.to(device=device) for r in self.rows),
-            values=tuple(v.to(device=device, dtype=dtype) for v in self.values),
-            observed=tuple(o.to(device=device) for o in self.observed),
-            encoder_name=self.encoder_name,
-            embed_dim=self.embed_dim,
-            decoder_fingerprint=self.decoder_fingerprint,
-        )
-
-
-def _row_sparse_grad(
-    ids: Tensor, weights: Tensor, valid: Tensor, grad_bags: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Unique rows and summed row gradients of ``sum_j weights[b, j] * table[ids[b, j]]``.
-
-    ``ids``/``weights`` are ``[B, 8]``; ``valid`` ``[P]`` marks the points (``B = P * L`` bags in
-    point-major order) whose bags count; ``grad_bags`` is ``[B, c]``. The ids are sorted once (int32
-    when they fit); each row's contributions are then reduced by an ``embedding_bag`` over the sorted
-    order, which needs no ``[8 B, c]`` temporary.
-    """
-    flat = ids.reshape(-1)
-    n_valid = int(valid.sum())
-    per_point = flat.numel() // valid.numel()
-    if n_valid < valid.numel():
-        keep = valid[:, None].expand(valid.numel(), per_point).reshape(-1)
-        flat = flat.masked_fill(~keep, torch.iinfo(flat.dtype).max)
-    sorted_ids, perm = torch.sort(flat, stable=True)
-    if n_valid < valid.numel():
-        sorted_ids, perm = sorted_ids[: n_valid * per_point], perm[: n_valid * per_point]
-    rows, counts = torch.unique_consecutive(sorted_ids, return_counts=True)
-    offsets = counts.cumsum(0) - counts
-    row_grads = F.embedding_bag(
-        perm >> 3,  # entry index -> bag index (8 entries per bag)
-        grad_bags,
-        offsets,
-        per_sample_weights=weights.reshape(-1).index_select(0, perm),
-        mode="sum",
-    )
-    return rows.long(), row_grads
-
-
-def _corner_table(op: Any, t0: Tensor, t1: Tensor) -> Tensor:
-    """``[P * L, 8]`` corner values ``op(op(x_i, y_j), z_k)`` from per-axis terms ``[3, L, P]``.
-
-    ``t0``/``t1`` hold each axis's term for the lower/upper corner; column ``4 i + 2 j + k`` is
-    corner ``(i, j, k)``; rows are point-major bags ``p * L + l``.
-    """
-    num_levels, num_points = t0.shape[1:]
-    out = torch.empty(num_points, num_levels, 8, dtype=t0.dtype, device=t0.device)
-    if num_points * num_levels <= _FEW_BAGS:  # per-op overhead dominates: 3 broadcast ops
-        t = torch.stack((t0, t1), -1)  # [3, L, P, 2]
-        xy = op(t[0, ..., :, None], t[1, ..., None, :])  # [L, P, 2, 2]
-        view5 = out.view(num_points, num_levels, 2, 2, 2).permute(1, 0, 2, 3, 4)
-        op(xy[..., None], t[2, ..., None, None, :], out=view5)
-        return out.view(num_points * num_levels, 8)
-    view = out.permute(1, 0, 2)  # [L, P, 8], written through with contiguous [L, P] inputs
-    axes = [(t0[a], t1[a]) for a in range(3)]
-    for i in range(2):
-        for j in range(2):
-            xy = op(axes[0][i], axes[1][j])
-            for k in range(2):
-                op(xy, axes[2][k], out=view[:, :, 4 * i + 2 * j + k])
-    return out.view(num_points * num_levels, 8)
-
-
-class RowPlan(NamedTuple):
-    """What a fixed set of points reads from a :class:`HashGridMap`: for many steps on the same points.
-
-    Built once by :meth:`HashGridMap.plan`; :meth:`HashGridMap.interpolate` then reads the points'
-    features from the gathered rows alone (``table.view(-1, c)[rows]``), with no locating, hashing
-    or sorting per step.
-
-    Attributes:
-        rows (Tensor): ``[R]`` int64, the distinct flat rows (into ``table.view(-1, c)``) that the
-            valid points' corners read, ascending: the rows a gradient step on these points touches.
-        local_ids (Tensor): ``[B, 8]`` indices into ``rows`` of each bag's corners (``B = K * N * L``
-            bags, point-major); invalid points read row 0 with weight 0.
-        weights (Tensor): ``[B, 8]`` trilinear weights, zero for invalid points.
-        valid (Tensor): ``[K, N]`` bool, the points in bounds and finite.
-    """
-
-    rows: Tensor
-    local_ids: Tensor
-    weights: Tensor
-    valid: Tensor
-
-
-class _TrilinearGather(torch.autograd.Function):
-    """``out[b] = sum_j w[b, j] * table[ids[b, j]]`` with a row-sparse (or dense) table gradient."""
-
-    @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: Any, table: Tensor, ids: Tensor, weights: Tensor, valid: Tensor, sparse: bool
-    ) -> Tensor:
-        c = table.shape[-1]
-        # detach(): with a weight that requires grad, ATen runs the slower training kernel.
-        out = F.embedding_bag(
-            ids, table.detach().view(-1, c), per_sample_weights=weights, mode="sum"
-        )
-        ctx.save_for_backward(ids, weights, valid)
-        ctx.table_shape = table.shape
-        ctx.sparse = sparse
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, None, None, None, None]:
-        if not ctx.needs_input_grad[0]:
-            return None, None, None, None, None
-        ids, weights, valid = ctx.saved_tensors
-        shape = ctx.table_shape
-        c = shape[-1]
-        rows, row_grads = _row_sparse_grad(ids, weights, valid, grad_out.reshape(-1, c))
-        if ctx.sparse:
-            per_map = shape[1]
-            index = torch.stack((rows // per_map, rows % per_map))
-            grad = torch.sparse_coo_tensor(
-                index, row_grads, shape, is_coalesced=True, check_invariants=False
-            )
-        else:
-            grad = row_grads.new_zeros(shape)
-            grad.view(-1, c).index_copy_(0, rows, row_grads)
-        return grad, None, None, None, None
 
 
 class HashGridMap(nn.Module):
@@ -395,7 +55,7 @@ class HashGridMap(nn.Module):
 
     Gradients reach the table only (not the points). By default they are row-sparse
     ``torch.sparse_coo`` tensors (rows touched by valid points only), meant for
-    :class:`~sbp_rl.modules.row_adam.RowSparseAdam`; ``sparse_grad=False`` gives dense gradients
+    :class:`~sbp_rl.modules.latent_map.row_adam.RowSparseAdam`; ``sparse_grad=False`` gives dense gradients
     for any optimiser (a dense gradient of a ``2**21``-row table is ~0.5 GB per step).
 
     The observed-vertex masks (:meth:`observed_mask`) are only updated on request: call
@@ -462,7 +122,7 @@ class HashGridMap(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        lo, hi = _floats3("bounds_min", bounds_min), _floats3("bounds_max", bounds_max)
+        lo, hi = floats3("bounds_min", bounds_min), floats3("bounds_max", bounds_max)
         res = tuple(float(r) for r in resolutions)
         table_size = int(table_size)
         GridConfig(lo, hi, res, int(features_per_level), bool(hashed), table_size)  # checks
@@ -623,7 +283,7 @@ class HashGridMap(nn.Module):
             weights = self._corner_weights(frac, valid)
             if observe:
                 self._mark(valid, base, maps, ids if not self.hashed else None)
-        out = _TrilinearGather.apply(self.table, ids, weights, valid, self.sparse_grad)
+        out = TrilinearGather.apply(self.table, ids, weights, valid, self.sparse_grad)
         shape = pts.shape[1:2] if squeeze else pts.shape[:2]  # views: no select in the graph
         return out.view(*shape, self.get_out_dim()), valid.view(shape)
 
@@ -667,7 +327,7 @@ class HashGridMap(nn.Module):
 
         Differentiable in ``rows`` (a dense ``[R, c]`` gradient): the inner loop of fitting many
         steps on the same points (:meth:`RowSparseAdam.fit_rows
-        <sbp_rl.modules.row_adam.RowSparseAdam.fit_rows>`). Invalid points read zeros.
+        <sbp_rl.modules.latent_map.row_adam.RowSparseAdam.fit_rows>`). Invalid points read zeros.
 
         Args:
             rows (Tensor): ``[R, c]``, e.g. ``table.view(-1, c)[plan.rows]``.
@@ -771,7 +431,7 @@ class HashGridMap(nn.Module):
         maps = list(range(self.num_maps)) if map_ids is None else self._map_list(map_ids)
         ids, weights, inside = self._vertex_bags(level)
         offsets = torch.tensor(maps, device=ids.device, dtype=ids.dtype) * self.level_offsets[-1]
-        out = _TrilinearGather.apply(
+        out = TrilinearGather.apply(
             self.table,
             (ids + offsets[:, None, None]).view(-1, 8),
             weights.expand(len(maps), -1, -1).reshape(-1, 8),
@@ -810,7 +470,7 @@ class HashGridMap(nn.Module):
         The rows get a fresh initialisation (zeros, or uniform in ``[-init_scale, init_scale]``),
         then the rows of ``values`` are copied in; the observed masks are cleared, then set from
         ``values``. Gradients and optimiser state are left alone: pair it with
-        :meth:`RowSparseAdam.reset_state(map_ids) <sbp_rl.modules.row_adam.RowSparseAdam.reset_state>`.
+        :meth:`RowSparseAdam.reset_state(map_ids) <sbp_rl.modules.latent_map.row_adam.RowSparseAdam.reset_state>`.
 
         Args:
             map_ids (Tensor | Sequence[int] | int, optional): maps to reset. Defaults to ``None``
@@ -972,7 +632,7 @@ class HashGridMap(nn.Module):
         offset = offset.to(dtype)
         for t in (t0, t1):
             t[off_axis].view(num_levels, k, -1).add_(offset)
-        return _corner_table(op, t0, t1)
+        return corner_table(op, t0, t1)
 
     def _corner_weights(self, frac: Tensor, valid: Tensor) -> Tensor:
         """``[P * L, 8]`` trilinear weights, zero for invalid points."""
@@ -981,7 +641,7 @@ class HashGridMap(nn.Module):
         v = valid.to(frac.dtype)
         w0[0].mul_(v)
         w1[0].mul_(v)
-        return _corner_table(torch.mul, w0, w1)
+        return corner_table(torch.mul, w0, w1)
 
     def _mark(self, valid: Tensor, base: Tensor, maps: Tensor, vertex_ids: Tensor | None) -> None:
         if vertex_ids is None:

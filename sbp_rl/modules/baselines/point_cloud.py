@@ -25,9 +25,9 @@ from sbp_rl._keys import (
     camera_key,
 )
 from sbp_rl.geometry import backproject
-from sbp_rl.modules.aggregators import PointNetAggregator
-from sbp_rl.modules.encoding import SinusoidalEncoding
-from sbp_rl.modules.image_encoders import _to_unit_float
+from sbp_rl.modules.encoders.pixels import to_unit_float
+from sbp_rl.modules.points.encoding import SinusoidalEncoding
+from sbp_rl.modules.points.pointnet import PointNetAggregator
 
 __all__ = ["PointCloudEncoder", "make_point_cloud_module"]
 
@@ -151,7 +151,7 @@ class PointCloudEncoder(nn.Module):
                     f"{list(depth.shape)}, got {None if rgb is None else list(rgb.shape)}."
                 )
             colours = rgb[..., :: self.stride, :: self.stride, :].flatten(-3, -2)
-            features = _to_unit_float(colours, dtype)
+            features = to_unit_float(colours, dtype)
         else:  # position only: the aggregator's feature input is a constant 1
             features = torch.ones(*points.shape[:-1], 1, dtype=dtype, device=points.device)
         per_point = self.points(points, features, valid).features

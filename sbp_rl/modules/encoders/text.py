@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from sbp_rl.modules._vision_import import import_module
+from sbp_rl.modules.encoders._vision_import import import_module
 
 __all__ = ["TextEncoder"]
 

@@ -10,8 +10,10 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from sbp_rl import _keys
-from sbp_rl.modules.hash_grid import GridConfig, HashGridMap, SparseMap
-from sbp_rl.modules.low_rank import LowRankFeatures
+from sbp_rl.modules.latent_map.grid_config import GridConfig
+from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.modules.latent_map.sparse_map import SparseMap
+from sbp_rl.modules.points.low_rank import LowRankFeatures
 
 __all__ = ["MapBankToken"]
 
@@ -43,7 +45,7 @@ class MapBankToken(TensorDictModuleBase):
 
     Args:
         encoder (MapTokenEncoder): the map-token encoder
-            (:class:`~sbp_rl.modules.map_token.MapTokenEncoder`), whose ``decoder`` reads the
+            (:class:`~sbp_rl.modules.policy.map_token.MapTokenEncoder`), whose ``decoder`` reads the
             maps' latents.
 
     Keyword Args:
@@ -53,9 +55,9 @@ class MapBankToken(TensorDictModuleBase):
 
     Examples:
         >>> from tensordict import TensorDict
-        >>> from sbp_rl.modules.aggregators import PointNetAggregator
-        >>> from sbp_rl.modules.attention_pool import AttentionPool
-        >>> from sbp_rl.modules.map_token import MapTokenEncoder
+        >>> from sbp_rl.modules.points.pointnet import PointNetAggregator
+        >>> from sbp_rl.modules.points.attention_pool import AttentionPool
+        >>> from sbp_rl.modules.policy.map_token import MapTokenEncoder
         >>> _ = torch.manual_seed(0)
         >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), (0.25,), 4, num_maps=2, init_scale=0.1)
         >>> grid.mark_observed(torch.rand(2, 10, 3))
@@ -196,7 +198,7 @@ class MapBankToken(TensorDictModuleBase):
     def raw_centroids(self, name: str | None = None) -> torch.Tensor:
         """``[S, 3 * C]`` the semantic heads' unstandardised centroids of every map of the bank
         ``name`` (the active one by default), in row order: what
-        :meth:`~sbp_rl.modules.map_token.MapTokenEncoder.fit_centroid_norm` fits."""
+        :meth:`~sbp_rl.modules.policy.map_token.MapTokenEncoder.fit_centroid_norm` fits."""
         bank = self._bank() if name is None else self.banks[name + _SUFFIX]
         return bank.raw_centroids(self.encoder)
 
@@ -252,7 +254,7 @@ class _Bank(nn.Module):
 
     def set_features(self, features: torch.Tensor) -> None:
         """Keep the decoded embeddings ``[S, M, k]`` of the vertices, by their coordinates in the
-        smallest basis that holds them (:class:`~sbp_rl.modules.low_rank.LowRankFeatures`: the
+        smallest basis that holds them (:class:`~sbp_rl.modules.points.low_rank.LowRankFeatures`: the
         token's first layer then costs the decoder's hidden width per vertex, not ``k``)."""
         low = LowRankFeatures.fit(features, self.mask)
         self.feature_coeff, self.feature_basis, self.feature_mean = low.coeff, low.basis, low.mean

@@ -1,4 +1,6 @@
-"""ACT-style action chunking (Zhao et al. 2023) over the policy's embedding tokens, and its loss.
+"""ACT-style action chunking (Zhao et al. 2023) over the policy's embedding tokens.
+
+Its loss is :class:`sbp_rl.objectives.ACTLoss`.
 
 Differences from ACT: no CVAE (the style variable ``z`` is dropped, a deterministic policy), and
 the observation tokens are the library's features (image features, proprioception, task
@@ -7,7 +9,7 @@ embedding, map token) rather than ResNet feature maps: each input key becomes on
 through its own linear projection plus a learned token-type embedding. Separate tokens let the
 encoder attend across modalities (rather than reading one concatenated vector), and the map token
 enters without the RL gate. Sequences may carry 3D positions: the encoder then rotates queries
-and keys by 3D RoPE (:mod:`sbp_rl.modules.rope3d`), so attention among positioned tokens depends
+and keys by 3D RoPE (:mod:`sbp_rl.modules.points.rope3d`), so attention among positioned tokens depends
 only on their relative offsets.
 """
 
@@ -15,20 +17,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
 from sbp_rl._keys import IMAGE_FEATURES, MAP_TOKEN, PROPRIO, TASK_EMBEDDING
-from sbp_rl.modules.rope3d import RoPETransformerEncoder
+from sbp_rl.modules.points.rope3d import RoPETransformerEncoder
 
-__all__ = ["ACTLoss", "ACTPolicy", "TemporalEnsemble", "chunk_step_weights"]
+__all__ = ["ACTPolicy", "TemporalEnsemble", "chunk_step_weights"]
 
 
 def chunk_step_weights(
@@ -72,7 +71,7 @@ class ACTPolicy(TensorDictModuleBase):
 
     A sequence may come with a validity mask (``mask_keys``: ``[..., N_i]`` bool, ``False``
     tokens are never attended to) and with 3D positions (``position_keys``: ``[..., N_i, 3]``).
-    With positions the encoder is a :class:`~sbp_rl.modules.rope3d.RoPETransformerEncoder`
+    With positions the encoder is a :class:`~sbp_rl.modules.points.rope3d.RoPETransformerEncoder`
     (the same layers plus 3D RoPE on queries and keys; tokens without positions are not
     rotated), otherwise PyTorch's ``nn.TransformerEncoder``.
 
@@ -318,130 +317,6 @@ class ACTPolicy(TensorDictModuleBase):
         tensordict.set(self.out_keys[0], chunk)
         tensordict.set(self.out_keys[1], chunk[..., 0, :])
         return tensordict
-
-
-class ACTLoss(LossModule):
-    """Exponentially weighted smooth-L1 loss on predicted action chunks, masked beyond episode end.
-
-    ``loss = sum_{b,i} w_i m_bi l_bi / sum_{b,i} w_i m_bi`` with ``w_i = exp(-decay * i)`` over the
-    future steps ``i`` of the chunk, ``l_bi`` the smooth-L1 error averaged over action dimensions,
-    and ``m_bi = not pad_mask[b, i]`` (a batch with every step padded gives ``0``).
-
-    The expert chunk and the actor's prediction share the ``action`` key (as in TorchRL's
-    :class:`~torchrl.objectives.BCLoss`): the actor runs on a shallow copy of the data.
-
-    Args:
-        actor_network (TensorDictModuleBase): writes the predicted chunk ``[..., H, A]`` at the
-            ``action`` key (e.g. :class:`ACTPolicy`).
-
-    Keyword Args:
-        decay (float): ``w`` in ``exp(-w * i)``. Defaults to ``0.3``.
-        beta (float): smooth-L1 threshold. Defaults to ``1.0``.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> policy = ACTPolicy([3], 2, token_keys=["proprio"], chunk_size=4, d_model=16, num_heads=2,
-        ...                    num_encoder_layers=1, num_decoder_layers=1, dim_feedforward=32)
-        >>> loss = ACTLoss(policy, decay=0.3)
-        >>> data = TensorDict({"proprio": torch.randn(5, 3), "action_chunk": torch.randn(5, 4, 2),
-        ...                    "action_is_pad": torch.zeros(5, 4, dtype=torch.bool)}, [5])
-        >>> out = loss(data)
-        >>> out["loss_act"].shape
-        torch.Size([])
-    """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Configurable tensordict keys (change them with :meth:`set_keys`).
-
-        Attributes:
-            action (NestedKey): the expert chunk ``[..., H, A]`` in the data, and where the actor
-                writes its prediction. Defaults to ``"action_chunk"``.
-            pad_mask (NestedKey): ``[..., H]`` bool, ``True`` for padded steps (beyond the
-                episode end). Missing from the data means no padding. Defaults to
-                ``"action_is_pad"``.
-        """
-
-        action: NestedKey = "action_chunk"
-        pad_mask: NestedKey = "action_is_pad"
-
-    tensor_keys: _AcceptedKeys
-    default_keys = _AcceptedKeys
-    out_keys = ["loss_act"]
-
-    actor_network: TensorDictModuleBase
-    actor_network_params: TensorDictParams
-    target_actor_network_params: TensorDictParams
-
-    def __init__(
-        self, actor_network: TensorDictModuleBase, *, decay: float = 0.3, beta: float = 1.0
-    ) -> None:
-        super().__init__()
-        self._in_keys = None
-        self.convert_to_functional(actor_network, "actor_network")
-        self.decay = float(decay)
-        self.beta = float(beta)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            keys = [self.tensor_keys.action, self.tensor_keys.pad_mask, *self.actor_network.in_keys]
-            self._in_keys = list(dict.fromkeys(keys))
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def set_keys(self, **kwargs) -> None:
-        super().set_keys(**kwargs)
-        self._in_keys = None
-
-    def step_weights(
-        self,
-        chunk_size: int,
-        *,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype | None = None,
-    ) -> torch.Tensor:
-        """The weights ``exp(-decay * i)`` of the ``chunk_size`` future steps."""
-        return chunk_step_weights(chunk_size, self.decay, device=device, dtype=dtype)
-
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Compute ``"loss_act"`` on a batch of expert chunks."""
-        tensordict = tensordict.copy()
-        expert = tensordict.get(self.tensor_keys.action)
-        if expert.ndim < 2:
-            raise ValueError(
-                f"ACTLoss: {self.tensor_keys.action!r} must be a chunk [..., H, A], "
-                f"got {list(expert.shape)}."
-            )
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            tensordict = self.actor_network(tensordict)
-        pred = tensordict.get(self.tensor_keys.action)
-        if pred is expert or pred.shape != expert.shape:
-            raise RuntimeError(
-                f"ACTLoss: the actor must write a prediction of shape {list(expert.shape)} at "
-                f"{self.tensor_keys.action!r}; got {'none' if pred is expert else list(pred.shape)}."
-            )
-        per_step = F.smooth_l1_loss(pred, expert, reduction="none", beta=self.beta).mean(-1)
-        weights = self.step_weights(per_step.shape[-1], device=pred.device, dtype=pred.dtype)
-        pad = tensordict.get(self.tensor_keys.pad_mask, default=None)
-        weights = weights.expand_as(per_step)
-        if pad is not None:
-            if pad.shape != per_step.shape:
-                raise ValueError(
-                    f"ACTLoss: {self.tensor_keys.pad_mask!r} must have shape "
-                    f"{list(per_step.shape)}, got {list(pad.shape)}."
-                )
-            weights = weights * (~pad).to(weights.dtype)
-        loss = (weights * per_step).sum() / weights.sum().clamp_min(torch.finfo(weights.dtype).tiny)
-        return TensorDict({"loss_act": loss})
 
 
 class TemporalEnsemble(nn.Module):

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from sbp_rl.modules.hash_grid import GridConfig
+from sbp_rl.modules.latent_map.grid_config import GridConfig
 
 __all__ = ["LatticeReadout", "table_slab_points"]
 
@@ -53,7 +53,7 @@ class LatticeReadout(nn.Module):
             :func:`table_slab_points`).
 
     Examples:
-        >>> from sbp_rl.modules.hash_grid import HashGridMap
+        >>> from sbp_rl.modules.latent_map.hash_grid import HashGridMap
         >>> grid = HashGridMap((0, 0, 0), (1, 1, 1), (0.5, 0.25), 2, init_scale=1.0)
         >>> grid.mark_observed(torch.rand(1, 4000, 3))  # every vertex
         >>> latent, mask = grid.vertex_features(-1, [0])
@@ -90,7 +90,7 @@ class LatticeReadout(nn.Module):
 
     def vertex_ids(self, coords: torch.Tensor) -> torch.Tensor:
         """Lattice ids ``[..., M]`` of vertex coords ``[..., M, 3]`` (x-major, as
-        :meth:`~sbp_rl.modules.hash_grid.HashGridMap.vertex_coords`)."""
+        :meth:`~sbp_rl.modules.latent_map.hash_grid.HashGridMap.vertex_coords`)."""
         ijk = ((coords - self.lo) / self.resolution).round().long()
         for a, n in enumerate(self.shape):
             ijk[..., a].clamp_(0, n - 1)
