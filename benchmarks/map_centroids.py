@@ -19,9 +19,9 @@ from pathlib import Path
 import torch
 
 from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES, tabletop_scene_set
-from sbp_rl.mapping.config import MAP_FILE
 from sbp_rl.mapping.decoder_file import load_decoder
 from sbp_rl.mapping.map_file import load_map
+from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.encoders.text import TextEncoder
 from sbp_rl.modules.latent_map.lattice_readout import LatticeReadout, table_slab_points
 from sbp_rl.modules.points.attention_pool import AttentionPool
@@ -53,10 +53,7 @@ def main() -> None:
     for readout in ["vertices", *args.heights]:
         errors = {}
         for split in ("train", "ood"):
-            files = {
-                i: args.maps / MAP_FILE.format(split=split, scene_id=i)
-                for i in range(TABLETOP_NUM_SCENES[split])
-            }
+            files = MapSet(args.maps).paths(split, range(TABLETOP_NUM_SCENES[split]))
             maps = {i: load_map(path) for i, path in files.items()}
             grid = next(iter(maps.values())).config
             lattice = None

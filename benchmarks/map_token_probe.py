@@ -22,9 +22,9 @@ from pathlib import Path
 import torch
 
 from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES, tabletop_scene_set
-from sbp_rl.mapping.config import MAP_FILE
 from sbp_rl.mapping.decoder_file import load_decoder
 from sbp_rl.mapping.map_file import load_map
+from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.policy.map_bank import MapBankToken
 from sbp_rl.modules.policy.map_token import make_map_token_encoder
 
@@ -72,7 +72,7 @@ def main() -> None:
     bank = MapBankToken(make_map_token_encoder(decoder, token))
     splits = {"train": list(range(TABLETOP_NUM_SCENES["train"])), "ood": list(range(20))}
     for split, ids in splits.items():
-        maps = {i: load_map(args.maps / MAP_FILE.format(split=split, scene_id=i)) for i in ids}
+        maps = {i: load_map(path) for i, path in MapSet(args.maps).paths(split, ids).items()}
         bank.load(maps, next(iter(maps.values())).config, name=split)
     fit_ids = splits["train"][: args.train_scenes]
     bank.use("train")

@@ -70,8 +70,9 @@ def write_maps(folder: Path) -> None:
     from omegaconf import OmegaConf
 
     from sbp_rl.envs.tasks.scene_splits import TABLETOP_NUM_SCENES
-    from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_file_name
+    from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
     from sbp_rl.mapping.map_file import save_map
+    from sbp_rl.mapping.map_set import MapSet
     from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
     overrides = [o for o in COMMON if o.startswith("mapping.")]
@@ -86,7 +87,7 @@ def write_maps(folder: Path) -> None:
             grid.reset_maps([0])
             points = torch.rand(200, 3, generator=generator) * torch.tensor([0.6, 0.7, 0.1])
             grid.mark_observed(points + torch.tensor([-0.35, -0.35, 0.0]))
-            path = folder / map_file_name(cfg.mapping, split, scene)
+            path = MapSet(folder, cfg.mapping.map_file).path(split, scene)
             save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)
 
 

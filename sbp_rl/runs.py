@@ -1,5 +1,5 @@
-"""Plumbing shared by the Hydra recipes: config errors, paths, checkpoints, resume checks, seeds,
-loggers and the evaluation table.
+"""Plumbing shared by the Hydra recipes: config checks, checkpoints, resume checks, seeds,
+loggers and the evaluation table (:class:`~sbp_rl.errors.ConfigError` is what they raise).
 
 Everything here reads a composed Hydra config (an ``omegaconf.DictConfig``) or plain values; none
 of it builds an env or a model.
@@ -20,6 +20,8 @@ from tensordict.utils import NestedKey
 
 from sbp_rl._io import atomic_write
 from sbp_rl.checkpoint import latest_checkpoint, list_checkpoints
+from sbp_rl.errors import ConfigError
+from sbp_rl.paths import resolve_path
 
 if TYPE_CHECKING:
     from sbp_rl.run_logger import RunLogger
@@ -27,7 +29,6 @@ if TYPE_CHECKING:
 __all__ = [
     "EVAL_OVERRIDES",
     "eval_only_config",
-    "ConfigError",
     "check_device",
     "check_fresh_checkpoint_dir",
     "check_resume",
@@ -41,22 +42,9 @@ __all__ = [
     "ppo_method_name",
     "resolve_checkpoint",
     "resolve_device",
-    "resolve_path",
     "write_eval_json",
     "write_json",
 ]
-
-
-class ConfigError(ValueError):
-    """A recipe's config cannot work; the message names the key and what to change.
-
-    Examples:
-        >>> try:
-        ...     raise ConfigError("optim.lr must be > 0, got -1")
-        ... except ValueError as err:
-        ...     print(err)
-        optim.lr must be > 0, got -1
-    """
 
 
 def nested_key(name: str) -> NestedKey:
@@ -123,23 +111,6 @@ def ppo_method_name(config: Mapping[str, Any]) -> str | None:
         return "Privileged state" if obs_mode == "state" else "No map"
     own = [k for k in keys if k.startswith("agent/") or k in PROPRIOCEPTIVE_KEYS]
     return "No map" if len(own) == len(keys) else "Privileged state"
-
-
-def resolve_path(path: str | os.PathLike) -> Path:
-    """A config path: absolute as it is, else relative to the folder the recipe was launched from.
-
-    Inside a Hydra job (``hydra.job.chdir: true``) that is the original working directory, not the
-    run dir; outside one, the current directory. ``~`` expands to the home folder.
-
-    Examples:
-        >>> resolve_path("/data/maps")
-        PosixPath('/data/maps')
-        >>> resolve_path("maps") == Path.cwd() / "maps"
-        True
-    """
-    from hydra.utils import to_absolute_path
-
-    return Path(to_absolute_path(str(Path(path).expanduser())))
 
 
 def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:

@@ -11,8 +11,9 @@ import torch
 from omegaconf import OmegaConf
 
 from sbp_rl.checkpoint import checkpoint_path, save_checkpoint
+from sbp_rl.errors import ConfigError
+from sbp_rl.paths import resolve_path
 from sbp_rl.runs import (
-    ConfigError,
     check_resume,
     config_differences,
     derived_seed,
@@ -21,7 +22,6 @@ from sbp_rl.runs import (
     nested_key,
     resolve_checkpoint,
     resolve_device,
-    resolve_path,
     write_eval_json,
     write_json,
 )

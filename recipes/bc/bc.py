@@ -58,10 +58,10 @@ def main(cfg: DictConfig) -> None:
         save_checkpoint,
         set_rng_state,
     )
+    from sbp_rl.errors import ConfigError
     from sbp_rl.objectives import ACTLoss
     from sbp_rl.run_lock import lock_run_dir
     from sbp_rl.runs import (
-        ConfigError,
         check_fresh_checkpoint_dir,
         check_resume,
         derived_seed,

@@ -24,16 +24,12 @@ from sbp_rl import _keys
 from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids as _task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
-from sbp_rl.mapping.config import (
-    check_map_files,
-    grid_config,
-    make_decoder,
-    map_expect,
-    map_file_name,
-    map_path,
-)
+from sbp_rl.errors import ConfigError
+from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
+from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.policy.map_bank import MapBankToken
-from sbp_rl.runs import ConfigError, check_values, nested_key, resolve_path
+from sbp_rl.paths import resolve_path
+from sbp_rl.runs import check_values, nested_key
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before the data, a model or an env exists
@@ -202,7 +198,7 @@ def _check_demos(cfg: DictConfig) -> None:
                     f"data.path: episode {ep['episode_id']} is of scene {ep.get('scene_id')}, "
                     f"which the map bank (scenes {sorted(held)}) leaves out"
                 )
-            expected = map_file_name(cfg.mapping, ep.get("split"), ep.get("scene_id"))
+            expected = MapSet.from_config(cfg.mapping).name(ep.get("split"), ep.get("scene_id"))
             if ep.get("split", cfg.env.split) != cfg.env.split:
                 raise ConfigError(
                     f"data.path: episode {ep['episode_id']} is of split {ep.get('split')!r}, "
@@ -245,13 +241,13 @@ def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
 
 def map_files(cfg: DictConfig, split: str | None) -> dict[int, Path]:
     """``{scene_id: map file}`` of ``split``."""
-    return {i: map_path(cfg.mapping, split, i) for i in scene_ids(cfg, split)}
+    return MapSet.from_config(cfg.mapping).paths(split, scene_ids(cfg, split))
 
 
 def _check_maps(cfg: DictConfig, decoder: nn.Module, splits: Sequence[str | None]) -> None:
-    expect = map_expect(cfg.mapping, decoder)
+    expect, maps = map_expect(cfg.mapping, decoder), MapSet.from_config(cfg.mapping)
     for split in dict.fromkeys(splits):
-        check_map_files(cfg.mapping, map_files(cfg, split).values(), split, expect)
+        maps.check(split, scene_ids(cfg, split), expect)
 
 
 VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {

@@ -50,10 +50,11 @@ from sbp_rl.mapping import (
     vertex_similarity,
     write_ply,
 )
-from sbp_rl.mapping.config import MAP_FILE, map_file_name
+from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.latent_map.decoder import LatentDecoder
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
-from sbp_rl.runs import make_logger, resolve_device, resolve_path, write_json
+from sbp_rl.paths import resolve_path
+from sbp_rl.runs import make_logger, resolve_device, write_json
 
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
@@ -193,7 +194,7 @@ def main(cfg: DictConfig) -> None:
     for scene in plan.scenes:
         grid, sid = grids[scene.group], scene.scene_id
         cosine = float(reconstruction_cosine(grid, decoder, held_sets[sid])[scene.slot])
-        path = Path(cfg.output.maps_dir) / map_file_name({"map_file": MAP_FILE}, cfg.env.split, sid)
+        path = MapSet(cfg.output.maps_dir).path(cfg.env.split, sid)
         save_map(
             path,
             grid,

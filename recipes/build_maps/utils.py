@@ -12,11 +12,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbp_rl.envs.registry import task_spec
 from sbp_rl.envs.tasks.scene_splits import task_splits
+from sbp_rl.errors import ConfigError
 from sbp_rl.mapping import DecoderFileError, load_decoder
 from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
 from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
-from sbp_rl.runs import ConfigError, check_values, resolve_path
+from sbp_rl.paths import resolve_path
+from sbp_rl.runs import check_values
 
 ENCODERS = ("oracle",)
 

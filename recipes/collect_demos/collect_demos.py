@@ -75,7 +75,7 @@ def main(cfg: DictConfig) -> None:
                             "solved": outcome.success,
                             "scene_id": outcome.scene_id,
                             "split": plan.split,
-                            "map_file": plan.map_file(cfg.mapping.map_file, outcome.scene_id),
+                            "map_file": plan.map_file(outcome.scene_id),
                         }
                     )
                 episodes.append(
@@ -105,7 +105,7 @@ def main(cfg: DictConfig) -> None:
             "control_mode": plan.control_mode,
             "camera_size": cfg.env.camera_size,
             "expert": f"{plan.expert.module}.{plan.expert.function}",
-            "map_dir": None if plan.map_dir is None else str(plan.map_dir),
+            "map_dir": None if plan.maps.root is None else str(plan.maps.root),
             "map_file_pattern": cfg.mapping.map_file,
             "attempted": len(episodes),
             "successes": successes,

@@ -18,7 +18,10 @@ from sbp_rl.data import trajectory_paths
 from sbp_rl.envs.config import task_kwargs
 from sbp_rl.envs.registry import task_spec
 from sbp_rl.envs.tasks.scene_splits import task_splits
-from sbp_rl.runs import ConfigError, resolve_path, write_json
+from sbp_rl.errors import ConfigError
+from sbp_rl.mapping.map_set import MapSet
+from sbp_rl.paths import resolve_path
+from sbp_rl.runs import write_json
 
 # ManiSkill observation modes: a named mode, or "+"-joined image textures (e.g. rgb+depth+segmentation).
 OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgbd", "pointcloud")
@@ -67,15 +70,15 @@ class Plan:
     scene_ids: tuple[int, ...] | None  # cycled over the episodes (None: no scenes)
     seeds: tuple[int, ...]  # reset seed of each episode
     output: Path  # the final .h5 file
-    map_dir: Path | None
+    maps: MapSet  # the scenes' map files (maps.root None without mapping.map_dir)
 
     def scene_of(self, episode: int) -> int | None:
         """The scene id episode ``episode`` is reset into (None for a task without scenes)."""
         return None if self.scene_ids is None else self.scene_ids[episode % len(self.scene_ids)]
 
-    def map_file(self, pattern: str, scene_id: int | None) -> str | None:
+    def map_file(self, scene_id: int | None) -> str | None:
         """The map file of a scene, relative to the map dir (None for a task without scenes)."""
-        return None if scene_id is None else pattern.format(split=self.split, scene_id=scene_id)
+        return None if scene_id is None else self.maps.name(self.split, scene_id)
 
 
 # --------------------------------------------------------------------------------------------- #
@@ -160,27 +163,17 @@ def check_config(cfg: DictConfig) -> Plan:
         raise ConfigError(f"episodes.num_episodes must be a positive int, got {n!r}")
     seeds = tuple(int(cfg.seed) + i for i in range(n))
 
-    pattern = cfg.mapping.map_file
-    try:
-        pattern.format(split=split or "train", scene_id=0)
-    except (KeyError, IndexError, ValueError, AttributeError) as err:
-        raise ConfigError(
-            f"mapping.map_file {pattern!r} must be a str.format pattern of {{split}} and {{scene_id}}: {err!r}"
-        ) from err
-    map_dir = None
-    if cfg.mapping.map_dir is not None:
-        map_dir = resolve_path(cfg.mapping.map_dir)
-        if not map_dir.is_dir():
-            raise ConfigError(f"mapping.map_dir {str(map_dir)!r} is not a folder")
+    maps = MapSet.from_config(cfg.mapping)  # refuses a map_file that is no pattern
+    if maps.root is not None:
+        if not maps.root.is_dir():
+            raise ConfigError(f"mapping.map_dir {str(maps.root)!r} is not a folder")
         if scene_ids is not None:
             used = sorted({scene_ids[i % len(scene_ids)] for i in range(n)})
-            absent = [
-                s for s in used if not (map_dir / pattern.format(split=split, scene_id=s)).is_file()
-            ]
+            absent = [s for s in used if not maps.path(split, s).is_file()]
             if absent:
                 raise ConfigError(
-                    f"mapping.map_dir {str(map_dir)!r} has no map file for scenes {absent} of split {split!r} "
-                    f"(mapping.map_file={pattern!r}); build them with recipes/build_maps or set mapping.map_dir=null"
+                    f"mapping.map_dir {str(maps.root)!r} has no map file for scenes {absent} of split {split!r} "
+                    f"(mapping.map_file={maps.pattern!r}); build them with recipes/build_maps or set mapping.map_dir=null"
                 )
 
     output = resolve_path(cfg.output.path)
@@ -191,7 +184,7 @@ def check_config(cfg: DictConfig) -> Plan:
         raise ConfigError(
             f"output {', '.join(map(str, existing))} exists; choose another output.path or set output.overwrite=true"
         )
-    return Plan(env_id, expert, control_mode, split, scene_ids, seeds, output, map_dir)
+    return Plan(env_id, expert, control_mode, split, scene_ids, seeds, output, maps)
 
 
 # --------------------------------------------------------------------------------------------- #

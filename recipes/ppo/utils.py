@@ -41,21 +41,10 @@ from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.tasks.scene_splits import task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
-from sbp_rl.mapping.config import (
-    check_map_files,
-    grid_config,
-    make_decoder,
-    map_expect,
-    map_file_name,
-)
-from sbp_rl.runs import (
-    ConfigError,
-    check_device,
-    check_values,
-    nested_key,
-    resolve_checkpoint,
-    resolve_path,
-)
+from sbp_rl.errors import ConfigError
+from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
+from sbp_rl.mapping.map_set import MapSet
+from sbp_rl.runs import check_device, check_values, nested_key, resolve_checkpoint
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before an env, a model or a worker exists
@@ -126,31 +115,33 @@ def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
     return splits
 
 
-def map_priors(cfg: DictConfig, split: str | None) -> str | dict[int, str] | None:
-    """The prior map files of ``split``: one path (task without scene ids) or ``{scene_id: path}``."""
-    m = cfg.mapping
-    if m.mode == "none" or m.map_dir is None:
-        return None
-    folder = resolve_path(m.map_dir)
-    split_name = split if split is not None else "train"
-    ids = list(m.scene_ids) if m.scene_ids is not None else None
+def prior_scene_ids(cfg: DictConfig, split: str | None) -> list[int] | None:
+    """The scenes whose prior maps an env of ``split`` reads; ``None`` for a task without scenes
+    (one map, scene 0's file)."""
+    ids = list(cfg.mapping.scene_ids) if cfg.mapping.scene_ids is not None else None
     fixed = OmegaConf.select(cfg, "env.kwargs.scene_id", default=None)
     if ids is None and fixed is not None:
         ids = [int(fixed)]
-    per_scene = ids is not None or _scene_ids_of_task(cfg.env.env_id, split_name) is not None
     if ids is None:
-        ids = _scene_ids_of_task(cfg.env.env_id, split_name)
-    if not per_scene:
-        return str(folder / map_file_name(m, split_name, 0))
-    return {int(i): str(folder / map_file_name(m, split_name, i)) for i in ids}
+        ids = _scene_ids_of_task(cfg.env.env_id, split if split is not None else "train")
+    return None if ids is None else [int(i) for i in ids]
+
+
+def map_priors(cfg: DictConfig, split: str | None) -> str | dict[int, str] | None:
+    """The prior map files of ``split``: one path (task without scene ids) or ``{scene_id: path}``."""
+    if cfg.mapping.mode == "none" or cfg.mapping.map_dir is None:
+        return None
+    maps, ids = MapSet.from_config(cfg.mapping), prior_scene_ids(cfg, split)
+    if ids is None:
+        return str(maps.path(split, 0))
+    return {i: str(path) for i, path in maps.paths(split, ids).items()}
 
 
 def _check_maps(cfg: DictConfig, decoder: nn.Module) -> None:
     expect = map_expect(cfg.mapping, decoder)
+    maps = MapSet.from_config(cfg.mapping)
     for split in dict.fromkeys(eval_splits(cfg).values()):
-        priors = map_priors(cfg, split)
-        paths = [priors] if isinstance(priors, str) else list((priors or {}).values())
-        check_map_files(cfg.mapping, paths, split, expect)
+        maps.check(split, prior_scene_ids(cfg, split) or [0], expect)
 
 
 VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {

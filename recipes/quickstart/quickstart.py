@@ -52,7 +52,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from sbp_rl.mapping.config import MAP_FILE
+from sbp_rl.mapping.map_set import MAP_FILE, MapSet
 
 RECIPES = Path(__file__).resolve().parents[1]  # recipes/ (in a wheel: sbp_rl/recipes)
 ROOT = RECIPES.parent  # the checkout (its git commit goes into results.json)
@@ -263,11 +263,12 @@ def map_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
 def map_file_pattern(maps_dir: Path, scenes: dict[str, Sequence[int]]) -> str:
     """The ``mapping.map_file`` pattern of build_maps' files, once every map of ``scenes`` (split -> ids)
     is there."""
+    maps = MapSet(maps_dir)
     missing = [
-        str(maps_dir / MAP_FILE.format(split=split, scene_id=i))
+        str(path)
         for split, ids in scenes.items()
-        for i in ids
-        if not (maps_dir / MAP_FILE.format(split=split, scene_id=i)).is_file()
+        for path in maps.paths(split, ids).values()
+        if not path.is_file()
     ]
     if missing:
         raise StageError(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
-from sbp_rl.runs import ConfigError
+from sbp_rl.errors import ConfigError
 
 __all__ = ["registered_tasks", "task_spec"]
 

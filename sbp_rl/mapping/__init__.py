@@ -2,7 +2,8 @@
 
 Scan a scene from many poses (:func:`sample_views`, :func:`scan_scene`), turn the frames into the
 mapping dataset (:func:`build_dataset`), fit per-scene maps and a shared decoder
-(:func:`fit_maps`), save them (:func:`save_map`, :func:`save_decoder`), query them
+(:func:`fit_maps`), save them (:func:`save_map`, :func:`save_decoder`; a folder of them is a
+:class:`MapSet`), query them
 (:func:`localize`) and draw them (:func:`pca_colors`, :func:`render_points_png`, :func:`write_ply`).
 """
 
@@ -15,6 +16,7 @@ from sbp_rl.mapping.decoder_file import (
 )
 from sbp_rl.mapping.fit import FitResult, fit_maps, reconstruction_cosine
 from sbp_rl.mapping.map_file import MapFileError, MapMismatchError, load_map, save_map
+from sbp_rl.mapping.map_set import MAP_FILE, MapSet
 from sbp_rl.mapping.query import VertexFeatures, decode_vertices, localize, vertex_similarity
 from sbp_rl.mapping.scan import Scan, ViewPoses, object_positions, sample_views, scan_scene
 from sbp_rl.mapping.visualize import pca_colors, render_points_png, similarity_colors, write_ply
@@ -23,8 +25,10 @@ __all__ = [
     "DecoderFileError",
     "DecoderMismatchError",
     "FitResult",
+    "MAP_FILE",
     "MapFileError",
     "MapMismatchError",
+    "MapSet",
     "MappingDataset",
     "Scan",
     "VertexFeatures",

@@ -2,34 +2,30 @@
 
 The PPO and BC recipes read offline maps through the same keys (``mapping.map_dir``,
 ``mapping.map_file``, ``mapping.grid``, ``mapping.encoder``, ``mapping.decoder``); the functions
-here turn that group into the grid geometry, the frozen decoder and the map-file paths, and check
-the files against them. Every function takes the ``mapping`` group itself (``cfg.mapping``, a
-``DictConfig``, or a plain dict of it) and raises :class:`~sbp_rl.runs.ConfigError` naming the
+here turn that group into the grid geometry, the frozen decoder and what every map file must
+match (the files themselves: :class:`~sbp_rl.mapping.map_set.MapSet`). Every function takes the ``mapping`` group itself (``cfg.mapping``, a
+``DictConfig``, or a plain dict of it) and raises :class:`~sbp_rl.errors.ConfigError` naming the
 ``mapping.*`` key at fault.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
-from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from sbp_rl.errors import ConfigError
 from sbp_rl.modules.latent_map.grid_config import GridConfig
-from sbp_rl.runs import ConfigError, resolve_path
+from sbp_rl.paths import resolve_path
 
 __all__ = [
-    "MAP_FILE",
-    "check_map_files",
     "encoder_identity",
     "grid_config",
     "make_decoder",
     "map_expect",
-    "map_file_name",
-    "map_path",
 ]
 
 
@@ -141,87 +137,3 @@ def map_expect(mapping: DictConfig | Mapping[str, Any], decoder: nn.Module) -> d
         "embed_dim": embed_dim,
         "decoder_fingerprint": decoder.fingerprint(),
     }
-
-
-MAP_FILE = "{split}/scene_{scene_id:03d}.pt"
-"""The default ``mapping.map_file`` pattern: what ``recipes/build_maps`` writes under its maps dir."""
-
-
-def map_file_name(
-    mapping: DictConfig | Mapping[str, Any], split: str | None, scene_id: int | None
-) -> str:
-    """The map file of one scene, relative to ``mapping.map_dir``, from ``mapping.map_file``.
-
-    A task without splits reads split ``"train"``, one without scenes scene 0.
-
-    Examples:
-        >>> m = {"map_file": "{split}/scene_{scene_id:03d}.pt"}
-        >>> map_file_name(m, "ood", 7), map_file_name(m, None, None)
-        ('ood/scene_007.pt', 'train/scene_000.pt')
-    """
-    split_name = split if split is not None else "train"
-    return _group(mapping).map_file.format(split=split_name, scene_id=int(scene_id or 0))
-
-
-def map_path(
-    mapping: DictConfig | Mapping[str, Any], split: str | None, scene_id: int | None
-) -> Path:
-    """The map file of one scene: ``mapping.map_dir`` (see :func:`sbp_rl.runs.resolve_path`) /
-    :func:`map_file_name`.
-
-    Examples:
-        >>> m = {"map_dir": "/data/maps", "map_file": "{split}/scene_{scene_id:03d}.pt"}
-        >>> map_path(m, "train", 3)
-        PosixPath('/data/maps/train/scene_003.pt')
-    """
-    m = _group(mapping)
-    return resolve_path(str(m.map_dir)) / map_file_name(m, split, scene_id)
-
-
-def check_map_files(
-    mapping: DictConfig | Mapping[str, Any],
-    paths: Iterable[str | Path],
-    split: str | None,
-    expect: Mapping[str, Any],
-) -> None:
-    """Check the map files of one split: all present, and each matching ``expect``.
-
-    Args:
-        mapping (DictConfig or Mapping): the ``mapping`` group (its ``map_file`` is named in the
-            error).
-        paths (iterable of paths): the split's map files.
-        split (str, optional): the split (named in the error; ``None`` reads ``"train"``).
-        expect (Mapping): what every file must match (:func:`map_expect`).
-
-    Raises:
-        ConfigError: naming the first missing files (and how many are missing), or the first
-            file that does not match and what differs.
-
-    Examples:
-        >>> m = {"map_file": "{split}/scene_{scene_id:03d}.pt"}
-        >>> try:
-        ...     check_map_files(m, ["/nowhere/train/scene_000.pt"], "train", {})
-        ... except ConfigError as err:
-        ...     print(str(err).split(";")[0])
-        mapping.map_dir: missing map file '/nowhere/train/scene_000.pt' (1 of 1 scenes of split 'train'
-    """
-    from sbp_rl.mapping.map_file import MapFileError, load_map
-
-    paths = [str(p) for p in paths]
-    missing = [p for p in paths if not Path(p).is_file()]
-    if missing:
-        shown = ", ".join(repr(p) for p in missing[:3])
-        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
-        raise ConfigError(
-            f"mapping.map_dir: missing map file {shown}{more} ({len(missing)} of {len(paths)} "
-            f"scenes of split {split or 'train'!r}; files follow mapping.map_file="
-            f"{_group(mapping).map_file!r})"
-        )
-    for path in paths:
-        try:
-            load_map(path, expect=expect)
-        except MapFileError as err:
-            raise ConfigError(
-                f"mapping.map_dir: {err} (the grid comes from mapping.grid, the decoder from "
-                "mapping.decoder, the encoder from mapping.encoder)"
-            ) from err

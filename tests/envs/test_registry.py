@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from sbp_rl.envs.registry import registered_tasks, task_spec
-from sbp_rl.runs import ConfigError
+from sbp_rl.errors import ConfigError
 
 
 def test_task_spec_finds_maniskill_and_sbp_rl_tasks():

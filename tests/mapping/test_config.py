@@ -6,20 +6,13 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from sbp_rl.mapping.config import (
-    check_map_files,
-    encoder_identity,
-    grid_config,
-    make_decoder,
-    map_expect,
-    map_file_name,
-    map_path,
-)
+from sbp_rl.errors import ConfigError
+from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_expect
 from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.mapping.map_file import save_map
+from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.latent_map.decoder import LatentDecoder
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
-from sbp_rl.runs import ConfigError
 
 
 def mapping(tmp_path, **decoder):
@@ -83,27 +76,32 @@ def test_make_decoder_seeded_frozen_and_from_file(tmp_path):
 
 
 def test_map_file_names(tmp_path):
-    m = mapping(tmp_path)
-    assert map_file_name(m, "ood", 7) == "ood/scene_007.pt"
-    assert map_file_name(m, None, None) == "train/scene_000.pt"
-    assert map_path(m, "train", 12) == tmp_path / "maps" / "train" / "scene_012.pt"
+    maps = MapSet.from_config(mapping(tmp_path))
+    assert maps.name("ood", 7) == "ood/scene_007.pt"
+    assert maps.name(None, None) == "train/scene_000.pt"
+    assert maps.path("train", 12) == tmp_path / "maps" / "train" / "scene_012.pt"
+    assert MapSet(None).name("train", 1) == "train/scene_001.pt"
+    with pytest.raises(ConfigError, match="mapping.map_dir is not set"):
+        MapSet(None).path("train", 1)
+    with pytest.raises(ConfigError, match="mapping.map_file must be a pattern"):
+        MapSet(tmp_path, "{split}/{scene}.pt")
 
 
 def test_check_map_files(tmp_path):
     m = mapping(tmp_path)
+    maps = MapSet.from_config(m)
     decoder = make_decoder(m)
     name, dim = encoder_identity(m)
     grid = HashGridMap.from_config(grid_config(m), num_maps=1)
     grid.mark_observed(torch.tensor([[0.0, 0.0, 0.1]]))
-    paths = [map_path(m, "train", i) for i in range(5)]
-    for path in paths[:2]:
+    for path in maps.paths("train", range(2)).values():
         save_map(path, grid, encoder_name=name, embed_dim=dim, decoder=decoder)
     expect = map_expect(m, decoder)
-    check_map_files(m, paths[:2], "train", expect)
+    assert maps.check("train", [0, 1], expect) == maps.paths("train", [0, 1])
     with pytest.raises(ConfigError, match=r"scene_002\.pt.*scene_004\.pt'? \(3 of 5 scenes"):
-        check_map_files(m, paths, "train", expect)
+        maps.check("train", range(5), expect)
     with pytest.raises(ConfigError, match=r"and 1 more \(4 of 4 scenes of split 'ood'"):
-        check_map_files(m, [map_path(m, "ood", i) for i in range(4)], "ood", expect)
+        maps.check("ood", range(4), expect)
     other = make_decoder(mapping(tmp_path, seed=5))
     with pytest.raises(ConfigError, match="decoder_fingerprint"):
-        check_map_files(m, paths[:2], "train", map_expect(m, other))
+        maps.check("train", [0, 1], map_expect(m, other))

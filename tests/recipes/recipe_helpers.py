@@ -15,8 +15,9 @@ from omegaconf import DictConfig
 from torch import nn
 
 from sbp_rl.envs.tasks.scene_splits import task_splits
-from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_file_name
+from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
 from sbp_rl.mapping.map_file import save_map
+from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -104,7 +105,7 @@ def write_scene_maps(
         for scene in splits[split]:
             grid.reset_maps([0])
             fill(grid, split, scene)
-            path = folder / map_file_name(cfg.mapping, split, scene)
+            path = MapSet(folder, cfg.mapping.map_file).path(split, scene)
             save_map(path, grid.export_sparse(0), encoder_name=name, embed_dim=dim, decoder=decoder)
 
 

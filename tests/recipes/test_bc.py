@@ -333,7 +333,8 @@ def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):
 
 
 def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos, tmp_path):
-    from sbp_rl.runs import ConfigError, eval_only_config
+    from sbp_rl.errors import ConfigError
+    from sbp_rl.runs import eval_only_config
 
     saved = tiny_cfg(demos, "model.method=uplifted", "eval.seeds=[1]")
     now = tiny_cfg(demos, "eval.seeds=[7,8]", "seed=3", "logger.backend=")
