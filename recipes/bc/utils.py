@@ -22,7 +22,7 @@ from torch import nn
 
 from sbp_rl import _keys
 from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
-from sbp_rl.envs.tasks.scene_splits import task_scene_ids as _task_scene_ids
+from sbp_rl.envs.registry import task_scene_ids as _task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect

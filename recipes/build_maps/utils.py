@@ -10,8 +10,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from sbp_rl.envs.registry import task_spec
-from sbp_rl.envs.tasks.scene_splits import task_splits
+from sbp_rl.envs.registry import task_spec, task_splits
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping import DecoderFileError, load_decoder
 from sbp_rl.modules.encoders.patch import OracleSemanticEncoder

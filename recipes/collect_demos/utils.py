@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import uuid
@@ -16,8 +15,7 @@ from omegaconf import DictConfig
 
 from sbp_rl.data import trajectory_paths
 from sbp_rl.envs.config import task_kwargs
-from sbp_rl.envs.registry import task_spec
-from sbp_rl.envs.tasks.scene_splits import task_splits
+from sbp_rl.envs.registry import Expert, task_expert, task_spec, task_splits
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.paths import resolve_path
@@ -26,37 +24,6 @@ from sbp_rl.runs import write_json
 # ManiSkill observation modes: a named mode, or "+"-joined image textures (e.g. rgb+depth+segmentation).
 OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgbd", "pointcloud")
 TEXTURES = ("rgb", "depth", "segmentation", "normal", "albedo", "position")
-
-
-@dataclass(frozen=True)
-class Expert:
-    """An expert of one task: a ``solve(env, seed=..., options=...)`` function and what it needs."""
-
-    module: str  # where the solver lives
-    function: str  # its name
-    control_modes: tuple[str, ...]  # controllers it can drive; the first is the default
-    source_type: str  # RecordEpisode's source_type ("motionplanning", "scripted", ...)
-    takes_options: bool  # the solver accepts reset options (scene ids)
-
-    def load(self) -> Callable[..., Any]:
-        return getattr(importlib.import_module(self.module), self.function)
-
-
-_MS_SOLUTIONS = "mani_skill.examples.motionplanning.panda.solutions"
-_JOINT_POS = ("pd_joint_pos", "pd_joint_pos_vel")
-EXPERTS: dict[str, Expert] = {
-    "SequentialPickPlace-v1": Expert(
-        "sbp_rl.envs.experts", "solve_sequential_pick_place", _JOINT_POS, "motionplanning", True
-    ),
-    "OutOfViewPick-v1": Expert(
-        "sbp_rl.envs.experts", "solve_out_of_view_pick", ("pd_joint_pos",), "scripted", True
-    ),
-    # ManiSkill's own motion-planning solutions (no scenes; they reset with a seed only)
-    "PickCube-v1": Expert(_MS_SOLUTIONS, "solvePickCube", _JOINT_POS, "motionplanning", False),
-    "StackCube-v1": Expert(_MS_SOLUTIONS, "solveStackCube", _JOINT_POS, "motionplanning", False),
-    "PushCube-v1": Expert(_MS_SOLUTIONS, "solvePushCube", _JOINT_POS, "motionplanning", False),
-}
-"""The expert of each task that has one (``expert.name=auto`` picks it)."""
 
 
 @dataclass(frozen=True)
@@ -117,11 +84,12 @@ def check_config(cfg: DictConfig) -> Plan:
         raise ConfigError(
             f"expert.name must be 'auto' (the task's own expert), got {cfg.expert.name!r}"
         )
-    if env_id not in EXPERTS:
+    expert = task_expert(env_id)
+    if expert is None:
         raise ConfigError(
-            f"no expert for {env_id}: collect_demos has experts for {sorted(EXPERTS)}"
+            f"no expert for {env_id}: a task names its expert on its class (expert = Expert(...)), "
+            "ManiSkill's own in sbp_rl.envs.registry.MANISKILL_EXPERTS"
         )
-    expert = EXPERTS[env_id]
     control_mode = cfg.env.control_mode or expert.control_modes[0]
     if control_mode not in expert.control_modes:
         raise ConfigError(

@@ -39,7 +39,7 @@ from torchrl.envs import (
 from sbp_rl import _keys, runs
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
-from sbp_rl.envs.tasks.scene_splits import task_scene_ids
+from sbp_rl.envs.registry import task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect

@@ -187,7 +187,7 @@ def scene_ids(cfg: DictConfig) -> dict[str, list[int]]:
     every scene of the task's train and ood splits."""
     if cfg.scene_id is not None:
         return {"train": [int(cfg.scene_id)], "ood": [int(cfg.scene_id)]}
-    from sbp_rl.envs.tasks.scene_splits import task_splits
+    from sbp_rl.envs.registry import task_splits
 
     splits = task_splits(cfg.task)
     if splits is None or not {"train", "ood"} <= set(splits):

@@ -18,22 +18,15 @@ from torchrl.envs import EnvBase
 
 from sbp_rl import _keys
 from sbp_rl.envs.camera_capture import CameraCapture
+from sbp_rl.envs.errors import MissingAssetError, NoRenderDeviceError
 
-__all__ = ["ManiSkillEnv", "MissingAssetError", "NoRenderDeviceError"]
+__all__ = ["ManiSkillEnv"]
 
 SimBackend = Literal["auto", "cpu", "gpu"]
 
 _SETUP_HINT = (
     "run `bash scripts/setup.sh` (it installs Mesa's lavapipe >= 24.3 on machines without a GPU)"
 )
-
-
-class MissingAssetError(FileNotFoundError):
-    """A ManiSkill task needs assets that are not on disk (ManiSkill would otherwise prompt or exit)."""
-
-
-class NoRenderDeviceError(RuntimeError):
-    """SAPIEN found no Vulkan device to render with."""
 
 
 def _asset_dir() -> str:

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 import sbp_rl.envs.tasks  # noqa: F401  (registers the tasks)
+from sbp_rl.envs.registry import task_scene_ids
 from sbp_rl.envs.tasks import TabletopReachEnv
-from sbp_rl.envs.tasks.scene_splits import tabletop_scene_set, task_scene_ids
+from sbp_rl.envs.tasks.scene_splits import tabletop_scene_set
 
 pytestmark = pytest.mark.maniskill
 

@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 from torch import nn
 
-from sbp_rl.envs.tasks.scene_splits import task_splits
+from sbp_rl.envs.registry import task_splits
 from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder
 from sbp_rl.mapping.map_file import save_map
 from sbp_rl.mapping.map_set import MapSet

@@ -19,7 +19,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from sbp_rl.envs.maniskill import MissingAssetError
+from sbp_rl.envs.errors import MissingAssetError
 
 __all__ = [
     "MS_HAB_SUBTASKS",

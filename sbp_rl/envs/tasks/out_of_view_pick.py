@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import sapien
@@ -17,6 +17,7 @@ from mani_skill.utils.building.ground import build_ground
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from sbp_rl.envs.registry import Expert
 from sbp_rl.envs.tasks._primitives import (
     build_counter,
     build_room_walls,
@@ -83,6 +84,13 @@ class OutOfViewPickEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["fetch"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
     agent: Fetch
+
+    scene_splits: ClassVar[dict[str, tuple[int, ...]] | None] = ROOM_SPLITS
+    """Split -> layout ids (:func:`sbp_rl.envs.registry.task_splits`)."""
+    expert: ClassVar[Expert | None] = Expert(
+        "sbp_rl.envs.experts", "solve_out_of_view_pick", ("pd_joint_pos",), "scripted", True
+    )
+    """The demonstration expert (:func:`sbp_rl.envs.registry.task_expert`)."""
 
     lift_thresh = 0.05
     reach_radius = 0.8

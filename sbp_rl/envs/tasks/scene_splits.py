@@ -36,8 +36,6 @@ __all__ = [
     "room_layout",
     "room_split_ids",
     "tabletop_scene_set",
-    "task_scene_ids",
-    "task_splits",
 ]
 
 # --------------------------------------------------------------------------------------------- #
@@ -431,51 +429,3 @@ def room_split_ids(split: str) -> tuple[int, ...]:
 # --------------------------------------------------------------------------------------------- #
 # Scene ids by task
 # --------------------------------------------------------------------------------------------- #
-def task_splits(env_id: str) -> dict[str, tuple[int, ...]] | None:
-    """Split name -> scene ids of one of sbp-rl's scene tasks; ``None`` for any other task.
-
-    ``SequentialPickPlace-v1`` and ``TabletopReach-v1`` number the arrangements of each split from 0; ``OutOfViewPick-v1``
-    uses global layout ids (train: 0, ood: 1, pretrain: 2..17).
-
-    Args:
-        env_id (str): the registered task id.
-
-    Examples:
-        >>> {s: len(ids) for s, ids in task_splits("SequentialPickPlace-v1").items()}
-        {'train': 100, 'ood': 20}
-        >>> task_splits("OutOfViewPick-v1")["ood"]
-        (1,)
-        >>> task_splits("PickCube-v1") is None
-        True
-    """
-    if env_id in TABLETOP_TASKS:
-        return {s: tuple(range(n)) for s, n in TABLETOP_NUM_SCENES.items()}
-    if env_id == "OutOfViewPick-v1":
-        return {s: tuple(ids) for s, ids in ROOM_SPLITS.items()}
-    return None
-
-
-def task_scene_ids(env_id: str, split: str) -> tuple[int, ...] | None:
-    """The scene ids of ``split`` of one of sbp-rl's scene tasks; ``None`` for any other task.
-
-    Args:
-        env_id (str): the registered task id.
-        split (str): the split name (``"train"``, ``"ood"``, and ``"pretrain"`` for the room).
-
-    Raises:
-        ValueError: the task has scenes but no split ``split`` (the message lists its splits).
-
-    Examples:
-        >>> task_scene_ids("SequentialPickPlace-v1", "ood")[-3:]
-        (17, 18, 19)
-        >>> task_scene_ids("OutOfViewPick-v1", "train")
-        (0,)
-        >>> task_scene_ids("PickCube-v1", "train") is None
-        True
-    """
-    splits = task_splits(env_id)
-    if splits is None:
-        return None
-    if split not in splits:
-        raise ValueError(f"{env_id} has no scene split {split!r}; its splits: {sorted(splits)}")
-    return splits[split]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import sapien
@@ -17,6 +17,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
+from sbp_rl.envs.registry import JOINT_POS, Expert
 from sbp_rl.envs.tasks._primitives import (
     build_basket,
     build_upright_cylinder,
@@ -67,6 +68,15 @@ class SequentialPickPlaceEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["panda_wristcam"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
     agent: PandaWristCam
+
+    scene_splits: ClassVar[dict[str, tuple[int, ...]] | None] = {
+        s: tuple(range(n)) for s, n in TABLETOP_NUM_SCENES.items()
+    }
+    """Split -> scene ids (:func:`sbp_rl.envs.registry.task_splits`)."""
+    expert: ClassVar[Expert | None] = Expert(
+        "sbp_rl.envs.experts", "solve_sequential_pick_place", JOINT_POS, "motionplanning", True
+    )
+    """The demonstration expert (:func:`sbp_rl.envs.registry.task_expert`)."""
 
     cube_half_size = 0.02
     cylinder_radius = 0.02

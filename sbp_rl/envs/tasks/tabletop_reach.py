@@ -10,12 +10,13 @@ id alone). The map, or an image, is then the only way to know where to go.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from sbp_rl.envs.registry import Expert
 from sbp_rl.envs.tasks.sequential_pick_place import SequentialPickPlaceEnv
 
 __all__ = ["TabletopReachEnv"]
@@ -55,6 +56,8 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
         ['scene_id', 'task_id', 'tcp_to_goal_pos']
         >>> env.close()
     """
+
+    expert: ClassVar[Expert | None] = None  # a reaching task: no demonstrations
 
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
 
