@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl import _keys
+from sbp_rl import keys as _keys
 from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
 from sbp_rl.envs.registry import task_scene_ids as _task_scene_ids
 from sbp_rl.episode_stats import EpisodeTally, summarize_episodes

@@ -60,7 +60,7 @@ def main(cfg: DictConfig) -> None:
         write_eval_json,
     )
 
-    from sbp_rl import _keys
+    from sbp_rl import keys as _keys
     from sbp_rl._io import atomic_write
     from sbp_rl.checkpoint import (
         checkpoint_path,

@@ -36,7 +36,8 @@ from torchrl.envs import (
     set_exploration_type,
 )
 
-from sbp_rl import _keys, runs
+from sbp_rl import keys as _keys
+from sbp_rl import runs
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.registry import task_scene_ids

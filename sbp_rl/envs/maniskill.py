@@ -16,7 +16,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 
-from sbp_rl import _keys
+from sbp_rl import keys as _keys
 from sbp_rl.envs.camera_capture import CameraCapture
 from sbp_rl.envs.errors import MissingAssetError, NoRenderDeviceError
 

@@ -169,4 +169,3 @@ def task_expert(env_id: str) -> Expert | None:
     """
     expert = getattr(_task_class(env_id), "expert", None)
     return expert if expert is not None else MANISKILL_EXPERTS.get(env_id)
-

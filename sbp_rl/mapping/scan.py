@@ -26,7 +26,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from sbp_rl import _keys
+from sbp_rl import keys as _keys
 
 __all__ = ["Scan", "ViewPoses", "object_positions", "sample_views", "scan_scene"]
 

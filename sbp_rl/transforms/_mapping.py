@@ -17,7 +17,7 @@ from torchrl.data import Categorical, TensorSpec, Unbounded
 from torchrl.envs import EnvBase, Transform
 from torchrl.envs.transforms.utils import _get_reset
 
-from sbp_rl import _keys
+from sbp_rl import keys as _keys
 from sbp_rl.envs.camera_capture import CameraCapture
 from sbp_rl.geometry import backproject_patches, depth_to_metres, project
 from sbp_rl.modules.encoders.patch import PatchEncoder

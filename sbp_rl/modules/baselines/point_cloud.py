@@ -15,7 +15,8 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import (
+from sbp_rl.geometry import backproject
+from sbp_rl.keys import (
     DEPTH,
     EXTRINSIC_CV,
     INTRINSIC_CV,
@@ -24,7 +25,6 @@ from sbp_rl._keys import (
     SENSOR_PARAM,
     camera_key,
 )
-from sbp_rl.geometry import backproject
 from sbp_rl.modules.encoders.pixels import to_unit_float
 from sbp_rl.modules.points.encoding import SinusoidalEncoding
 from sbp_rl.modules.points.pointnet import PointNetAggregator

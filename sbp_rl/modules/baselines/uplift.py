@@ -16,7 +16,8 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import (
+from sbp_rl.geometry import backproject_patches
+from sbp_rl.keys import (
     DEPTH,
     EXTRINSIC_CV,
     INTRINSIC_CV,
@@ -27,7 +28,6 @@ from sbp_rl._keys import (
     UPLIFT_TOKENS,
     camera_key,
 )
-from sbp_rl.geometry import backproject_patches
 from sbp_rl.modules.encoders.pixels import stride2_convs, to_float_nchw
 
 __all__ = ["UpliftedPatchTokens", "make_uplift_module"]

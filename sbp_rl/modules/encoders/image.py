@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import IMAGE_FEATURES, RGB, camera_key
+from sbp_rl.keys import IMAGE_FEATURES, RGB, camera_key
 from sbp_rl.modules.encoders._vision_import import import_module
 from sbp_rl.modules.encoders.pixels import stride2_convs, to_float_nchw
 

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import IMAGE_FEATURES, MAP_TOKEN, PROPRIO, TASK_EMBEDDING
+from sbp_rl.keys import IMAGE_FEATURES, MAP_TOKEN, PROPRIO, TASK_EMBEDDING
 from sbp_rl.modules.points.rope3d import RoPETransformerEncoder
 
 __all__ = ["ACTPolicy", "TemporalEnsemble", "chunk_step_weights"]

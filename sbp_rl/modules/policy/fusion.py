@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import EMBEDDING, IMAGE_FEATURES, MAP_TOKEN, PROPRIO, TASK_EMBEDDING
+from sbp_rl.keys import EMBEDDING, IMAGE_FEATURES, MAP_TOKEN, PROPRIO, TASK_EMBEDDING
 
 __all__ = ["GatedMapFusion"]
 

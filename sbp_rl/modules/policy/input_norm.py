@@ -7,7 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from sbp_rl._keys import PROPRIO, PROPRIO_NORMALIZED
+from sbp_rl.keys import PROPRIO, PROPRIO_NORMALIZED
 
 __all__ = ["InputNorm"]
 

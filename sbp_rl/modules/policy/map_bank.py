@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from sbp_rl import _keys
+from sbp_rl import keys as _keys
 from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.modules.latent_map.sparse_map import SparseMap

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import MAP_COORDS, MAP_LATENT, MAP_MASK, MAP_TOKEN
+from sbp_rl.keys import MAP_COORDS, MAP_LATENT, MAP_MASK, MAP_TOKEN
 from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.modules.latent_map.lattice_readout import LatticeReadout, table_slab_points
 from sbp_rl.modules.points.attention_pool import AttentionPool

@@ -23,7 +23,7 @@ from torchrl.modules import (
     ValueOperator,
 )
 
-from sbp_rl._keys import EMBEDDING
+from sbp_rl.keys import EMBEDDING
 
 __all__ = ["make_ppo_actor", "make_ppo_actor_critic", "make_ppo_critic"]
 

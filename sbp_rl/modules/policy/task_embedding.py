@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from sbp_rl._keys import TASK_EMBEDDING, TASK_ID
+from sbp_rl.keys import TASK_EMBEDDING, TASK_ID
 
 __all__ = ["CommandEmbedding", "TaskEmbedding", "make_task_embedding_module"]
 

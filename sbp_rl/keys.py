@@ -1,6 +1,7 @@
-"""Default TensorDict keys, declared once for the whole library.
+"""Default TensorDict keys, declared once for the whole library (``sbp_rl.keys.MAP_LATENT``, ...).
 
-Every class takes ``in_keys``/``out_keys`` (or named key arguments) to override these.
+Every class takes ``in_keys``/``out_keys`` (or named key arguments) to override these; read them
+here to build your own modules on the same data (``td[sbp_rl.keys.MAP_LATENT]``).
 ManiSkill's own observation names are kept nested; what sbp-rl adds lives in its own namespaces.
 """
 
