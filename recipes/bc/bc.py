@@ -35,10 +35,10 @@ def main(cfg: DictConfig) -> None:
     from utils import (
         METHODS,
         RESUME_GROUPS,
+        ChunkActor,
         check_config,
         check_env,
         eval_splits,
-        evaluate,
         init_distributed,
         load_demos,
         load_map_bank,
@@ -73,6 +73,7 @@ def main(cfg: DictConfig) -> None:
         video_paths,
         write_eval_json,
     )
+    from sbp_rl.train.evaluation import evaluate, random_policy
 
     # Checks first: a bad config fails here, before the data, a model or an env exists.
     eval_only = cfg.eval.checkpoint is not None
@@ -142,14 +143,27 @@ def main(cfg: DictConfig) -> None:
                 eval_envs[name] = make_eval_env(cfg, split)
                 check_env(eval_envs[name], dims, required_obs(cfg, camera))
             env = eval_envs[name]
-            args = (list(cfg.eval.seeds), cfg.eval.episodes_per_seed, cfg.eval.max_steps)
+            args = {
+                "seeds": list(cfg.eval.seeds),
+                "episodes_per_seed": cfg.eval.episodes_per_seed,
+                "max_steps": cfg.eval.max_steps,
+            }
             m = cfg.eval.ensemble_m if cfg.eval.temporal_ensemble else None
             if split != cfg.env.split:
                 load_map_bank(parts, cfg, split)
             videos = video_paths(cfg, name, step)
             with timeit(f"eval/{name}"):
                 bar = f"eval {name}" if cfg.logger.progress_bar else None
-                stats = evaluate(policy, env, *args, m, videos=videos, progress=bar, camera=camera)
+                actor = ChunkActor(policy, env, m)
+                stats = evaluate(
+                    actor,
+                    env,
+                    **args,
+                    on_reset=actor.reset,
+                    videos=videos,
+                    progress=bar,
+                    camera=camera,
+                )
             if split != cfg.env.split:
                 load_map_bank(parts, cfg, cfg.env.split)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
@@ -158,7 +172,7 @@ def main(cfg: DictConfig) -> None:
                     logger.log_video(f"eval/{name}/video_{k}", path, step=step)
             if cfg.eval.random_baseline:
                 if not any(k.startswith(f"eval/{name}/") for k in random_stats):
-                    stats = evaluate(None, env, *args, None)
+                    stats = evaluate(random_policy(env), env, **args)
                     random_stats.update({f"eval/{name}/random/{k}": v for k, v in stats.items()})
                 out.update({k: v for k, v in random_stats.items() if k.startswith(f"eval/{name}/")})
         policy.train()

@@ -23,7 +23,6 @@ from torch import nn
 from sbp_rl import keys as _keys
 from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
 from sbp_rl.envs.registry import task_scene_ids as _task_scene_ids
-from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
 from sbp_rl.mapping.map_set import MapSet
@@ -573,79 +572,29 @@ def check_env(env, dims: Mapping[str, int], needed: Sequence[NestedKey]) -> None
         raise ConfigError(f"env.obs_mode={env.obs_mode!r} does not give {missing}")
 
 
-def evaluate(
-    policy,
-    env,
-    seeds: Sequence[int],
-    episodes_per_seed: int,
-    max_steps: int,
-    ensemble_m: float | None,
-    videos: Sequence[Path] = (),
-    progress: str | None = None,
-    camera: str | None = None,
-) -> dict[str, float]:
-    """Success rate and episode reward of the deterministic policy (``policy=None``: random).
+class ChunkActor:
+    """ACT at evaluation: a chunk predicted every step (on the policy's parameters' device; the
+    env may simulate elsewhere), the executed action the temporal ensemble of every chunk that
+    covers the step (``ensemble_m`` its temperature; ``None`` executes each chunk's first
+    action). :meth:`reset` clears the ensemble; both go to :func:`sbp_rl.train.evaluation.evaluate`
+    (``act=actor, on_reset=actor.reset``)."""
 
-    The policy predicts a chunk every step (on its parameters' device; the env may simulate
-    elsewhere); the executed action is ACT's temporal ensemble of every chunk that covers the step
-    (``ensemble_m`` its temperature; ``None`` executes each chunk's first action). The global RNG
-    is restored afterwards. The first ``len(videos)`` episodes are recorded
-    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo` of ``camera``, the env's first by
-    default, beside the overview; sub-env 0) into those mp4 files. With ``progress`` (its
-    description) a tqdm bar counts the episodes.
+    def __init__(self, policy: nn.Module, env, ensemble_m: float | None) -> None:
+        from sbp_rl.modules.policy.act import TemporalEnsemble
 
-    Returns:
-        dict: ``success_once``, ``success_at_end``, ``reward`` (episode return),
-        ``episode_length``, ``episodes``.
-    """
-    import tqdm
-    from torchrl.envs.utils import step_mdp
+        self.policy, self.env, self.ensemble_m = policy, env, ensemble_m
+        self.ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)
+        self.device = next(iter(policy.parameters())).device
 
-    from sbp_rl.envs.episode_video import EpisodeVideo
-    from sbp_rl.modules.policy.act import TemporalEnsemble
+    def reset(self) -> None:
+        self.ensemble.reset()
 
-    tallies = []
-    ensemble = TemporalEnsemble(ensemble_m if ensemble_m is not None else 0.0)
-    device = next(iter(policy.parameters())).device if policy is not None else None
-    bar = tqdm.tqdm(
-        total=len(seeds) * episodes_per_seed,
-        desc=progress,
-        unit="episode",
-        leave=False,
-        disable=progress is None,
-    )
-    with torch.random.fork_rng(devices=[]), torch.no_grad(), bar:
-        for seed in seeds:
-            torch.manual_seed(seed)
-            env.set_seed(int(seed))
-            for _ in range(episodes_per_seed):
-                td = env.reset()
-                n = max(1, env.batch_size.numel())
-                tally = EpisodeTally(n)
-                ensemble.reset()
-                k = len(tallies)
-                video = EpisodeVideo(env, camera) if k < len(videos) else None
-                if video is not None:
-                    video.capture()
-                for _ in range(max_steps):
-                    if policy is None:
-                        td.set("action", env.full_action_spec["action"].rand())
-                    else:
-                        chunk = policy(td.clone(False).to(device))["action_chunk"]
-                        flat = chunk.reshape(n, *chunk.shape[-2:])
-                        act = ensemble(flat) if ensemble_m is not None else flat[:, 0]
-                        td.set("action", act.reshape(*chunk.shape[:-2], -1).to(env.device))
-                    td = env.step(td)
-                    if video is not None:
-                        video.capture_step(td["next"])
-                    if tally.update(td["next"]):
-                        break
-                    td = step_mdp(td)
-                tallies.append(tally)
-                if video is not None:
-                    video.write(videos[k])
-                bar.update()
-    return summarize_episodes(tallies)
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        n = max(1, self.env.batch_size.numel())
+        chunk = self.policy(td.clone(False).to(self.device))["action_chunk"]
+        flat = chunk.reshape(n, *chunk.shape[-2:])
+        act = self.ensemble(flat) if self.ensemble_m is not None else flat[:, 0]
+        return td.set("action", act.reshape(*chunk.shape[:-2], -1).to(self.env.device))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -44,14 +44,12 @@ def main(cfg: DictConfig) -> None:
         env_factory,
         episode_stats,
         eval_splits,
-        evaluate,
         fit_state_norm,
         init_map_queries,
         load_eval_checkpoint,
         load_stage1,
         make_collector,
         make_ppo_models,
-        random_policy,
         ray_session,
         reseed,
         shared_text_encoder,
@@ -82,6 +80,7 @@ def main(cfg: DictConfig) -> None:
         resolve_device,
         video_paths,
     )
+    from sbp_rl.train.evaluation import evaluate, random_policy
 
     # Evaluation only: the run is the checkpoint's own config, with eval/logger/seed overrides.
     eval_from, evaluated = None, None
@@ -196,19 +195,23 @@ def main(cfg: DictConfig) -> None:
         for name, env in eval_envs.items():
             if bank is not None:
                 bank.use(name)  # this split's offline maps
-            args = (env, list(cfg.eval.seeds), cfg.eval.episodes_per_seed, cfg.eval.max_steps)
+            args = {
+                "seeds": list(cfg.eval.seeds),
+                "episodes_per_seed": cfg.eval.episodes_per_seed,
+                "max_steps": cfg.eval.max_steps,
+            }
             videos = video_paths(cfg, name, collected_frames)
             with timeit(f"eval/{name}"):
                 bar = f"eval {name}" if cfg.logger.progress_bar else None
                 camera = cfg.model.camera if cfg.model.use_image else None  # the policy's view
-                stats = evaluate(actor, *args, videos=videos, progress=bar, camera=camera)
+                stats = evaluate(actor, env, **args, videos=videos, progress=bar, camera=camera)
             out.update({f"eval/{name}/{k}": v for k, v in stats.items()})
             if logger is not None:
                 for k, path in enumerate(videos):
                     logger.log_video(f"eval/{name}/video_{k}", path, step=collected_frames)
             if cfg.eval.random_baseline:
                 if not any(k.startswith(f"eval/{name}/") for k in random_stats):
-                    stats = evaluate(random_policy(env), *args)
+                    stats = evaluate(random_policy(env), env, **args)
                     random_stats.update({f"eval/{name}/random/{k}": v for k, v in stats.items()})
                 out.update({k: v for k, v in random_stats.items() if k.startswith(f"eval/{name}/")})
         if bank is not None:

@@ -29,11 +29,9 @@ from torchrl.envs import (
     Compose,
     EnvBase,
     ExcludeTransform,
-    ExplorationType,
     RewardSum,
     StepCounter,
     TransformedEnv,
-    set_exploration_type,
 )
 
 from sbp_rl import keys as _keys
@@ -41,11 +39,11 @@ from sbp_rl import runs
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.registry import task_scene_ids
-from sbp_rl.episode_stats import EpisodeTally, summarize_episodes
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.runs import check_device, check_values, nested_key, resolve_checkpoint
+from sbp_rl.train.evaluation import random_policy
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before an env, a model or a worker exists
@@ -779,93 +777,6 @@ def reseed(collector, seed: int, backend: str) -> None:
     collector.set_seed(seed)
     if backend == "single":  # the others reset their workers in set_seed (and seed their RNGs)
         collector.reset()
-
-
-# ------------------------------------------------------------------------------------------------
-# Evaluation
-# ------------------------------------------------------------------------------------------------
-
-
-def evaluate(
-    policy: Callable[[TensorDictBase], TensorDictBase],
-    env: EnvBase,
-    seeds: Sequence[int],
-    episodes_per_seed: int,
-    max_steps: int,
-    videos: Sequence[Path] = (),
-    progress: str | None = None,
-    camera: str | None = None,
-) -> dict[str, float]:
-    """Success rate and episode reward of ``policy``, averaged over seeds x episodes (x sub-envs).
-
-    The policy acts deterministically (:class:`ExplorationType.DETERMINISTIC`); each sub-env
-    counts its first episode after each reset. The global RNG is restored afterwards, so that
-    evaluating never changes the training run. The first ``len(videos)`` episodes are recorded
-    (:class:`~sbp_rl.envs.episode_video.EpisodeVideo` of ``camera``, the env's first by
-    default, beside the overview; sub-env 0) into those mp4 files. With ``progress`` (its
-    description) a tqdm bar counts the episodes.
-
-    Returns:
-        dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
-        step), ``reward`` (episode return), ``episode_length``, ``episodes``.
-    """
-    import tqdm
-
-    from sbp_rl.envs.episode_video import EpisodeVideo
-
-    tallies = []
-    with (
-        torch.random.fork_rng(devices=[]),
-        torch.no_grad(),
-        set_exploration_type(ExplorationType.DETERMINISTIC),
-        tqdm.tqdm(
-            total=len(seeds) * episodes_per_seed,
-            desc=progress,
-            unit="episode",
-            leave=False,
-            disable=progress is None,
-        ) as bar,
-    ):
-        for seed in seeds:
-            torch.manual_seed(seed)
-            env.set_seed(int(seed))
-            for _ in range(episodes_per_seed):
-                k = len(tallies)
-                video = EpisodeVideo(env, camera) if k < len(videos) else None
-                tallies.append(_episode(policy, env, max_steps, video))
-                if video is not None:
-                    video.write(videos[k])
-                bar.update()
-    return summarize_episodes(tallies)
-
-
-def _episode(policy, env: EnvBase, max_steps: int, video=None) -> EpisodeTally:
-    from torchrl.envs.utils import step_mdp
-
-    td = env.reset()
-    device = td.device if td.device is not None else torch.device("cpu")
-    tally = EpisodeTally(max(1, env.batch_size.numel()), device)
-    if video is not None:
-        video.capture()
-    for _ in range(max_steps):
-        td = policy(td)
-        if video is None:
-            td, td_next = env.step_and_maybe_reset(td)
-        else:  # the same, with the frame of the state the action led to, before any reset
-            td = env.step(td)
-            video.capture_step(td["next"])
-            td_next = env.maybe_reset(step_mdp(td))
-        if tally.update(td["next"]):
-            break
-        td = td_next
-    return tally
-
-
-def random_policy(env: EnvBase) -> Callable[[TensorDictBase], TensorDictBase]:
-    """A uniform random policy over the env's action spec (the ER / SR baseline)."""
-    from torchrl.envs.utils import RandomPolicy
-
-    return RandomPolicy(env.full_action_spec)
 
 
 # ------------------------------------------------------------------------------------------------
