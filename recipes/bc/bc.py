@@ -47,7 +47,6 @@ def main(cfg: DictConfig) -> None:
         make_replay_buffer,
         parameter_digests,
         required_obs,
-        trainable,
     )
 
     from sbp_rl.checkpoint import (
@@ -74,6 +73,7 @@ def main(cfg: DictConfig) -> None:
         write_eval_json,
     )
     from sbp_rl.train.evaluation import evaluate, random_policy
+    from sbp_rl.train.models import trainable
 
     # Checks first: a bad config fails here, before the data, a model or an env exists.
     eval_only = cfg.eval.checkpoint is not None

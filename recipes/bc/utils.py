@@ -29,6 +29,7 @@ from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.policy.map_bank import MapBankToken
 from sbp_rl.paths import resolve_path
 from sbp_rl.runs import check_values, nested_key
+from sbp_rl.train.models import map_token_encoder
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before the data, a model or an env exists
@@ -483,7 +484,9 @@ def make_bc_policy(
         keys.append(_keys.TASK_EMBEDDING)
         token_dims.append(emb.get_out_dim())
     if method == "map_bc":
-        parts["map_token"] = MapBankToken(_map_token_encoder(cfg, device)).to(device)
+        parts["map_token"] = MapBankToken(
+            map_token_encoder(cfg.mapping, cfg.model.map_token, device)
+        ).to(device)
         keys.append(_keys.MAP_TOKEN)
         token_dims.append(mc.map_token.dim)
     if method == "point_cloud":
@@ -517,18 +520,6 @@ def make_bc_policy(
         **seq,
     )
     return parts, TensorDictSequential(*parts.values())
-
-
-def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
-    from sbp_rl.modules.policy.map_token import make_map_token_encoder
-
-    decoder = make_decoder(cfg.mapping).to(device)
-    return make_map_token_encoder(decoder, cfg.model.map_token, device=device)
-
-
-def trainable(parts: nn.Module) -> list[nn.Parameter]:
-    """Parameters that BC trains (the frozen decoder is left out)."""
-    return [p for p in parts.parameters() if p.requires_grad]
 
 
 def load_map_bank(parts: nn.ModuleDict, cfg: DictConfig, split: str | None) -> None:

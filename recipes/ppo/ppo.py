@@ -54,7 +54,6 @@ def main(cfg: DictConfig) -> None:
         reseed,
         shared_text_encoder,
         token_effect,
-        trainable,
         write_eval_json,
     )
 
@@ -81,6 +80,7 @@ def main(cfg: DictConfig) -> None:
         video_paths,
     )
     from sbp_rl.train.evaluation import evaluate, random_policy
+    from sbp_rl.train.models import trainable
 
     # Evaluation only: the run is the checkpoint's own config, with eval/logger/seed overrides.
     eval_from, evaluated = None, None

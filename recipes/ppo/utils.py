@@ -44,6 +44,7 @@ from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.runs import check_device, check_values, nested_key, resolve_checkpoint
 from sbp_rl.train.evaluation import random_policy
+from sbp_rl.train.models import map_token_encoder
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before an env, a model or a worker exists
@@ -488,7 +489,9 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
     token = mc.map_token
     if cfg.curriculum.stage == 2:
         online = cfg.mapping.mode == "online"  # the env carries each sample's map
-        parts["map_token"] = MapBankToken(_map_token_encoder(cfg, device), read_maps=online)
+        parts["map_token"] = MapBankToken(
+            map_token_encoder(cfg.mapping, cfg.model.map_token, device), read_maps=online
+        )
         if cfg.mapping.mode == "offline":
             load_map_banks(cfg, parts["map_token"])
     parts["fusion"] = GatedMapFusion(
@@ -567,19 +570,6 @@ def load_map_banks(cfg: DictConfig, bank: nn.Module) -> None:
     bank.use("id")
 
 
-def _map_token_encoder(cfg: DictConfig, device: torch.device) -> nn.Module:
-    """The map-token encoder of ``model.map_token``; its centroids (if any) are in units of the
-    grid's half extent, from the grid's centre."""
-    from sbp_rl.modules.policy.map_token import make_map_token_encoder
-
-    decoder = make_decoder(cfg.mapping).to(device)
-    token = OmegaConf.to_container(cfg.model.map_token, resolve=True)
-    lo, hi = np.array(cfg.mapping.grid.bounds_min), np.array(cfg.mapping.grid.bounds_max)
-    token["coord_center"] = ((lo + hi) / 2).tolist()
-    token["coord_scale"] = float(2 / (hi - lo).max())
-    return make_map_token_encoder(decoder, token, device=device, grid=grid_config(cfg.mapping))
-
-
 def load_stage1(parts: nn.ModuleDict, path: Path) -> None:
     """Load a stage-1 checkpoint's policy into a stage-2 model: all but the new map-token module
     and the gate, which keeps this model's initial value."""
@@ -606,11 +596,6 @@ def load_stage1(parts: nn.ModuleDict, path: Path) -> None:
     # Stage 1 never reads the token, so its gate logit is its untrained initial value: the
     # stage-2 model keeps its own (model.map_token.gate_bias of this run).
     parts["fusion"].gate_logit.data.copy_(gate)
-
-
-def trainable(parts: nn.Module) -> list[nn.Parameter]:
-    """Parameters that PPO trains (the frozen decoder is left out)."""
-    return [p for p in parts.parameters() if p.requires_grad]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -231,10 +231,11 @@ def test_methods_share_the_act_transformer_and_train(demos, method):
     assert act.token_keys == tokens
     assert (type(act.encoder).__name__ == "RoPETransformerEncoder") == (method == "uplifted")
     from sbp_rl.objectives import ACTLoss
+    from sbp_rl.train.models import trainable
 
     loss = ACTLoss(policy, decay=cfg.loss.decay)(samples[:6])["loss_act"]
     loss.backward()
-    grads = [p.grad for p in utils.trainable(parts)]
+    grads = [p.grad for p in trainable(parts)]
     assert all(g is not None for g in grads) and loss.item() > 0
 
 
