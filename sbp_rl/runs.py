@@ -36,13 +36,10 @@ __all__ = [
     "video_paths",
     "config_differences",
     "derived_seed",
-    "eval_table",
     "make_logger",
     "nested_key",
-    "ppo_method_name",
     "resolve_checkpoint",
     "resolve_device",
-    "write_eval_json",
     "write_json",
 ]
 
@@ -67,50 +64,6 @@ def nested_key(name: str) -> NestedKey:
     if not parts:
         raise ConfigError(f"empty observation key {name!r}")
     return parts[0] if len(parts) == 1 else parts
-
-
-PROPRIOCEPTIVE_KEYS = ("extra/tcp_pose", "extra/is_grasped")
-"""State entries outside ``agent/`` that a robot measures itself (with ``agent/*``, proprioception)."""
-
-
-def ppo_method_name(config: Mapping[str, Any]) -> str | None:
-    """The method a PPO run's config trains, named by what its policy observes.
-
-    Stage 2 reads the map token: ``Map-RL (offline)`` or ``Map-RL (online)``. Stage 1 does not:
-    ``Image-RL`` when the policy reads images (``model.use_image``), ``Privileged state`` when
-    its state holds more than proprioception (``agent/*``, :data:`PROPRIOCEPTIVE_KEYS`; a
-    ``null`` ``model.state_keys`` in ``obs_mode=state`` is the whole flat state, object poses
-    included), else ``No map``. ``None`` for a config that is not a PPO run's.
-
-    Examples:
-        >>> ppo_method_name({"curriculum": {"stage": 2}, "mapping": {"mode": "online"}})
-        'Map-RL (online)'
-        >>> model = {"use_image": False, "state_keys": ["agent/qpos", "extra/tcp_pose"]}
-        >>> ppo_method_name({"curriculum": {"stage": 1}, "model": model})
-        'No map'
-        >>> model["state_keys"].append("extra/red_cube_pose")
-        >>> ppo_method_name({"curriculum": {"stage": 1}, "model": model})
-        'Privileged state'
-        >>> ppo_method_name({"curriculum": {"stage": 1}, "model": {"use_image": True}})
-        'Image-RL'
-    """
-    if not config or "curriculum" not in config:
-        return None
-    stage = config["curriculum"].get("stage")
-    if stage == 2:
-        mode = (config.get("mapping") or {}).get("mode")
-        return f"Map-RL ({mode})" if mode in ("offline", "online") else None
-    if stage != 1:
-        return None
-    model = config.get("model") or {}
-    if model.get("use_image"):
-        return "Image-RL"
-    keys = model.get("state_keys")
-    if keys is None:
-        obs_mode = (config.get("env") or {}).get("obs_mode", "state")
-        return "Privileged state" if obs_mode == "state" else "No map"
-    own = [k for k in keys if k.startswith("agent/") or k in PROPRIOCEPTIVE_KEYS]
-    return "No map" if len(own) == len(keys) else "Privileged state"
 
 
 def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
@@ -436,34 +389,6 @@ def _rewind_csv(logger: Any) -> None:
         atomic_write(path, lambda tmp, rows=rows: Path(tmp).write_text(rows), suffix=".csv")
 
 
-def eval_table(metrics: Mapping[str, float]) -> str:
-    """An evaluation as a markdown table: one row per split (and per split's random baseline).
-
-    Args:
-        metrics (Mapping): ``eval/{name}/{metric}`` and ``eval/{name}/random/{metric}`` entries,
-            with metrics ``success_once``, ``success_at_end``, ``reward`` and ``episodes``
-            (others are ignored).
-
-    Examples:
-        >>> m = {"eval/id/success_once": 0.5, "eval/id/success_at_end": 0.25,
-        ...      "eval/id/reward": 3.0, "eval/id/episodes": 4}
-        >>> print(eval_table(m))
-        | scenes | SR (once) | SR (at end) | ER | episodes |
-        |---|---|---|---|---|
-        | id | 0.500 | 0.250 | 3.000 | 4 |
-    """
-    rows = sorted({k.split("/")[1] + ("/random" if "/random/" in k else "") for k in metrics})
-    lines = ["| scenes | SR (once) | SR (at end) | ER | episodes |", "|---|---|---|---|---|"]
-    for row in rows:
-        name, _, rnd = row.partition("/")
-        p = f"eval/{name}/" + (f"{rnd}/" if rnd else "")
-        lines.append(
-            f"| {row} | {metrics[p + 'success_once']:.3f} | {metrics[p + 'success_at_end']:.3f} "
-            f"| {metrics[p + 'reward']:.3f} | {metrics[p + 'episodes']} |"
-        )
-    return "\n".join(lines)
-
-
 EVAL_OVERRIDES = ("eval", "logger", "seed")
 """Config groups (and keys) that a command line may change in an evaluation-only run."""
 
@@ -549,32 +474,3 @@ def write_json(path: str | os.PathLike, data: Any) -> Path:
             f.write("\n")
 
     return atomic_write(path, write)
-
-
-def write_eval_json(
-    path: str | os.PathLike,
-    method: str,
-    task: str,
-    metrics: Mapping[str, float],
-    checkpoint: str | os.PathLike | None,
-    **counts: int,
-) -> Path:
-    """Write a run's evaluation summary, ``eval.json``: one flat JSON object, atomically.
-
-    Keys, in order: ``method``, ``task``, the ``eval/{split}[/random]/{metric}`` entries of
-    ``metrics``, each of ``counts`` (``collected_frames=...``, ``train_steps=...``) and
-    ``checkpoint`` (the absolute path of the evaluated checkpoint, or ``None`` when its weights
-    were not saved).
-
-    Examples:
-        >>> import json, tempfile
-        >>> out = Path(tempfile.mkdtemp()) / "eval.json"
-        >>> _ = write_eval_json(out, "Map-BC", "PickCube-v1", {"eval/id/reward": 1.5}, None,
-        ...                     train_steps=4)
-        >>> json.loads(out.read_text())
-        {'method': 'Map-BC', 'task': 'PickCube-v1', 'eval/id/reward': 1.5, 'train_steps': 4, 'checkpoint': None}
-    """
-    summary: dict[str, Any] = {"method": method, "task": task, **metrics}
-    summary.update({name: int(value) for name, value in counts.items()})
-    summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
-    return write_json(path, summary)

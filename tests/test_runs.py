@@ -17,14 +17,13 @@ from sbp_rl.runs import (
     check_resume,
     config_differences,
     derived_seed,
-    eval_table,
     make_logger,
     nested_key,
     resolve_checkpoint,
     resolve_device,
-    write_eval_json,
     write_json,
 )
+from sbp_rl.train.eval_files import eval_table, write_eval_json
 
 
 def test_nested_key():

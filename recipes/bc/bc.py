@@ -33,7 +33,6 @@ def main(cfg: DictConfig) -> None:
     from torchrl._utils import logger as torchrl_logger
     from torchrl._utils import timeit
     from utils import (
-        METHODS,
         RESUME_GROUPS,
         ChunkActor,
         check_config,
@@ -65,13 +64,12 @@ def main(cfg: DictConfig) -> None:
         check_resume,
         derived_seed,
         eval_only_config,
-        eval_table,
         make_logger,
         resolve_checkpoint,
         resolve_device,
         video_paths,
-        write_eval_json,
     )
+    from sbp_rl.train.eval_files import BC_METHODS, eval_table, write_eval_json
     from sbp_rl.train.evaluation import evaluate, random_policy
     from sbp_rl.train.models import trainable
 
@@ -179,7 +177,7 @@ def main(cfg: DictConfig) -> None:
         return out
 
     def write_results(stats: dict[str, float], checkpoint: Path | None, at_step: int) -> None:
-        method = METHODS[cfg.model.method]
+        method = BC_METHODS[cfg.model.method]
         write_eval_json("eval.json", method, cfg.env.env_id, stats, checkpoint, train_steps=at_step)
         torchrl_logger.info("evaluation (deterministic policy):\n" + eval_table(stats))
 

@@ -29,19 +29,12 @@ from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.policy.map_bank import MapBankToken
 from sbp_rl.paths import resolve_path
 from sbp_rl.runs import check_values, nested_key
+from sbp_rl.train.eval_files import BC_METHODS
 from sbp_rl.train.models import map_token_encoder
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before the data, a model or an env exists
 # ------------------------------------------------------------------------------------------------
-
-METHODS = {
-    "map_bc": "Map-BC",
-    "image_bc": "Image-BC",
-    "point_cloud": "Point Cloud",
-    "uplifted": "Uplifted",
-}
-"""``model.method`` -> the method's name in tables and ``eval.json``."""
 
 RESUME_GROUPS = ("seed", "env", "data", "mapping", "model", "loss", "optim")
 """Config groups that must not change when a run resumes (the step count may)."""
@@ -293,8 +286,8 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
     """
     check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps", "data.num_episodes"])
     m = cfg.model
-    if m.method not in METHODS:
-        raise ConfigError(f"model.method must be one of {list(METHODS)}, got {m.method!r}")
+    if m.method not in BC_METHODS:
+        raise ConfigError(f"model.method must be one of {list(BC_METHODS)}, got {m.method!r}")
     if uses_depth(cfg) and cfg.env.obs_mode not in DEPTH_OBS_MODES:
         raise ConfigError(
             f"model.method={m.method!r} back-projects depth, which env.obs_mode="

@@ -33,7 +33,6 @@ def main(cfg: DictConfig) -> None:
         format_tables,
         locate,
         plot_bars,
-        read_eval_json,
         reevaluate,
         results_payload,
         run_config,
@@ -42,6 +41,7 @@ def main(cfg: DictConfig) -> None:
 
     from sbp_rl.curves import plot_curves
     from sbp_rl.runs import write_json
+    from sbp_rl.train.eval_files import read_eval_json
 
     base = Path(get_original_cwd())
     out = Path.cwd()

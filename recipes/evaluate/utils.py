@@ -1,12 +1,12 @@
-"""Pieces of the evaluate recipe: find runs, re-evaluate checkpoints, read eval.json, build tables.
+"""Pieces of the evaluate recipe: find runs, re-evaluate checkpoints, build tables and figures.
 
-Every function raises :class:`EvaluateError` naming the run, the file or the key at fault.
+Every function raises :class:`EvaluateError` naming the run, the file or the key at fault (an
+eval.json that cannot be read: :class:`sbp_rl.train.eval_files.EvalFileError`).
 """
 
 from __future__ import annotations
 
 import glob as globlib
-import json
 import math
 import os
 import subprocess
@@ -17,30 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from sbp_rl._io import atomic_write
+from sbp_rl.train.eval_files import METRICS, RANDOM, SPLITS, TABLES, Result, table_of
 
 RECIPE_ROOT = Path(__file__).resolve().parents[1]  # recipes/ (in a wheel: sbp_rl/recipes)
 """The repository root (``recipes/<recipe>/<recipe>.py`` live below it)."""
-
-TABLES: dict[str, tuple[str, ...]] = {
-    "Table I: behaviour cloning": ("Map-BC", "Image-BC", "Point Cloud", "Uplifted"),
-    "Table II: reinforcement learning": (
-        "Privileged state",
-        "No map",
-        "Image-RL",
-        "Map-RL (offline)",
-        "Map-RL (online)",
-    ),
-}
-"""The paper's tables and their method rows, in the paper's order."""
-
-RANDOM = "Random policy"
-"""Row name of the uniform random policy (from ``eval/{split}/random/...`` entries)."""
-
-SPLITS = ("id", "ood")
-"""Evaluation names of eval.json: the training split and the novel-scene split."""
-
-METRICS = ("success_once", "success_at_end", "reward", "episodes")
-"""Metrics every evaluated split of eval.json carries."""
 
 RECIPES = ("ppo", "bc")
 """Recipes with an eval-only mode (``eval.checkpoint=...``)."""
@@ -306,97 +286,6 @@ def reevaluate(
             f"({why}); log {log}:\n{tail}"
         )
     return result
-
-
-# --------------------------------------------------------------------------------------------- #
-# eval.json
-# --------------------------------------------------------------------------------------------- #
-@dataclass(frozen=True)
-class Result:
-    """One evaluated run: its row, its column and the flat ``eval/...`` metrics of its eval.json."""
-
-    source: Path
-    method: str
-    task: str
-    metrics: dict[str, float]
-
-
-def method_from_config(config: Mapping[str, Any] | None) -> str | None:
-    """The table row of a PPO run from its config, named by what its policy observes
-    (:func:`sbp_rl.runs.ppo_method_name`).
-
-    Examples:
-        >>> method_from_config({"curriculum": {"stage": 2}, "mapping": {"mode": "offline"}})
-        'Map-RL (offline)'
-        >>> method_from_config({"data": {}}) is None
-        True
-    """
-    from sbp_rl.runs import ppo_method_name
-
-    return ppo_method_name(config) if config else None
-
-
-def read_eval_json(
-    path: Path,
-    *,
-    method: str | None = None,
-    task: str | None = None,
-    config: Mapping[str, Any] | None = None,
-) -> Result:
-    """Read and check one eval.json (the recipes' shared format).
-
-    ``method`` and ``task`` (a run entry's) override the file's; when the file lacks them, a PPO
-    run's config gives them (``curriculum.stage`` and ``mapping.mode``; ``env.env_id``). Every
-    evaluated split (``eval/id/...``, ``eval/ood/...`` and their ``random/`` baselines) must carry
-    all of :data:`METRICS`, and ``eval/id/`` must be there.
-    """
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise EvaluateError(f"{str(path)!r}: not a readable eval.json ({err})") from err
-    if not isinstance(data, dict):
-        raise EvaluateError(f"{str(path)!r}: eval.json must hold one JSON object")
-    method = method or data.get("method") or method_from_config(config)
-    task = task or data.get("task") or ((config or {}).get("env") or {}).get("env_id")
-    missing = [k for k, v in (("method", method), ("task", task)) if not v]
-    groups = sorted(
-        {k.rsplit("/", 1)[0] for k in data if k.startswith("eval/") and k.count("/") >= 2}
-    )
-    if "eval/id" not in groups:
-        missing.append("eval/id/*")
-    missing += [f"{g}/{m}" for g in groups for m in METRICS if f"{g}/{m}" not in data]
-    if missing:
-        raise EvaluateError(f"{str(path)!r}: eval.json lacks the keys {missing}")
-    unknown = [g for g in groups if g.split("/")[1] not in SPLITS]
-    if unknown:
-        raise EvaluateError(
-            f"{str(path)!r}: unknown evaluation names {unknown}; eval.json has eval/<name>/... "
-            f"for name in {SPLITS}"
-        )
-    table_of(method, where=str(path))
-    bad = [
-        k
-        for k, v in data.items()
-        if k.startswith("eval/") and (isinstance(v, bool) or not isinstance(v, int | float))
-    ]
-    if bad:
-        raise EvaluateError(f"{str(path)!r}: eval.json metrics {bad} are not numbers")
-    metrics = {k: float(v) for k, v in data.items() if k.startswith("eval/")}
-    return Result(Path(path), str(method), str(task), metrics)
-
-
-def table_of(method: str, where: str = "") -> str:
-    """The paper table that holds ``method`` (see :data:`TABLES`).
-
-    Examples:
-        >>> table_of("Map-RL (online)")
-        'Table II: reinforcement learning'
-    """
-    for table, methods in TABLES.items():
-        if method in methods:
-            return table
-    known = [m for ms in TABLES.values() for m in ms]
-    raise EvaluateError(f"{where + ': ' if where else ''}unknown method {method!r}; known: {known}")
 
 
 # --------------------------------------------------------------------------------------------- #

@@ -73,12 +73,12 @@ def main(cfg: DictConfig) -> None:
         check_resume,
         derived_seed,
         eval_only_config,
-        eval_table,
         make_logger,
         resolve_checkpoint,
         resolve_device,
         video_paths,
     )
+    from sbp_rl.train.eval_files import eval_table
     from sbp_rl.train.evaluation import evaluate, random_policy
     from sbp_rl.train.models import trainable
 

@@ -35,7 +35,6 @@ from torchrl.envs import (
 )
 
 from sbp_rl import keys as _keys
-from sbp_rl import runs
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.envs.registry import task_scene_ids
@@ -43,6 +42,7 @@ from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.runs import check_device, check_values, nested_key, resolve_checkpoint
+from sbp_rl.train import eval_files
 from sbp_rl.train.evaluation import random_policy
 from sbp_rl.train.models import map_token_encoder
 
@@ -769,13 +769,9 @@ def reseed(collector, seed: int, backend: str) -> None:
 # ------------------------------------------------------------------------------------------------
 
 
-EVAL_METRICS = ("success_once", "success_at_end", "reward", "episodes")
-"""The metrics of ``eval.json`` (one per split, and per split for the random baseline)."""
-
-
 def method_name(cfg: DictConfig) -> str:
-    """The method the run trains, named by what its policy observes (:func:`sbp_rl.runs.ppo_method_name`)."""
-    return runs.ppo_method_name(OmegaConf.to_container(cfg, resolve=True))
+    """The method the run trains, named by what its policy observes (:func:`sbp_rl.train.eval_files.ppo_method_name`)."""
+    return eval_files.ppo_method_name(OmegaConf.to_container(cfg, resolve=True))
 
 
 def write_eval_json(
@@ -785,10 +781,10 @@ def write_eval_json(
     collected_frames: int,
     checkpoint: str | os.PathLike | None,
 ) -> Path:
-    """Write ``eval.json`` (:func:`sbp_rl.runs.write_eval_json`) with the metrics of
-    :data:`EVAL_METRICS` and ``collected_frames``."""
-    kept = {k: v for k, v in metrics.items() if k.rsplit("/", 1)[-1] in EVAL_METRICS}
-    return runs.write_eval_json(
+    """Write ``eval.json`` (:func:`sbp_rl.train.eval_files.write_eval_json`) with the metrics of
+    :data:`sbp_rl.train.eval_files.METRICS` and ``collected_frames``."""
+    kept = {k: v for k, v in metrics.items() if k.rsplit("/", 1)[-1] in eval_files.METRICS}
+    return eval_files.write_eval_json(
         path,
         method_name(cfg),
         cfg.env.env_id,

@@ -1,7 +1,8 @@
 """What the recipes share, as a library: the evaluation loop and random baseline
-(:mod:`~sbp_rl.train.evaluation`), scenes and splits of a run (:mod:`~sbp_rl.train.scenes`) and
-the map-token factory (:mod:`~sbp_rl.train.map_token`).
+(:mod:`~sbp_rl.train.evaluation`), ``eval.json`` with its metrics and method names
+(:mod:`~sbp_rl.train.eval_files`), and model pieces built from config groups
+(:mod:`~sbp_rl.train.models`).
 
-Each takes a composed Hydra config's groups (``cfg.env``, ``cfg.mapping``, ...) or plain values,
-so a recipe's ``utils.py`` keeps only what is its own.
+Each takes a composed Hydra config's groups (``cfg.mapping``, ``cfg.model.map_token``, ...) or
+plain values, so a recipe's ``utils.py`` keeps only what is its own.
 """

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from sbp_rl.train.eval_files import EvalFileError, Result, read_eval_json
+
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE_DIR = ROOT / "recipes" / "evaluate"
 
@@ -51,7 +53,7 @@ def results_of(*folders: Path, **kw):
     out = []
     for spec in specs:
         loc = U.locate(spec)
-        out.append(U.read_eval_json(loc.eval_json, config=U.run_config(loc), **kw))
+        out.append(read_eval_json(loc.eval_json, config=U.run_config(loc), **kw))
     return out
 
 
@@ -162,8 +164,8 @@ def test_eval_json_lacking_keys_is_named(tmp_path, drop, named):
     del data[drop]
     path = tmp_path / "eval.json"
     path.write_text(json.dumps(data))
-    with pytest.raises(U.EvaluateError, match=f"lacks the keys .*{named}") as err:
-        U.read_eval_json(path)
+    with pytest.raises(EvalFileError, match=f"lacks the keys .*{named}") as err:
+        read_eval_json(path)
     assert str(path) in str(err.value)
 
 
@@ -171,17 +173,17 @@ def test_eval_json_without_id_and_unknown_names(tmp_path):
     path = tmp_path / "eval.json"
     data = {"method": "Image-RL", "task": TASK_A, **metrics(0.0, 1.0, splits=("ood",))}
     path.write_text(json.dumps(data))
-    with pytest.raises(U.EvaluateError, match=r"'eval/id/\*'"):
-        U.read_eval_json(path)
+    with pytest.raises(EvalFileError, match=r"'eval/id/\*'"):
+        read_eval_json(path)
     path.write_text(json.dumps({**data, **metrics(0.0, 1.0, splits=("id", "val"))}))
-    with pytest.raises(U.EvaluateError, match="unknown evaluation names"):
-        U.read_eval_json(path)
+    with pytest.raises(EvalFileError, match="unknown evaluation names"):
+        read_eval_json(path)
     path.write_text(json.dumps({**data, **metrics(0.0, 1.0), "method": "Dreamer"}))
-    with pytest.raises(U.EvaluateError, match="unknown method 'Dreamer'"):
-        U.read_eval_json(path)
+    with pytest.raises(EvalFileError, match="unknown method 'Dreamer'"):
+        read_eval_json(path)
     path.write_text("{not json")
-    with pytest.raises(U.EvaluateError, match="not a readable eval.json"):
-        U.read_eval_json(path)
+    with pytest.raises(EvalFileError, match="not a readable eval.json"):
+        read_eval_json(path)
 
 
 def test_paths_that_are_not_runs(tmp_path):
@@ -268,7 +270,7 @@ def test_curves_group_runs_like_the_tables(tmp_path):
     runs.append(bc)
     runs.append(make_run(tmp_path / "bare", "Image-RL", TASK_A, metrics(0.1, 2.0)))
     located = [U.locate(s) for s in U.expand_runs([str(r) for r in runs], None, Path("/"))]
-    results = [U.read_eval_json(loc.eval_json, config=None) for loc in located]
+    results = [read_eval_json(loc.eval_json, config=None) for loc in located]
     curves, recipes = U.collect_curves(located, results)
     assert sorted(curves) == ["Map-BC", "Map-RL (offline)"] and sorted(recipes) == [
         "bc",
@@ -284,7 +286,7 @@ def test_curves_group_runs_like_the_tables(tmp_path):
     panels, xlabel = U.curve_panels(recipes)
     assert panels["train"] == "training: reward (PPO) / loss (BC)" and "steps" in xlabel
     assert U.curve_panels(["ppo"]) == ({**panels, "train": "training reward"}, "frames")
-    results[2] = U.Result(results[2].source, "Map-BC", TASK_B, results[2].metrics)
+    results[2] = Result(results[2].source, "Map-BC", TASK_B, results[2].metrics)
     assert "Map-BC (OutOfViewPick-v1)" in U.collect_curves(located, results)[0]
 
 

@@ -18,7 +18,9 @@ def test_evaluate_counts_episodes_calls_the_hook_and_restores_the_rng():
     stats = evaluate(
         act, env, seeds=[0, 1], episodes_per_seed=2, max_steps=3, on_reset=lambda: resets.append(1)
     )
-    assert torch.equal(torch.random.get_rng_state(), before)  # evaluating never moves training's RNG
+    assert torch.equal(
+        torch.random.get_rng_state(), before
+    )  # evaluating never moves training's RNG
     assert stats["episodes"] == 4 and len(resets) == 4 and len(steps) == 4 * 3
     assert stats["episode_length"] == 3 and stats["success_once"] == 0.0
     random = evaluate(random_policy(env), env, seeds=[0], episodes_per_seed=1, max_steps=2)
