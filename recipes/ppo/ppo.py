@@ -50,8 +50,6 @@ def main(cfg: DictConfig) -> None:
         load_stage1,
         make_collector,
         make_ppo_models,
-        ray_session,
-        reseed,
         shared_text_encoder,
         token_effect,
         write_eval_json,
@@ -78,6 +76,7 @@ def main(cfg: DictConfig) -> None:
         resolve_device,
         video_paths,
     )
+    from sbp_rl.train.collectors import ray_session, reseed
     from sbp_rl.train.eval_files import eval_table
     from sbp_rl.train.evaluation import evaluate, random_policy
     from sbp_rl.train.models import trainable
@@ -247,7 +246,7 @@ def main(cfg: DictConfig) -> None:
     backend = cfg.collector.backend
     ray_async = backend == "ray" and not cfg.collector.ray.sync
     reseed_each_batch = cfg.collector.reseed_each_batch and not ray_async
-    runtime = ray_session(cfg) if remaining > 0 else contextlib.nullcontext()
+    runtime = ray_session(cfg.collector) if remaining > 0 else contextlib.nullcontext()
     with runtime, contextlib.ExitStack() as cleanup:
         if remaining > 0:
             collector = make_collector(cfg, actor, remaining, policy_device, device, text_encoder)

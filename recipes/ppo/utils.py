@@ -6,24 +6,20 @@ is not in ``config.yaml``.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import importlib.util
 import os
-import sys
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -42,7 +38,7 @@ from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.runs import check_device, check_values, nested_key, resolve_checkpoint
-from sbp_rl.train import eval_files
+from sbp_rl.train import collectors, eval_files
 from sbp_rl.train.evaluation import random_policy
 from sbp_rl.train.models import map_token_encoder
 
@@ -611,117 +607,16 @@ def make_collector(
     storing_device: torch.device,
     text_encoder: Any = None,
 ):
-    """The collector of ``collector.backend``.
-
-    - ``single``: a ``Collector`` in this process (one CPU env, or one batched GPU env);
-    - ``multi``: a ``MultiSyncCollector``, one CPU env per worker process, weights through
-      shared memory;
-    - ``ray``: TorchRL's ``RayCollector``, one :class:`ReseedingCollector` per Ray actor
-      (``collector.num_workers`` of them, ``collector.ray.num_cpus`` / ``num_gpus`` each), on the
-      Ray runtime of :func:`ray_session`; weights go out through ``RayWeightSyncScheme`` (a gloo
-      process group). ``collector.ray.sync`` gathers ``frames_per_batch / num_workers`` frames
-      from every worker per batch; async hands out each worker's batch of ``frames_per_batch``
-      frames as it comes and updates that worker's weights right after.
-
-    Every worker builds its env with the same :func:`env_factory`.
-    """
-    from torchrl.collectors import MultiSyncCollector
-
-    c = cfg.collector
-    split = cfg.env.split
-    common = {
-        "frames_per_batch": c.frames_per_batch,
-        "total_frames": total_frames,
-        "device": policy_device,
-        "storing_device": storing_device,
-        "auto_register_policy_transforms": False,
-    }
-    if c.backend == "single":
-        return Collector(env_factory(cfg, split, text_encoder), policy, **common)
-    if c.backend == "multi":
-        from torchrl.weight_update import SharedMemWeightSyncScheme
-
-        return MultiSyncCollector(
-            [env_factory(cfg, split, text_encoder)] * c.num_workers,
-            policy,
-            cat_results="stack",
-            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            **common,
-        )
-    from ray import cloudpickle
-    from torchrl.collectors.distributed import RayCollector
-
-    # The workers import sbp_rl, but not this recipe folder: its functions travel by value.
-    if __name__ in sys.modules:
-        cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    remote = {"num_cpus": c.ray.num_cpus, "num_gpus": c.ray.num_gpus or None}
-    collector = RayCollector(
-        [env_factory(cfg, split, text_encoder)] * c.num_workers,
+    """The collector of ``collector.backend`` (:func:`sbp_rl.train.collectors.make_collector`),
+    every worker building its env with :func:`env_factory`."""
+    return collectors.make_collector(
+        cfg.collector,
+        env_factory(cfg, cfg.env.split, text_encoder),
         policy,
-        frames_per_batch=c.frames_per_batch,
-        total_frames=total_frames,
-        device=policy_device,
-        collector_class=ReseedingCollector,
-        collector_kwargs={"auto_register_policy_transforms": False},
-        remote_configs=remote,
-        sync=c.ray.sync,
-        update_after_each_batch=not c.ray.sync,
+        total_frames,
+        policy_device=policy_device,
+        storing_device=storing_device,
     )
-    collector.update_policy_weights_()  # connects the weight transport before the first batch
-    return collector
-
-
-@contextlib.contextmanager
-def ray_session(cfg: DictConfig) -> Iterator[None]:
-    """The Ray runtime of ``collector.backend=ray``, shut down on exit if this call started it.
-
-    ``collector.ray.address`` null starts a local cluster of ``collector.num_workers *
-    collector.ray.num_cpus`` CPUs (no dashboard; ``collector.ray.object_store_memory``); an
-    address (``auto`` for the cluster of ``ray start`` on this machine, ``ray://host:10001`` for
-    a remote one) joins that cluster, and on exit only disconnects from it. Does nothing for the
-    other backends, or when Ray is already initialised (its owner shuts it down).
-    """
-    if cfg.collector.backend != "ray":
-        yield
-        return
-    import ray
-
-    if ray.is_initialized():
-        yield
-        return
-    r = cfg.collector.ray
-    kwargs: dict[str, Any] = {"logging_level": "warning", "include_dashboard": False}
-    if r.address is None:
-        kwargs["num_cpus"] = cfg.collector.num_workers * r.num_cpus
-        kwargs["num_gpus"] = cfg.collector.num_workers * r.num_gpus
-        kwargs["object_store_memory"] = r.object_store_memory
-    else:
-        kwargs = {"address": r.address, "logging_level": "warning"}
-    ray.init(**kwargs)
-    try:
-        yield
-    finally:
-        ray.shutdown()
-
-
-class ReseedingCollector(Collector):
-    """A ``Collector`` whose ``set_seed`` also seeds its process and resets its envs.
-
-    What ``MultiSyncCollector`` does in each worker (seed the env, ``torch.manual_seed`` and
-    ``np.random.seed`` with the same seed, then reset), for the Ray actors of
-    :func:`make_collector`: there, ``set_seed`` is the only call that reaches the workers, so a
-    batch after a reseed depends only on the weights and the seed, as with the other backends.
-    """
-
-    def __repr__(self) -> str:  # Ray prefixes every line a worker logs with its actor's repr
-        return f"{type(self).__name__}(worker={self.worker_idx})"
-
-    def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        out = super().set_seed(seed, static_seed=static_seed)
-        torch.manual_seed(seed)
-        np.random.seed(seed % 2**32)
-        self.reset()
-        return out
 
 
 def behaviour_log_ratio(actor: nn.Module, batch: TensorDictBase) -> float:
@@ -754,14 +649,6 @@ def token_effect(parts: nn.ModuleDict, batch: TensorDictBase) -> float:
         embedding[..., -parts["fusion"].token_dim :] = 0.0
         loc_0 = head(td.set(_keys.EMBEDDING, embedding))["loc"]
     return (loc - loc_0).abs().mean().item()
-
-
-def reseed(collector, seed: int, backend: str) -> None:
-    """Reseed every env of the collector and the exploration noise, then reset the envs."""
-    torch.manual_seed(seed)
-    collector.set_seed(seed)
-    if backend == "single":  # the others reset their workers in set_seed (and seed their RNGs)
-        collector.reset()
 
 
 # ------------------------------------------------------------------------------------------------
