@@ -2,7 +2,12 @@
 #   python recipes/bc/bc.py data.path=<demos.h5> mapping.map_dir=<maps>      # Map-BC
 #   python recipes/bc/bc.py data.path=<demos.h5> model.method=image_bc       # Image-BC (point_cloud, uplifted)
 #   python recipes/bc/bc.py eval.checkpoint=<run dir>/checkpoints            # evaluate a checkpoint only
+#   python recipes/bc/bc.py ... preset=cpu                                  # the CPU-sized policy (preset/cpu.yaml)
 # Every run writes its resolved config to <run dir>/.hydra/config.yaml.
+
+defaults:
+  - _self_
+  - preset: null               # null: the sizes below (the paper's ACT depth, for a GPU); cpu: preset/cpu.yaml
 
 seed: 0                        # base seed: torch/numpy/python, per-step minibatches and dropout, eval envs
 num_threads: 1                 # torch intra-op threads (1 is fastest for small nets on a few shared cores); null: default
@@ -85,8 +90,8 @@ model:
     chunk_size: 16             # predicted future steps H
     d_model: 192               # width (d_model / num_heads must be a multiple of 6 for uplifted)
     num_heads: 4               # attention heads
-    num_encoder_layers: 4      # encoder layers
-    num_decoder_layers: 4      # decoder layers
+    num_encoder_layers: 4      # encoder layers (the paper's 4)
+    num_decoder_layers: 6      # decoder layers (the paper's 6)
     dim_feedforward: 768       # feed-forward width
     dropout: 0.1               # dropout
 

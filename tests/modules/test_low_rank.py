@@ -44,22 +44,31 @@ def test_linear_and_indexing_match_the_dense_features():
     torch.testing.assert_close(low[rows].dense(), features[rows], rtol=1e-5, atol=1e-5)
 
 
-def test_pointnet_folds_the_basis_into_its_first_layer():
-    """Same output and the same gradients as the dense features, with or without hidden layers."""
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: PointNetAggregator(24, out_dim=8, hidden_dims=(16,)),
+        lambda: PointNetAggregator(24, out_dim=8, hidden_dims=()),
+        lambda: PointTransformerAggregator(24, dims=(8, 16), num_samples=(20, 6), num_neighbors=4),
+    ],
+    ids=["pointnet", "pointnet-no-hidden", "point-transformer"],
+)
+def test_aggregators_fold_the_basis_into_their_first_layer(make):
+    """Same output and the same gradients as the dense features."""
     features = decoded()
     mask = torch.rand(3, 40) < 0.8
     coords = torch.rand(3, 40, 3)
     low = LowRankFeatures.fit(features, mask)
-    for hidden in ((16,), ()):
-        torch.manual_seed(1)
-        agg = PointNetAggregator(24, out_dim=8, hidden_dims=hidden)
-        ref = agg(coords, features, mask).features
-        ref_grads = torch.autograd.grad(ref.square().sum(), list(agg.parameters()))
-        out = agg(coords, low, mask).features
-        grads = torch.autograd.grad(out.square().sum(), list(agg.parameters()))
-        torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
-        for g, r in zip(grads, ref_grads, strict=True):
-            torch.testing.assert_close(g, r, rtol=1e-3, atol=1e-3)
+    assert make().accepts_low_rank
+    torch.manual_seed(1)
+    agg = make()
+    ref = agg(coords, features, mask).features
+    ref_grads = torch.autograd.grad(ref.square().sum(), list(agg.parameters()))
+    out = agg(coords, low, mask).features
+    grads = torch.autograd.grad(out.square().sum(), list(agg.parameters()))
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
+    for g, r in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-3, atol=1e-3)
 
 
 def test_token_encoders_take_low_rank_features_with_any_aggregator():

@@ -15,9 +15,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sbp_rl.modules.points.encoding import SinusoidalEncoding
+from sbp_rl.modules.points.low_rank import LowRankFeatures
 from sbp_rl.modules.points.pointnet import PointSet, check_point_set, zero_padding
 
 __all__ = [
@@ -433,12 +435,20 @@ class PointTransformerAggregator(nn.Module):
         """Size of the per-point output features (the last stage's width)."""
         return self.out_dim
 
-    def forward(self, coords: torch.Tensor, features: torch.Tensor, mask: torch.Tensor) -> PointSet:
+    accepts_low_rank = True
+    """:meth:`forward` takes :class:`~sbp_rl.modules.points.low_rank.LowRankFeatures` as they are:
+    the input layer folds into their basis (a bank's decoded vertices: ``r`` instead of
+    ``feature_dim`` per point and unit)."""
+
+    def forward(
+        self, coords: torch.Tensor, features: torch.Tensor | LowRankFeatures, mask: torch.Tensor
+    ) -> PointSet:
         """Aggregate ``[..., M, *]`` points into the last stage's ``[..., S, out_dim]`` set.
 
         Args:
             coords (torch.Tensor): ``[..., M, 3]`` point positions.
-            features (torch.Tensor): ``[..., M, feature_dim]`` per-point features.
+            features (torch.Tensor or LowRankFeatures): ``[..., M, feature_dim]`` per-point
+                features.
             mask (torch.Tensor): ``[..., M]`` bool, ``True`` for real points.
 
         Returns:
@@ -447,11 +457,20 @@ class PointTransformerAggregator(nn.Module):
         """
         check_point_set(coords, features, mask, self.feature_dim, type(self).__name__)
         lead = coords.shape[:-2]
+        low = features if isinstance(features, LowRankFeatures) else None
+        values = low.coeff if low is not None else features
         coords = coords.reshape(-1, *coords.shape[-2:])
-        features = features.reshape(-1, *features.shape[-2:])
+        values = values.reshape(-1, *values.shape[-2:])
         mask = mask.reshape(-1, mask.shape[-1])
-        coords, features = zero_padding(coords, features, mask)
-        x = self.embed(torch.cat([self.encoding(coords), features], dim=-1))
+        coords, values = zero_padding(coords, values, mask)
+        if low is not None:
+            first = self.embed[0]
+            w_enc, w_feat = first.weight.split([self.encoding.out_dim, self.feature_dim], dim=-1)
+            hidden = F.linear(self.encoding(coords), w_enc, first.bias)
+            hidden = hidden + LowRankFeatures(values, low.basis, low.mean).linear(w_feat)
+            x = self.embed[1:](hidden)
+        else:
+            x = self.embed(torch.cat([self.encoding(coords), values], dim=-1))
         x = x.masked_fill(~mask.unsqueeze(-1), 0.0)
         for down, blocks in zip(self.downs, self.stages, strict=True):
             coords, x, mask = down(coords, x, mask)
