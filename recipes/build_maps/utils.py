@@ -69,6 +69,7 @@ def make_grid_config(cfg: DictConfig) -> GridConfig:
                 "features_per_level": g.features_per_level,
                 "hashed": g.hashed,
                 "table_size": g.table_size if g.hashed else None,
+                "spatial_hash": g.spatial_hash,
             }
         )
         HashGridMap.from_config(config, init_scale=0.0, device="meta")

@@ -52,6 +52,7 @@ def grid_config(mapping: DictConfig | Mapping[str, Any]) -> GridConfig:
                 "features_per_level": g.features_per_level,
                 "hashed": g.hashed,
                 "table_size": g.table_size,
+                "spatial_hash": g.get("spatial_hash", "xor"),
             }
         )
     except (TypeError, ValueError) as err:

@@ -68,11 +68,11 @@ def reference_corners(grid, points, map_ids):
         w = w * valid[..., None]
         lattice = (ijk[..., 0] * shape[1] + ijk[..., 1]) * shape[2] + ijk[..., 2]
         if grid.hashed:
-            h = (
-                ijk[..., 0] * HASH_PRIMES[0]
-                ^ ijk[..., 1] * HASH_PRIMES[1]
-                ^ ijk[..., 2] * HASH_PRIMES[2]
-            )
+            terms = [ijk[..., a] * HASH_PRIMES[a] for a in range(3)]
+            if grid.spatial_hash == "linear":
+                h = terms[0] + terms[1] + terms[2]
+            else:
+                h = terms[0] ^ terms[1] ^ terms[2]
             rows = h % grid.table_size
         else:
             rows = lattice
@@ -92,10 +92,10 @@ def reference_features(grid, points, map_ids, table=None):
 
 
 @pytest.mark.parametrize("few_bags", [0, 10**9])  # both ways of building the corner tables
-@pytest.mark.parametrize("hashed", [False, True])
+@pytest.mark.parametrize("hashed", [False, "xor", "linear"])
 def test_matches_brute_force(hashed, few_bags, monkeypatch):
     monkeypatch.setattr(trilinear, "_FEW_BAGS", few_bags)
-    grid = make_grid(hashed)
+    grid = make_grid(bool(hashed), spatial_hash=hashed or "xor")
     pts = sample_points(3, 300)
     feats, valid = grid(pts)
     ref, ref_valid = reference_features(grid, pts, [0, 1, 2])
@@ -238,9 +238,9 @@ def test_observed_marks_corner_vertices(hashed):
     assert torch.equal(subset.observed[2], grid.observed[2])
 
 
-@pytest.mark.parametrize("hashed", [False, True])
+@pytest.mark.parametrize("hashed", [False, "xor", "linear"])
 def test_vertex_coords_read_their_rows(hashed):
-    grid = make_grid(hashed)
+    grid = make_grid(bool(hashed), spatial_hash=hashed or "xor")
     coords = grid.vertex_coords()
     nx, ny, nz = grid.lattice_shapes[-1]
     assert coords.shape == (nx * ny * nz, 3)
@@ -259,9 +259,9 @@ def test_vertex_coords_read_their_rows(hashed):
     assert_close(feats[:, inside, -4:], finest[:, inside])
 
 
-@pytest.mark.parametrize("hashed", [False, True])
+@pytest.mark.parametrize("hashed", [False, "xor", "linear"])
 def test_vertex_features_are_the_masked_readout(hashed):
-    grid = make_grid(hashed=hashed)
+    grid = make_grid(hashed=bool(hashed), spatial_hash=hashed or "xor")
     grid.mark_observed(sample_points(3, 20, seed=6))
     for level in (0, -1):
         feats, mask = grid.vertex_features(level, map_ids=[2, 0])

@@ -7,10 +7,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["HASH_PRIMES", "GridConfig", "floats3", "same_values"]
+__all__ = ["HASH_PRIMES", "SPATIAL_HASHES", "GridConfig", "floats3", "same_values"]
 
 # Instant-NGP's spatial-hash primes (Mueller et al. 2022, eq. 4): h(x) = (XOR_i x_i * pi_i) mod T.
 HASH_PRIMES = (1, 2654435761, 805459861)
+SPATIAL_HASHES = ("xor", "linear")
+"""How a hashed level combines the per-axis terms ``x_i * p_i``: XOR (Instant-NGP) or a sum."""
 _FLOAT_TOL = 1e-9
 
 
@@ -50,6 +52,9 @@ class GridConfig:
         features_per_level (int): feature size ``c`` of every level.
         hashed (bool): rows are a spatial hash of the vertex coordinates.
         table_size (int, optional): rows per level when ``hashed``; ``None`` for dense grids.
+        spatial_hash (str): the hash of a hashed grid's vertex ``(i, j, k)``: ``"xor"``
+            (Instant-NGP's ``(i p0 ^ j p1 ^ k p2) mod T``) or ``"linear"`` (``(i p0 + j p1 + k p2)
+            mod T``). Defaults to ``"xor"`` (what files without the field were written with).
 
     Examples:
         >>> cfg = GridConfig((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), (0.24, 0.12), 32, False, None)
@@ -63,6 +68,7 @@ class GridConfig:
     features_per_level: int
     hashed: bool
     table_size: int | None
+    spatial_hash: str = "xor"
 
     def __post_init__(self) -> None:
         """Refuse a geometry no grid can have, naming the field (every grid, map file and
@@ -81,6 +87,10 @@ class GridConfig:
         t = self.table_size
         if self.hashed and (t is None or t < 1 or t & (t - 1)):
             raise ValueError(f"table_size must be a power of two when hashed, got {t}")
+        if self.spatial_hash not in SPATIAL_HASHES:
+            raise ValueError(
+                f"spatial_hash must be one of {SPATIAL_HASHES}, got {self.spatial_hash!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain Python values (lists, floats, ints, bools), e.g. for a file or a log."""
@@ -91,6 +101,7 @@ class GridConfig:
             "features_per_level": self.features_per_level,
             "hashed": self.hashed,
             "table_size": self.table_size,
+            "spatial_hash": self.spatial_hash,
         }
 
     @classmethod
@@ -103,6 +114,7 @@ class GridConfig:
             features_per_level=int(data["features_per_level"]),
             hashed=bool(data["hashed"]),
             table_size=None if data["table_size"] is None else int(data["table_size"]),
+            spatial_hash=str(data.get("spatial_hash", "xor")),
         )
 
     @property

@@ -48,6 +48,7 @@ class HashGridMap(nn.Module):
     :meth:`level_table`). A dense level has one row per lattice vertex (row id = lattice vertex id,
     x-major order); a hashed level has ``table_size`` rows and vertex ``(i, j, k)`` (integer
     coordinates from ``bounds_min``) lives in row ``(i * p0 ^ j * p1 ^ k * p2) mod table_size``
+    (``spatial_hash="linear"``: ``(i * p0 + j * p1 + k * p2) mod table_size``)
     with Instant-NGP's primes ``(1, 2654435761, 805459861)``.
 
     Points outside ``[bounds_min, bounds_max]`` (inclusive) or with a NaN/inf coordinate give zero
@@ -79,6 +80,8 @@ class HashGridMap(nn.Module):
         sparse_grad (bool): row-sparse COO gradients for ``table``. Defaults to ``True``.
 
     Keyword Args:
+        spatial_hash (str): ``"xor"`` or ``"linear"``, how a hashed level combines the axes
+            (:class:`GridConfig`). Defaults to ``"xor"``.
         device (torch.device, optional): device of the table and buffers. Defaults to ``None``.
         dtype (torch.dtype, optional): ``torch.float32`` or ``torch.float64``. Defaults to
             ``None`` (the default dtype).
@@ -118,6 +121,7 @@ class HashGridMap(nn.Module):
         init_scale: float = 0.0,
         sparse_grad: bool = True,
         *,
+        spatial_hash: str = "xor",
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
@@ -125,7 +129,7 @@ class HashGridMap(nn.Module):
         lo, hi = floats3("bounds_min", bounds_min), floats3("bounds_max", bounds_max)
         res = tuple(float(r) for r in resolutions)
         table_size = int(table_size)
-        GridConfig(lo, hi, res, int(features_per_level), bool(hashed), table_size)  # checks
+        GridConfig(lo, hi, res, int(features_per_level), bool(hashed), table_size, spatial_hash)
         if int(num_maps) < 1:
             raise ValueError(f"num_maps must be >= 1, got {num_maps}.")
         if not (init_scale >= 0 and math.isfinite(init_scale)):
@@ -139,6 +143,7 @@ class HashGridMap(nn.Module):
         self.num_maps = int(num_maps)
         self.hashed = bool(hashed)
         self.table_size = table_size if self.hashed else None
+        self.spatial_hash = spatial_hash
         self.init_scale = float(init_scale)
         self.sparse_grad = bool(sparse_grad)
 
@@ -216,6 +221,7 @@ class HashGridMap(nn.Module):
             table_size=config.table_size or 2**21,
             init_scale=init_scale,
             sparse_grad=sparse_grad,
+            spatial_hash=config.spatial_hash,
             device=device,
             dtype=dtype,
         )
@@ -230,6 +236,7 @@ class HashGridMap(nn.Module):
             self.features_per_level,
             self.hashed,
             self.table_size,
+            self.spatial_hash,
         )
 
     @property
@@ -625,6 +632,8 @@ class HashGridMap(nn.Module):
             mask = self.table_size - 1
             t0 = ((b * self._primes) & mask).to(dtype)
             t1 = (b.add_(1).mul_(self._primes) & mask).to(dtype)
+            if self.spatial_hash == "linear":  # the sum needs its own mask, then the offsets
+                return self._linear_corner_ids(t0, t1, maps, mask, level_off, per_map)
             op = torch.bitwise_xor  # offsets are multiples of table_size: add them on one axis
             off_axis = 2
         num_levels, k = base.shape[1], maps.numel()
@@ -633,6 +642,16 @@ class HashGridMap(nn.Module):
         for t in (t0, t1):
             t[off_axis].view(num_levels, k, -1).add_(offset)
         return corner_table(op, t0, t1)
+
+    def _linear_corner_ids(
+        self, t0: Tensor, t1: Tensor, maps: Tensor, mask: int, level_off: Tensor, per_map: int
+    ) -> Tensor:
+        """Corner rows of a linear hash: ``(sum of the masked axis terms) mod T`` plus offsets."""
+        num_levels, k = t0.shape[1], maps.numel()
+        ids = corner_table(torch.add, t0, t1).bitwise_and_(mask)  # [P * L, 8], sums < 3 T
+        offset = level_off[:, None, None] + (maps * per_map)[None, :, None]  # [L, K, 1]
+        per_bag = offset.expand(num_levels, k, t0.shape[2] // k).reshape(num_levels, -1)
+        return ids.add_(per_bag.t().reshape(-1, 1).to(ids.dtype))
 
     def _corner_weights(self, frac: Tensor, valid: Tensor) -> Tensor:
         """``[P * L, 8]`` trilinear weights, zero for invalid points."""
@@ -656,6 +675,8 @@ class HashGridMap(nn.Module):
         _, ny, nz = self.lattice_shapes[level]
         ijk = torch.stack((verts // (ny * nz), (verts // nz) % ny, verts % nz))
         h = (ijk * self._primes[:, 0]) & (self.table_size - 1)
+        if self.spatial_hash == "linear":
+            return (h[0] + h[1] + h[2]) & (self.table_size - 1)
         return h[0] ^ h[1] ^ h[2]
 
     def _check_prior(self, prior: SparseMap) -> None:
