@@ -79,7 +79,9 @@ def fill_bank(parts, cfg) -> None:
     maps = {}
     for scene in range(100):
         grid.reset_maps([0])
-        points = lo + torch.rand(300, 3, generator=generator) * (hi - lo) * torch.tensor([1, 1, 0.3])
+        points = lo + torch.rand(300, 3, generator=generator) * (hi - lo) * torch.tensor(
+            [1, 1, 0.3]
+        )
         grid.mark_observed(points)
         maps[scene] = grid.export_sparse(0)
     parts["map_token"].load(maps, grid_cfg)
