@@ -99,3 +99,19 @@ class LowRankFeatures:
         if bias is not None:
             folded_bias = folded_bias + bias
         return F.linear(self.coeff, weight @ self.basis.T, folded_bias)
+
+    def concat_linear(self, prefix: torch.Tensor, layer: torch.nn.Linear) -> torch.Tensor:
+        """``layer(cat([prefix, self.dense()], -1))`` without forming the features: the input
+        layer of a point network over ``(encoding(coords), features)``, folded into the basis.
+
+        Examples:
+            >>> low = LowRankFeatures(torch.randn(2, 5, 3), torch.eye(3, 6), torch.zeros(6))
+            >>> layer, enc = torch.nn.Linear(4 + 6, 8), torch.randn(2, 5, 4)
+            >>> ref = layer(torch.cat([enc, low.dense()], -1))
+            >>> torch.allclose(low.concat_linear(enc, layer), ref, atol=1e-6)
+            True
+        """
+        width = prefix.shape[-1]
+        w_prefix, w_feat = layer.weight.split([width, layer.in_features - width], dim=-1)
+        return F.linear(prefix, w_prefix, layer.bias) + self.linear(w_feat)
+

@@ -15,7 +15,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from sbp_rl.modules.points.encoding import SinusoidalEncoding
@@ -464,11 +463,8 @@ class PointTransformerAggregator(nn.Module):
         mask = mask.reshape(-1, mask.shape[-1])
         coords, values = zero_padding(coords, values, mask)
         if low is not None:
-            first = self.embed[0]
-            w_enc, w_feat = first.weight.split([self.encoding.out_dim, self.feature_dim], dim=-1)
-            hidden = F.linear(self.encoding(coords), w_enc, first.bias)
-            hidden = hidden + LowRankFeatures(values, low.basis, low.mean).linear(w_feat)
-            x = self.embed[1:](hidden)
+            folded = LowRankFeatures(values, low.basis, low.mean)
+            x = self.embed[1:](folded.concat_linear(self.encoding(coords), self.embed[0]))
         else:
             x = self.embed(torch.cat([self.encoding(coords), values], dim=-1))
         x = x.masked_fill(~mask.unsqueeze(-1), 0.0)

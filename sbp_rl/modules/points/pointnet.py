@@ -164,11 +164,8 @@ class PointNetAggregator(nn.Module):
         check_point_set(coords, features, mask, self.feature_dim, type(self).__name__)
         if isinstance(features, LowRankFeatures):
             coords, coeff = zero_padding(coords, features.coeff, mask)
-            first = self.mlp[0]
-            w_enc, w_feat = first.weight.split([self.encoding.out_dim, self.feature_dim], dim=-1)
-            hidden = nn.functional.linear(self.encoding(coords), w_enc, first.bias)
-            hidden = hidden + LowRankFeatures(coeff, features.basis, features.mean).linear(w_feat)
-            out = self.mlp[1:](hidden)
+            low = LowRankFeatures(coeff, features.basis, features.mean)
+            out = self.mlp[1:](low.concat_linear(self.encoding(coords), self.mlp[0]))
         else:
             coords, features = zero_padding(coords, features, mask)
             out = self.mlp(torch.cat([self.encoding(coords), features], dim=-1))
