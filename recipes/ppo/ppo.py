@@ -33,6 +33,7 @@ def main(cfg: DictConfig) -> None:
     from tensordict import TensorDict
     from torchrl._utils import logger as torchrl_logger
     from torchrl._utils import timeit
+    from torchrl.checkpoint import StopOnSignal
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
     from utils import (
@@ -218,7 +219,10 @@ def main(cfg: DictConfig) -> None:
         actor.train()
         return out
 
+    last_saved = {"iteration": None}  # the iteration of the newest checkpoint this run wrote
+
     def save(final: bool) -> None:
+        last_saved["iteration"] = iteration
         state = {
             "stage": cfg.curriculum.stage,
             "iteration": iteration,
@@ -259,10 +263,19 @@ def main(cfg: DictConfig) -> None:
             start = time.perf_counter()
             run_frames = 0
             collector_iter = iter(collector)
-            while True:
+            # SIGTERM (a scheduler's stop, the main job ending a stage) asks for a stop: the batch
+            # in hand is trained, saved and the run exits; if the workers went with the signal,
+            # the iteration before is what is saved. checkpoint.resume=true continues from it.
+            stop = cleanup.enter_context(StopOnSignal((signal.SIGTERM,)))
+            while not stop.requested:
                 collect_start = time.perf_counter()
-                with timeit("collecting"):
-                    data = next(collector_iter, None)
+                try:
+                    with timeit("collecting"):
+                        data = next(collector_iter, None)
+                except Exception:
+                    if stop.requested:  # the signal reached the workers too
+                        break
+                    raise
                 if data is None:
                     break
                 collect_time = time.perf_counter() - collect_start
@@ -355,11 +368,19 @@ def main(cfg: DictConfig) -> None:
                 pbar.set_postfix(
                     fps=f"{log['time/fps']:.0f}", sr="-" if sr is None else f"{sr:.2f}"
                 )
-                if last or iteration % cfg.checkpoint.interval == 0:
+                if last or iteration % cfg.checkpoint.interval == 0 or stop.requested:
                     save(final=last)
-                if not last and reseed_each_batch:
+                if not last and reseed_each_batch and not stop.requested:
                     reseed(collector, derived_seed(cfg.seed, iteration), backend)
             pbar.close()
+            if stop.requested:
+                if last_saved["iteration"] != iteration:
+                    save(final=False)
+                torchrl_logger.info(
+                    f"{stop.signal_name}: stopped after iteration {iteration} ({collected_frames} "
+                    "frames), saved; checkpoint.resume=true continues the run"
+                )
+                raise SystemExit(128 + signal.SIGTERM)
             torchrl_logger.info(
                 f"{run_frames} frames in {time.perf_counter() - start:.1f} s "
                 f"({run_frames / (time.perf_counter() - start):.1f} frames/s)"

@@ -11,6 +11,7 @@ import json
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -502,3 +503,57 @@ def test_config_errors_name_the_problem(tmp_path):
     for needle, overrides in cases.items():
         with pytest.raises(utils.ConfigError, match=re.escape(needle)):
             utils.check_config(tiny_cfg(*overrides))
+
+
+@pytest.mark.parametrize("whole_group", [True, False], ids=["group", "main-only"])
+def test_sigterm_saves_the_run_and_resume_finishes_it(tmp_path, whole_group):
+    """A scheduler's stop (SIGTERM to the run, or to its whole process group, workers included)
+    saves the last whole iteration and exits 143; checkpoint.resume=true then finishes the run
+    with no duplicated log rows."""
+    import os
+    import signal
+
+    script = recipe_helpers.recipe_dir("ppo") / "ppo.py"
+    long = [
+        *TINY,
+        "collector.total_frames=400",
+        "checkpoint.interval=1000",
+        "checkpoint.resume=true",
+    ]
+    cmd = [sys.executable, str(script), f"hydra.run.dir={tmp_path}", *long]
+    env = {**os.environ, "HYDRA_FULL_ERROR": "1"}
+    proc = subprocess.Popen(
+        cmd,
+        cwd=recipe_helpers.ROOT,
+        env=env,
+        start_new_session=True,
+        text=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            if list(tmp_path.glob("ppo_logging/*/scalars/train/loss_objective.csv")):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.stderr.read()[-3000:]
+        if whole_group:
+            os.killpg(proc.pid, signal.SIGTERM)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    stopped = final_state(tmp_path)
+    assert 1 <= stopped["iteration"] < 10 and not stopped["final"]
+    assert stopped["collected_frames"] == 40 * stopped["iteration"]
+    subprocess.run(
+        cmd, cwd=recipe_helpers.ROOT, env=env, check=True, capture_output=True, timeout=300
+    )
+    done = final_state(tmp_path)
+    assert done["final"] and done["collected_frames"] == 400
+    steps = [int(r.split(",")[0]) for r in csv_rows(tmp_path, "train/loss_objective")]
+    assert steps == list(range(40, 440, 40))  # every batch logged once
