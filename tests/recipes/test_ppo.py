@@ -557,3 +557,24 @@ def test_sigterm_saves_the_run_and_resume_finishes_it(tmp_path, whole_group):
     assert done["final"] and done["collected_frames"] == 400
     steps = [int(r.split(",")[0]) for r in csv_rows(tmp_path, "train/loss_objective")]
     assert steps == list(range(40, 440, 40))  # every batch logged once
+
+
+def test_online_mapping_env_drops_the_images_it_consumed():
+    """With online mapping on camera observations, depth and segmentation feed the map and are then
+    left out of the env's output (so of every collected batch); RGB stays for the policy."""
+    utils = load_utils()
+    cfg = tiny_cfg(
+        "curriculum.stage=2", "mapping.mode=online", "env.obs_mode=rgb+depth+segmentation"
+    )
+    env = utils.env_factory(cfg, "train")()
+    try:
+        keys = [k for k in env.observation_spec.keys(True, True) if k[0] == "sensor_data"]
+        assert keys and all(k[-1] not in ("depth", "segmentation") for k in keys), keys
+        assert any(k[-1] == "rgb" for k in keys)
+        td = env.rollout(5)  # T = 5: one update from the step's depth and segmentation
+        map_transform = next(t for t in env.transform if type(t).__name__ == "LatentMapTransform")
+        assert map_transform.num_updates == 1 and td["next", "map", "mask"][-1].any()
+        collected = list(td["next", "sensor_data"].keys(True, True))
+        assert collected and all(k[-1] not in ("depth", "segmentation") for k in collected)
+    finally:
+        env.close()
