@@ -349,3 +349,15 @@ def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos
         eval_only_config(
             now, OmegaConf.to_container(saved), [*overrides, "model.act.d_model=48"], ckpt
         )
+
+
+def test_presets_compose_over_the_paper_sizes():
+    """The default is the paper's ACT depth; preset=cpu replaces the sizes it names, nothing else."""
+    paper = compose_config("bc", [])
+    cpu = compose_config("bc", ["preset=cpu"])
+    assert (paper.model.act.num_encoder_layers, paper.model.act.num_decoder_layers) == (4, 6)
+    assert paper.model.act.chunk_size == cpu.model.act.chunk_size == 16
+    assert (cpu.model.act.num_encoder_layers, cpu.model.act.num_decoder_layers) == (1, 1)
+    assert cpu.model.map_token.aggregator == "pointnet" and cpu.model.act.d_model == 96
+    assert cpu.eval == paper.eval and cpu.optim == paper.optim and cpu.loss == paper.loss
+    assert "preset" not in cpu  # a config group of overrides, not a key of the run's config
