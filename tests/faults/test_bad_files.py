@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from sbp_rl.data import read_trajectories
-from tests.recipes.recipe_helpers import load_utils
 
 
 def write_demo(folder, episodes=({"episode_id": 0},)):
@@ -40,13 +39,14 @@ def test_truncated_json_and_a_missing_episode_id_name_the_file(tmp_path):
 
 
 def test_a_non_numeric_metric_in_eval_json_names_file_and_key(tmp_path):
-    evaluate = load_utils("evaluate")
-    metrics = {f"eval/id/{m}": 0.5 for m in evaluate.METRICS}
+    from sbp_rl.train.eval_files import METRICS, EvalFileError, read_eval_json
+
+    metrics = {f"eval/id/{m}": 0.5 for m in METRICS}
     metrics["eval/id/success_at_end"] = "high"
     path = tmp_path / "eval.json"
     path.write_text(json.dumps({"method": "No map", "task": "PickCube-v1", **metrics}))
-    with pytest.raises(evaluate.EvaluateError, match=r"eval\.json.*\['eval/id/success_at_end'\]"):
-        evaluate.read_eval_json(path)
+    with pytest.raises(EvalFileError, match=r"eval\.json.*\['eval/id/success_at_end'\]"):
+        read_eval_json(path)
 
 
 def test_nan_actions_in_a_demonstration_name_the_episode(tmp_path):

@@ -220,7 +220,8 @@ def test_the_readmes_latent_map_example_runs_on_maps_where_the_main_job_writes_t
 
     run_dir, _ = tiny_run
     readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    block = readme.split("## A latent map on any RGB-D env\n\n```python\n")[1].split("```")[0]
+    section = readme.split("## A latent map on any RGB-D env\n")[1]
+    block = section.split("```python\n")[1].split("```")[0]
     quickstart = tmp_path / "outputs" / "quickstart"
     quickstart.mkdir(parents=True)
     (quickstart / "maps").symlink_to(run_dir / "maps")

@@ -117,7 +117,9 @@ def test_training_writes_eval_json(stage1):
     assert result["method"] == "No map" and result["task"] == "SequentialPickPlace-v1"
     assert result["collected_frames"] == 80
     assert result["checkpoint"] == str(latest_checkpoint(stage1 / "checkpoints").resolve())
-    metrics = {f"eval/{s}/{m}" for s in ("id", "ood") for m in load_utils().EVAL_METRICS}
+    from sbp_rl.train.eval_files import METRICS
+
+    metrics = {f"eval/{s}/{m}" for s in ("id", "ood") for m in METRICS}
     assert set(result) == {"method", "task", "collected_frames", "checkpoint", *metrics}
     assert result["eval/id/episodes"] == result["eval/ood/episodes"] == 1
 
