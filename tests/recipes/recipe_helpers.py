@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -74,14 +75,25 @@ def run_script(
     repository root with ``HYDRA_FULL_ERROR=1`` (``launcher`` goes after the interpreter, e.g.
     ``-m torch.distributed.run ...``); with ``check`` a failed run raises, showing its stderr."""
     script = recipe_dir(recipe) / f"{recipe}.py"
-    proc = subprocess.run(
-        [sys.executable, *launcher, str(script), f"hydra.run.dir={run_dir}", *overrides],
-        capture_output=True,
+    args = [sys.executable, *launcher, str(script), f"hydra.run.dir={run_dir}", *overrides]
+    # In its own session: a run past the timeout is ended with everything it started (torchrun's
+    # ranks, collector workers), so no orphan outlives the test.
+    child = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
         env={**os.environ, "HYDRA_FULL_ERROR": "1", **(env or {})},
-        timeout=timeout,
+        start_new_session=True,
     )
+    try:
+        stdout, stderr = child.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(child.pid, signal.SIGKILL)
+        stdout, stderr = child.communicate()
+        raise AssertionError(f"recipe ran past {timeout} s:\n{stderr[-4000:]}") from None
+    proc = subprocess.CompletedProcess(args, child.returncode, stdout, stderr)
     if check and proc.returncode != 0:
         raise AssertionError(f"recipe failed (rc {proc.returncode}):\n{proc.stderr[-4000:]}")
     return proc
