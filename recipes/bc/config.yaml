@@ -41,7 +41,7 @@ mapping:                       # offline maps of Map-BC (the names of recipes/bu
     features_per_level: 8           # c; the latent size is d = levels * c
     hashed: false                   # spatially hashed rows instead of a dense lattice
     table_size: null                # rows per level when hashed
-    spatial_hash: xor               # hashed levels: xor or linear (must be the maps')
+    spatial_hash: linear            # hashed levels: linear or xor (must be the maps')
   encoder:
     type: oracle               # the patch encoder the maps were fitted for (only its name and size are read)
   decoder:                     # the frozen decoder D_theta that the maps were fitted with

@@ -49,7 +49,8 @@ grid:
   features_per_level: 8  # latent features per level (latent size d = levels x this)
   hashed: false  # spatially hashed tables instead of dense lattices
   table_size: 524288  # rows per hashed level (a power of two; unused when hashed is false)
-  spatial_hash: xor  # hashed levels: xor (Instant-NGP) or linear (sum of coordinate x prime, mod table_size)
+  spatial_hash: linear  # hashed levels: linear (sum of coordinate x prime, mod table_size: fewer collisions
+                        # on these scenes, docs/mapping.md) or xor (Instant-NGP's)
   init_scale: 1.0e-4  # grid rows start uniform in [-init_scale, init_scale]
 
 decoder:  # the paper's: hidden_dim=240 num_layers=5 init=kaiming (LatentDecoder.paper); these

@@ -45,7 +45,7 @@ mapping:
     features_per_level: 8           # c; the latent size is d = levels * c
     hashed: false                   # spatially hashed rows (large scenes) instead of a dense lattice
     table_size: null                # rows per level when hashed
-    spatial_hash: xor               # hashed levels: xor or linear (must be the maps')
+    spatial_hash: linear            # hashed levels: linear or xor (must be the maps')
   encoder:                     # patch encoder for online updates (targets y of D_tau)
     type: oracle               # oracle: segmentation ids -> object-name text embeddings (no image model)
     patch_size: 8              # pixels per patch side

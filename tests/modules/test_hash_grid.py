@@ -428,3 +428,17 @@ def test_vertices_on_the_upper_face_are_in_bounds():
     grid.mark_observed(torch.tensor([[0.15, 0.0, 0.05]]))  # a point in a cell of that face
     features, mask = grid.vertex_features(-1)
     assert int(mask.sum()) == 8
+
+
+def test_spatial_hash_counts_only_for_hashed_grids():
+    dense = GridConfig((0, 0, 0), (1, 1, 1), (0.5,), 4, False, None)
+    assert (
+        dense.differences(GridConfig((0, 0, 0), (1, 1, 1), (0.5,), 4, False, None, "linear")) == {}
+    )
+    xor = GridConfig((0, 0, 0), (1, 1, 1), (0.5,), 4, True, 64)
+    linear = GridConfig((0, 0, 0), (1, 1, 1), (0.5,), 4, True, 64, "linear")
+    assert xor.differences(linear) == {"spatial_hash": ("xor", "linear")}
+    old_file = {k: v for k, v in linear.to_dict().items() if k != "spatial_hash"}
+    assert GridConfig.from_dict(old_file).spatial_hash == "xor"  # written before the field: XOR
+    with pytest.raises(ValueError, match="spatial_hash must be one of"):
+        GridConfig((0, 0, 0), (1, 1, 1), (0.5,), 4, True, 64, "murmur")

@@ -144,9 +144,12 @@ class GridConfig:
         return self.vertices_per_level
 
     def differences(self, other: GridConfig) -> dict[str, tuple[Any, Any]]:
-        """Fields that differ, as ``{name: (self's value, other's value)}`` (floats to 1e-9)."""
+        """Fields that differ, as ``{name: (self's value, other's value)}`` (floats to 1e-9); the
+        hash function of two dense grids does not count (neither hashes)."""
         out = {}
         for name in self.__dataclass_fields__:
+            if name == "spatial_hash" and not (self.hashed or other.hashed):
+                continue
             a, b = getattr(self, name), getattr(other, name)
             if not same_values(a, b):
                 out[name] = (a, b)
