@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("run_doc_examples", ROOT / "scripts/run_doc_examples.py")
+_spec = importlib.util.spec_from_file_location(
+    "run_doc_examples", ROOT / "scripts/run_doc_examples.py"
+)
 runner = importlib.util.module_from_spec(_spec)
 sys.modules[_spec.name] = runner
 _spec.loader.exec_module(runner)

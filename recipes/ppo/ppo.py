@@ -340,13 +340,11 @@ def main(cfg: DictConfig) -> None:
                     mask_key, latent = ("next", *_keys.MAP_MASK), _keys.MAP_LATENT
                     if mask_key in keys:
                         log["train/map_observed"] = data[mask_key].float().mean().item()
-                    if latent in keys and ("next", *latent) in keys:  # online: share of steps
-                        changed = data.get(("next", *latent)) != data.get(
-                            latent
-                        )  # that refit the map
-                        log["train/map_updated"] = (
-                            changed.flatten(data.ndim).any(-1).float().mean().item()
-                        )
+                    if latent in keys and ("next", *latent) in keys:
+                        # online mapping: the share of steps whose update refitted the map
+                        changed = data.get(("next", *latent)) != data.get(latent)
+                        updated = changed.flatten(data.ndim).any(-1)
+                        log["train/map_updated"] = updated.float().mean().item()
                 log["time/fps"] = run_frames / (time.perf_counter() - start)
                 log["time/collect_fps"] = frames / collect_time
 

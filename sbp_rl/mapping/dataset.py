@@ -99,9 +99,10 @@ def build_dataset(
         min_valid_fraction (float): share of a patch's pixels that must be valid. Defaults to
             ``0.5``.
         max_excluded_fraction (float, optional): largest share of a patch's pixels that may be
-            of an excluded id. Defaults to ``1.0`` for an encoder that pools over the other
-            pixels alone (``encoder.pools_pixel_mask``: such a patch's target shows no robot),
-            else ``0.0`` (a ViT token mixes the robot in, so a patch that shows it is left out).
+            of an excluded id. Defaults to ``encoder.max_excluded_fraction``: ``1.0`` for an
+            encoder that pools over the other pixels alone (such a patch's target shows no
+            robot), else ``0.0`` (a ViT token mixes the robot in: a patch that shows it is
+            left out).
         views_per_batch (int): views encoded at once. Defaults to ``8``.
 
     Returns:
@@ -111,7 +112,7 @@ def build_dataset(
         raise ValueError(f"views_per_batch must be >= 1, got {views_per_batch}")
     exclude = scan.exclude_ids if exclude_ids is None else torch.as_tensor(exclude_ids).long()
     if max_excluded_fraction is None:
-        max_excluded_fraction = 1.0 if encoder.pools_pixel_mask else 0.0
+        max_excluded_fraction = encoder.max_excluded_fraction
     rgb, depth, seg = scan.image("rgb"), scan.image("depth"), scan.image("segmentation")
     intrinsic, extrinsic = scan.image("intrinsic_cv"), scan.image("extrinsic_cv")
     parts = []

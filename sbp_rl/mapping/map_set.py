@@ -7,7 +7,6 @@ names a scene's file lives here alone.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,9 +127,3 @@ class MapSet:
                     "mapping.decoder, the encoder from mapping.encoder)"
                 ) from err
         return files
-
-    def __fspath__(self) -> str:
-        """The maps folder, so a :class:`MapSet` stands wherever a path to it does."""
-        if self.root is None:
-            raise ConfigError("mapping.map_dir is not set")
-        return os.fspath(self.root)

@@ -592,7 +592,7 @@ class LatentMapTransform(Transform):
                     bounds_min=self.config.bounds_min,
                     bounds_max=self.config.bounds_max,
                     min_valid_fraction=self.min_valid_fraction,
-                    max_excluded_fraction=1.0 if self.encoder.pools_pixel_mask else 0.0,
+                    max_excluded_fraction=self.encoder.max_excluded_fraction,
                 )
             ok = patch.valid.flatten(1) & torch.isfinite(emb).all(-1).flatten(1)
             pts = patch.points.flatten(1, 2).to(self.grid.table.dtype)

@@ -41,6 +41,13 @@ class PatchEncoder(nn.Module, abc.ABC):
     pools_pixel_mask: bool = False
 
     @property
+    def max_excluded_fraction(self) -> float:
+        """The largest share of excluded (robot) pixels a patch may show and still give a target:
+        ``1.0`` when :meth:`encode` pools over the other pixels, else ``0.0`` (the robot would
+        be in the target)."""
+        return 1.0 if self.pools_pixel_mask else 0.0
+
+    @property
     @abc.abstractmethod
     def embed_dim(self) -> int:
         """Embedding size ``k``."""

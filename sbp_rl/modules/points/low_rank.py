@@ -114,4 +114,3 @@ class LowRankFeatures:
         width = prefix.shape[-1]
         w_prefix, w_feat = layer.weight.split([width, layer.in_features - width], dim=-1)
         return F.linear(prefix, w_prefix, layer.bias) + self.linear(w_feat)
-
