@@ -95,6 +95,10 @@ model:
                                # interpolated from the vertices (objects smaller than the vertex spacing
                                # are found between vertices: docs/ppo.md). Offline maps: the centroids
                                # are standardised with the training maps' statistics
+    centroid_origin: null      # an entry ("/" for nesting) holding a position or pose, e.g.
+                               # extra/tcp_pose: the centroids are then seen from it (each head's
+                               # offset from the gripper to where the map shows its query: docs/ppo.md);
+                               # null: in the map's frame
   hidden_dim: 256              # actor and critic MLP width
   num_layers: 3                # actor and critic hidden layers
   distribution: tanh_normal    # tanh_normal (bounded actions) or normal

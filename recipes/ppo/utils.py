@@ -73,6 +73,7 @@ ADDED_KEYS = {
     "model.map_token.queries": [],
     "model.map_token.learn_queries": True,
     "model.map_token.centroid_lattice": None,
+    "model.map_token.centroid_origin": None,
 }
 """Keys newer than some checkpoints, with the value those runs had in effect."""
 
@@ -254,6 +255,13 @@ def check_config(cfg: DictConfig) -> None:
         raise ConfigError(
             "model.map_token.aggregator must be 'pointnet' or 'point_transformer', got "
             f"{cfg.model.map_token.aggregator!r}"
+        )
+    token = cfg.model.map_token
+    if token.get("centroid_origin") is not None and not token.centroids:
+        raise ConfigError(
+            f"model.map_token.centroid_origin={token.centroid_origin!r} moves the semantic heads' "
+            "centroids, and model.map_token.centroids=0 gives none: set centroids >= 1 or "
+            "centroid_origin=null"
         )
     if cfg.model.distribution not in ("tanh_normal", "normal"):
         raise ConfigError(
@@ -485,8 +493,18 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
     token = mc.map_token
     if cfg.curriculum.stage == 2:
         online = cfg.mapping.mode == "online"  # the env carries each sample's map
+        origin = token.get("centroid_origin")  # configs saved before it existed: None
+        if origin is not None:
+            origin = nested_key(origin)
+            if origin not in keys:
+                raise ConfigError(
+                    f"model.map_token.centroid_origin: no {origin} in the observation; it has "
+                    f"{keys}"
+                )
         parts["map_token"] = MapBankToken(
-            map_token_encoder(cfg.mapping, cfg.model.map_token, device), read_maps=online
+            map_token_encoder(cfg.mapping, cfg.model.map_token, device),
+            read_maps=online,
+            centroid_origin=origin,
         )
         if cfg.mapping.mode == "offline":
             load_map_banks(cfg, parts["map_token"])

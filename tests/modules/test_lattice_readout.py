@@ -107,3 +107,41 @@ def test_vertex_centroids_without_a_lattice_are_unchanged_by_the_bank():
     scenes = torch.tensor([1, 0])
     tokens = bank(TensorDict({"extra": {"scene_id": scenes}}, [2]))["map_token"]
     torch.testing.assert_close(tokens, enc(*bank.lookup(scenes)))
+
+
+def test_centroids_seen_from_a_pose_are_offsets_cached_or_not_online_or_offline():
+    """``centroid_origin``: each head's centroid minus the sample's position, on the standardised
+    scale; the scene's token is still cached (only the subtraction is per sample), and a sample
+    carrying its own map gets the same offsets."""
+    grid = observed_grid(num_maps=3)
+    enc = make_encoder(grid, lattice=True)
+    enc.coord_scale = 2.0
+    enc.coord_center.fill_(0.1)
+    maps = {i: grid.export_sparse(i) for i in range(3)}
+    bank = MapBankToken(enc, centroid_origin=("extra", "tcp_pose")).load(maps, grid.config)
+    enc.fit_centroid_norm(bank.raw_centroids())
+    assert bank.in_keys == [("extra", "scene_id"), ("extra", "tcp_pose")]
+    scenes = torch.tensor([2, 0, 2, 1])
+    pose = torch.rand(4, 7)  # position, then a quaternion the offsets ignore
+    td = TensorDict({"extra": {"scene_id": scenes, "tcp_pose": pose}}, [4])
+    tokens = bank(td.clone())["map_token"]
+    raw = bank.raw_centroids()[scenes]  # rows in scene order here
+    origin = ((pose[:, :3] - 0.1) * 2.0).repeat(1, 2)
+    torch.testing.assert_close(tokens[:, 4:], (raw - origin) / enc.centroid_std)
+    plain = MapBankToken(enc).load(maps, grid.config)
+    torch.testing.assert_close(tokens[:, :4], plain(td.clone())["map_token"][:, :4])
+    with torch.no_grad():  # cached per scene: the same, and the offsets still follow the pose
+        cached = bank(td.clone())["map_token"]
+        moved = bank(td.clone().set(("extra", "tcp_pose"), pose + 0.05))["map_token"]
+    torch.testing.assert_close(cached, tokens)
+    torch.testing.assert_close(moved[:, 4:], tokens[:, 4:] - 0.1 / enc.centroid_std)
+    latent, coords, mask = bank.lookup(scenes)
+    own = td.clone().update({"map": {"latent": latent, "coords": coords, "mask": mask}})
+    torch.testing.assert_close(bank(own)["map_token"], tokens)
+    with pytest.raises(KeyError, match="centroid_origin .*tcp_pose.* is not in the input"):
+        bank(td.clone().exclude(("extra", "tcp_pose")))
+    with pytest.raises(ValueError, match="at least 3 values"):
+        enc.centroids_relative_to(tokens, pose[:, :2])
+    no_heads = MapTokenEncoder(Decoder(6, 8), PointNetAggregator(8, 16), AttentionPool(16))
+    with pytest.raises(ValueError, match="semantic heads"):
+        MapBankToken(no_heads, centroid_origin=("extra", "tcp_pose"))

@@ -323,6 +323,7 @@ def test_stage2_offline_reads_scene_tokens_from_its_bank_and_evaluates_online(st
         "model.map_token.normalize=true",
         "model.map_token.centroids=2",
         "model.map_token.queries=[red cube]",
+        "model.map_token.centroid_origin=extra/tcp_pose",  # offsets from the gripper
         "collector.backend=multi",
         "collector.total_frames=40",
         *EVAL,
@@ -498,6 +499,9 @@ def test_config_errors_name_the_problem(tmp_path):
             "curriculum.stage=2",
             "mapping.mode=online",
             "checkpoint.resume=true",
+        ],
+        "model.map_token.centroids=0 gives none": [
+            "model.map_token.centroid_origin=extra/tcp_pose"
         ],
     }
     if not torch.cuda.is_available():

@@ -7,6 +7,7 @@ from collections.abc import Mapping
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torch import nn
 
 from sbp_rl import keys as _keys
@@ -52,6 +53,13 @@ class MapBankToken(TensorDictModuleBase):
         read_maps (bool): list the map entries among :attr:`in_keys` (online maps), so that
             modules that select a policy's inputs (a value estimator, a loss) pass them on.
             Defaults to ``False`` (``in_keys`` is the scene id alone).
+        centroid_origin (NestedKey, optional): an entry holding a position (or a pose whose first
+            three values are one, e.g. ``("extra", "tcp_pose")``) from which the token's
+            semantic-head centroids are seen
+            (:meth:`~sbp_rl.modules.policy.map_token.MapTokenEncoder.centroids_relative_to`):
+            each sample's offset to where the map shows each query. The scenes' tokens are
+            still computed once; only that subtraction is per sample. Defaults to ``None``
+            (the centroids in the map's frame).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -76,11 +84,24 @@ class MapBankToken(TensorDictModuleBase):
 
     out_keys = [_keys.MAP_TOKEN]
 
-    def __init__(self, encoder: nn.Module, *, read_maps: bool = False) -> None:
+    def __init__(
+        self,
+        encoder: nn.Module,
+        *,
+        read_maps: bool = False,
+        centroid_origin: NestedKey | None = None,
+    ) -> None:
         super().__init__()
+        if centroid_origin is not None and not getattr(encoder, "centroids", 0):
+            raise ValueError(
+                "MapBankToken: centroid_origin needs an encoder with semantic heads (centroids > 0)"
+            )
         self.encoder = encoder
-        self.in_keys = [_keys.SCENE_ID] + (
-            [_keys.MAP_LATENT, _keys.MAP_COORDS, _keys.MAP_MASK] if read_maps else []
+        self.centroid_origin = centroid_origin
+        self.in_keys = (
+            [_keys.SCENE_ID]
+            + ([_keys.MAP_LATENT, _keys.MAP_COORDS, _keys.MAP_MASK] if read_maps else [])
+            + ([centroid_origin] if centroid_origin is not None else [])
         )
         self.banks = nn.ModuleDict()
         self.active: str | None = None
@@ -149,13 +170,23 @@ class MapBankToken(TensorDictModuleBase):
         return self._bank().lookup(scene)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        token = self._token(tensordict)
+        if self.centroid_origin is not None:
+            origin = tensordict.get(self.centroid_origin, None)
+            if origin is None:
+                raise KeyError(
+                    f"MapBankToken: centroid_origin {self.centroid_origin!r} is not in the input"
+                )
+            token = self.encoder.centroids_relative_to(token, origin)
+        tensordict.set(_keys.MAP_TOKEN, token)
+        return tensordict
+
+    def _token(self, tensordict: TensorDictBase) -> torch.Tensor:
         latent = tensordict.get(_keys.MAP_LATENT, None)
         if latent is not None:  # the sample's own map (online mapping)
-            token = self.encoder(
+            return self.encoder(
                 latent, tensordict.get(_keys.MAP_COORDS), tensordict.get(_keys.MAP_MASK)
             )
-            tensordict.set(_keys.MAP_TOKEN, token)
-            return tensordict
         bank = self._bank()
         scene = tensordict.get(_keys.SCENE_ID, None)
         if scene is None:  # a task without scenes: only a bank of one map can answer
@@ -179,8 +210,7 @@ class MapBankToken(TensorDictModuleBase):
                     ((self.active, i), t) for i, t in zip(missing, new, strict=True)
                 )
             tokens = torch.stack([self._tokens[self.active, i] for i in ids])
-        tensordict.set(_keys.MAP_TOKEN, tokens[inverse].reshape(*scene.shape, -1))
-        return tensordict
+        return tokens[inverse].reshape(*scene.shape, -1)
 
     def _encode(self, bank: _Bank, scenes: torch.Tensor) -> torch.Tensor:
         """Tokens ``[U, D]`` of distinct scene ids ``[U]``; fixed semantic heads' centroids are

@@ -235,6 +235,32 @@ class MapTokenEncoder(nn.Module):
         """``(raw - centroid_loc) / centroid_std`` (see :meth:`fit_centroid_norm`)."""
         return (raw - self.centroid_loc) / self.centroid_std
 
+    def centroids_relative_to(self, token: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """``token`` ``[..., D]`` with its centroids seen from ``position`` ``[..., >=3]`` (world
+        coordinates; the first three values are read, so a pose ``[x, y, z, quaternion]`` is
+        accepted): each head's ``(c - position) * coord_scale / centroid_std``, the offset from
+        that point to where the head finds its query, on the standardised centroids' scale.
+
+        For a policy that moves a point (a gripper) to an object the map shows, the offset is what
+        it has to close, as ManiSkill's ``tcp_to_goal_pos`` is in a privileged state; the absolute
+        centroids make it learn that subtraction for every place it has seen objects in, and
+        extrapolate it to new ones.
+        """
+        if not self.centroids:
+            raise ValueError(
+                "centroids_relative_to: this encoder has no semantic heads (centroids=0)"
+            )
+        if position.shape[-1] < 3:
+            raise ValueError(
+                f"centroids_relative_to: position must end in at least 3 values (x, y, z), got "
+                f"shape {list(position.shape)}"
+            )
+        origin = (position[..., :3].to(token) - self.coord_center) * self.coord_scale
+        origin = origin.repeat(*([1] * (origin.dim() - 1)), self.centroids)  # [..., 3 * C]
+        # (c - loc) / std - (p - loc) / std = (c - p) / std
+        relative = token[..., -3 * self.centroids :] - self.standardize_centroids(origin)
+        return torch.cat([token[..., : -3 * self.centroids], relative], dim=-1)
+
     @torch.no_grad()
     def fit_centroid_norm(self, raw: torch.Tensor, eps: float = 1e-3) -> None:
         """Standardise the centroids with the mean and standard deviation of ``raw`` ``[N, 3 * C]``
