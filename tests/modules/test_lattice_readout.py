@@ -127,14 +127,17 @@ def test_centroids_seen_from_a_pose_are_offsets_cached_or_not_online_or_offline(
     tokens = bank(td.clone())["map_token"]
     raw = bank.raw_centroids()[scenes]  # rows in scene order here
     origin = ((pose[:, :3] - 0.1) * 2.0).repeat(1, 2)
-    torch.testing.assert_close(tokens[:, 4:], (raw - origin) / enc.centroid_std)
+    # one scale per head: the rms of its three (the lattice's z does not vary: floored at 1e-3)
+    scale = enc.centroid_std.reshape(2, 3).square().mean(-1).sqrt().repeat_interleave(3)
+    assert enc.centroid_std[2] == 1e-3 and scale[2] > 0.1 * enc.centroid_std[:2].min()
+    torch.testing.assert_close(tokens[:, 4:], (raw - origin) / scale)
     plain = MapBankToken(enc).load(maps, grid.config)
     torch.testing.assert_close(tokens[:, :4], plain(td.clone())["map_token"][:, :4])
     with torch.no_grad():  # cached per scene: the same, and the offsets still follow the pose
         cached = bank(td.clone())["map_token"]
         moved = bank(td.clone().set(("extra", "tcp_pose"), pose + 0.05))["map_token"]
     torch.testing.assert_close(cached, tokens)
-    torch.testing.assert_close(moved[:, 4:], tokens[:, 4:] - 0.1 / enc.centroid_std)
+    torch.testing.assert_close(moved[:, 4:], tokens[:, 4:] - 0.1 / scale)
     latent, coords, mask = bank.lookup(scenes)
     own = td.clone().update({"map": {"latent": latent, "coords": coords, "mask": mask}})
     torch.testing.assert_close(bank(own)["map_token"], tokens)

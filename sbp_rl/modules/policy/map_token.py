@@ -238,11 +238,16 @@ class MapTokenEncoder(nn.Module):
     def centroids_relative_to(self, token: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """``token`` ``[..., D]`` with its centroids seen from ``position`` ``[..., >=3]`` (world
         coordinates; the first three values are read, so a pose ``[x, y, z, quaternion]`` is
-        accepted): each head's ``(c - position) * coord_scale / centroid_std``, the offset from
-        that point to where the head finds its query, on the standardised centroids' scale.
+        accepted): each head's offset ``(c - position) * coord_scale / s_h``, from that point to
+        where the head finds its query.
+
+        ``s_h`` is one scale per head, the root mean square of its three standardisation scales
+        (:meth:`fit_centroid_norm`): an offset keeps its direction, and a coordinate in which
+        the maps' centroids do not vary (a lattice at one height) is not blown up by its floored
+        scale.
 
         For a policy that moves a point (a gripper) to an object the map shows, the offset is what
-        it has to close, as ManiSkill's ``tcp_to_goal_pos`` is in a privileged state; the absolute
+        it has to close, as ManiSkill's ``tcp_to_goal_pos`` is in a privileged state; absolute
         centroids make it learn that subtraction for every place it has seen objects in, and
         extrapolate it to new ones.
         """
@@ -257,9 +262,16 @@ class MapTokenEncoder(nn.Module):
             )
         origin = (position[..., :3].to(token) - self.coord_center) * self.coord_scale
         origin = origin.repeat(*([1] * (origin.dim() - 1)), self.centroids)  # [..., 3 * C]
-        # (c - loc) / std - (p - loc) / std = (c - p) / std
-        relative = token[..., -3 * self.centroids :] - self.standardize_centroids(origin)
-        return torch.cat([token[..., : -3 * self.centroids], relative], dim=-1)
+        own = token[..., -3 * self.centroids :] * self.centroid_std + self.centroid_loc
+        return torch.cat(
+            [token[..., : -3 * self.centroids], (own - origin) / self.offset_scale], -1
+        )
+
+    @property
+    def offset_scale(self) -> torch.Tensor:
+        """``[3 * C]``: each head's scale ``s_h`` of :meth:`centroids_relative_to`, thrice."""
+        per_head = self.centroid_std.reshape(self.centroids, 3).square().mean(-1).sqrt()
+        return per_head.repeat_interleave(3)
 
     @torch.no_grad()
     def fit_centroid_norm(self, raw: torch.Tensor, eps: float = 1e-3) -> None:
