@@ -11,6 +11,10 @@ import torch  # noqa: E402
 
 torch.set_num_threads(2)
 
+from sbp_rl.train.schemas import register_schemas  # noqa: E402
+
+register_schemas()  # the recipes' config.yaml files start from them (hydra.compose in tests)
+
 
 def pytest_collection_modifyitems(config, items):
     skip_gpu = pytest.mark.skip(reason="needs a CUDA GPU")

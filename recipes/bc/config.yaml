@@ -6,6 +6,7 @@
 # Every run writes its resolved config to <run dir>/.hydra/config.yaml.
 
 defaults:
+  - bc_schema                  # every key's type (sbp_rl/train/schemas.py)
   - _self_
   - preset: null               # null: the sizes below (the paper's ACT depth, for a GPU); cpu: preset/cpu.yaml
 

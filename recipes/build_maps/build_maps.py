@@ -55,6 +55,9 @@ from sbp_rl.modules.latent_map.decoder import LatentDecoder
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.paths import resolve_path
 from sbp_rl.runs import make_logger, resolve_device, write_json
+from sbp_rl.train.schemas import register_schemas
+
+register_schemas()  # the config's types: defaults: [build_maps_schema] in config.yaml
 
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")

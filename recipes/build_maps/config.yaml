@@ -4,6 +4,10 @@
 #   python recipes/build_maps/build_maps.py                      # defaults below (a few minutes on CPU)
 #   python recipes/build_maps/build_maps.py scan.num_views=8 fit.pretrain_steps=100
 
+defaults:
+  - build_maps_schema          # every key's type (sbp_rl/train/schemas.py)
+  - _self_
+
 seed: 0  # seeds the view sampling, the grid/decoder initialisation, the minibatches and env resets
 threads: 1  # torch CPU threads; 1 avoids OpenMP stalls on a busy 2-core CPU (8x faster there); null = torch's default
 

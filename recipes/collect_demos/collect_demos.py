@@ -29,8 +29,10 @@ from utils import check_config, finalize, make_env, partial_path, run_expert, te
 
 from sbp_rl.data import trajectory_paths
 from sbp_rl.runs import write_json
+from sbp_rl.train.schemas import register_schemas
 
 log = logging.getLogger(__name__)
+register_schemas()  # the config's types: defaults: [collect_demos_schema] in config.yaml
 
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")

@@ -5,6 +5,10 @@
 #       output.path=demos/oovp_train.h5
 # Read the result with sbp_rl.data.read_trajectories(output.path).
 
+defaults:
+  - collect_demos_schema       # every key's type (sbp_rl/train/schemas.py)
+  - _self_
+
 seed: 0                        # episode i resets with seed + i (the expert draws nothing else)
 threads: 1                     # torch CPU threads; null: torch's default
 

@@ -4,6 +4,10 @@
 #   python recipes/evaluate/evaluate.py 'runs=[{path: runs/a/checkpoints, method: Map-RL (online)}]'
 # Writes tables.md, results.json, a bar chart and learning curves into its run dir, and prints the tables.
 
+defaults:
+  - evaluate_schema            # every key's type (sbp_rl/train/schemas.py)
+  - _self_
+
 runs: []                       # runs to tabulate: paths (run dir, its eval.json, a checkpoint file or a
                                # checkpoint folder) or {path, method?, task?, recipe?}; relative to the
                                # launch folder. method/task override the run's own (eval.json, else config)

@@ -17,6 +17,10 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from sbp_rl.train.schemas import register_schemas
+
+register_schemas()  # the config's types: defaults: [evaluate_schema] in config.yaml
+
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:

@@ -6,6 +6,10 @@
 #   (with eval.*, logger.*, seed, env.kwargs.* and mapping.mode / update settings as overrides)
 # Every run writes its resolved config to <run dir>/.hydra/config.yaml.
 
+defaults:
+  - ppo_schema                 # every key's type (sbp_rl/train/schemas.py)
+  - _self_
+
 seed: 0                        # base seed: torch/numpy/python, envs, per-batch reseeding
 num_threads: 1                 # torch intra-op threads of the main process (1 is fastest for small nets on a
                                # few shared cores: 2 threads made a map-token step 14x slower here); null: default

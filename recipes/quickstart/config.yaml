@@ -7,6 +7,10 @@
 #   python recipes/quickstart/quickstart.py ppo.stage2_frames=90000 hydra.run.dir=outputs/qs_long
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.
 
+defaults:
+  - quickstart_schema          # every key's type (sbp_rl/train/schemas.py)
+  - _self_
+
 seed: 0                        # seed of the maps
 seeds: [0]                     # PPO seeds (env and model): every method runs once per seed
 methods: [no_map, map_offline] # of: privileged (the task's full state, first seed only), no_map,

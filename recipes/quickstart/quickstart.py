@@ -53,6 +53,9 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from sbp_rl.mapping.map_set import MAP_FILE, MapSet
+from sbp_rl.train.schemas import register_schemas
+
+register_schemas()  # the config's types: defaults: [quickstart_schema] in config.yaml
 
 RECIPES = Path(__file__).resolve().parents[1]  # recipes/ (in a wheel: sbp_rl/recipes)
 ROOT = RECIPES.parent  # the checkout (its git commit goes into results.json)

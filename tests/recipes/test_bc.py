@@ -287,7 +287,7 @@ def test_config_errors_name_the_problem(demos, tmp_path):
         with pytest.raises(ConfigCompositionException, match="model.act.layers"):
             compose("config", overrides=["model.act.layers=2"])
     fails("model.method must be one of", "model.method=rnn")
-    fails(r"optim.lr must be a number >= 0.0, got 'abc'", "optim.lr=abc")
+    fails(r"optim.lr must be a number >= 0.0, got -0.1", "optim.lr=-0.1")  # types: test_schemas
     fails(r"data.batch_size must be an integer >= 1, got 0", "data.batch_size=0")
     fails(r"model.act.dropout must be a number in \[0.0, 1.0\], got 1.5", "model.act.dropout=1.5")
     fails(r"eval.video_episodes must be an integer >= 1", "eval.video_episodes=0")

@@ -475,8 +475,7 @@ def test_config_errors_name_the_problem(tmp_path):
         "split evenly": ["collector.backend=ray", "collector.num_workers=3"],
         "collector.ray.num_cpus": ["collector.backend=ray", "collector.ray.num_cpus=0"],
         "loss.gamma must be a number in [0.0, 1.0], got 2.0": ["loss.gamma=2.0"],
-        "loss.gamma must be a number in [0.0, 1.0], got 'high'": ["loss.gamma=high"],
-        "collector.total_frames must be an integer >= 1, got 'abc'": ["collector.total_frames=abc"],
+        "collector.total_frames must be an integer >= 1, got 0": ["collector.total_frames=0"],
         "eval.max_steps must be an integer >= 1, got 0": ["eval.max_steps=0"],
         "env.camera_size must be an integer >= 1, got 0": ["env.camera_size=0"],
         "bounds_max (-5.0, 0.1, 0.1) must exceed bounds_min": [
