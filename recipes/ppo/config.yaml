@@ -103,6 +103,9 @@ model:
                                # extra/tcp_pose: the centroids are then seen from it (each head's
                                # offset from the gripper to where the map shows its query: docs/ppo.md);
                                # null: in the map's frame
+    centroid_first: null       # an entry holding each sample's head index, e.g. extra/task_id (the
+                               # queries in task-id order): that head's centroid comes first, so the
+                               # requested object's is always in the same place; null: heads in order
   hidden_dim: 256              # actor and critic MLP width
   num_layers: 3                # actor and critic hidden layers
   distribution: tanh_normal    # tanh_normal (bounded actions) or normal

@@ -74,6 +74,7 @@ ADDED_KEYS = {
     "model.map_token.learn_queries": True,
     "model.map_token.centroid_lattice": None,
     "model.map_token.centroid_origin": None,
+    "model.map_token.centroid_first": None,
 }
 """Keys newer than some checkpoints, with the value those runs had in effect."""
 
@@ -257,12 +258,12 @@ def check_config(cfg: DictConfig) -> None:
             f"{cfg.model.map_token.aggregator!r}"
         )
     token = cfg.model.map_token
-    if token.get("centroid_origin") is not None and not token.centroids:
-        raise ConfigError(
-            f"model.map_token.centroid_origin={token.centroid_origin!r} moves the semantic heads' "
-            "centroids, and model.map_token.centroids=0 gives none: set centroids >= 1 or "
-            "centroid_origin=null"
-        )
+    for name in ("centroid_origin", "centroid_first"):
+        if token.get(name) is not None and not token.centroids:
+            raise ConfigError(
+                f"model.map_token.{name}={token[name]!r} moves the semantic heads' centroids, and "
+                f"model.map_token.centroids=0 gives none: set centroids >= 1 or {name}=null"
+            )
     if cfg.model.distribution not in ("tanh_normal", "normal"):
         raise ConfigError(
             f"model.distribution must be tanh_normal or normal, got {cfg.model.distribution!r}"
@@ -493,18 +494,19 @@ def make_ppo_models(cfg: DictConfig, env: EnvBase, device: torch.device):
     token = mc.map_token
     if cfg.curriculum.stage == 2:
         online = cfg.mapping.mode == "online"  # the env carries each sample's map
-        origin = token.get("centroid_origin")  # configs saved before it existed: None
-        if origin is not None:
-            origin = nested_key(origin)
-            if origin not in keys:
+        entries = {}
+        for name in ("centroid_origin", "centroid_first"):
+            key = token.get(name)  # configs saved before they existed: None
+            if key is not None and nested_key(key) not in keys:
                 raise ConfigError(
-                    f"model.map_token.centroid_origin: no {origin} in the observation; it has "
+                    f"model.map_token.{name}: no {nested_key(key)} in the observation; it has "
                     f"{keys}"
                 )
+            entries[name] = None if key is None else nested_key(key)
         parts["map_token"] = MapBankToken(
             map_token_encoder(cfg.mapping, cfg.model.map_token, device),
             read_maps=online,
-            centroid_origin=origin,
+            **entries,
         )
         if cfg.mapping.mode == "offline":
             load_map_banks(cfg, parts["map_token"])

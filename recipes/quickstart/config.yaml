@@ -81,6 +81,7 @@ ppo:                           # recipes/ppo, the same for every method
     centroid_lattice: {spacing: 0.02, heights: [0.06]}  # they read the map on a 2 cm lattice 6 cm
                                # above the table (objects lie between the 10 cm vertices: docs/ppo.md)
     centroid_origin: extra/tcp_pose  # they are seen from the gripper: each the offset to its object
+    centroid_first: extra/task_id  # the requested object's offset first (queries in task-id order)
   overrides: []                # more ppo overrides for every run, e.g. ['loss.entropy_coeff=0.01']
 
 image_rl:                      # Image-RL: the wrist camera every step (about 35 ms a frame on CPU)

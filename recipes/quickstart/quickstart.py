@@ -308,6 +308,7 @@ def _ppo_common(cfg: DictConfig, out: Path, seed: int) -> list[str]:
         override("model.map_token.learn_queries", p.map_token.learn_queries),
         override("model.map_token.centroid_lattice", _plain(p.map_token.centroid_lattice)),
         override("model.map_token.centroid_origin", p.map_token.centroid_origin),
+        override("model.map_token.centroid_first", p.map_token.centroid_first),
         override("model.map_token.pointnet.hidden_dims", list(p.map_token.pointnet_hidden)),
         override("model.map_token.pointnet.out_dim", p.map_token.pointnet_out),
         override("optim.lr", p.lr),

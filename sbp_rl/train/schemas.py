@@ -192,6 +192,7 @@ class PPOMapTokenSchema(MapTokenSchema):
     queries: list[str] = MISSING
     centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
     centroid_origin: str | None = MISSING
+    centroid_first: str | None = MISSING
 
 
 @dataclass
@@ -683,6 +684,7 @@ class JobMapTokenSchema:
     learn_queries: bool = MISSING
     centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
     centroid_origin: str | None = MISSING
+    centroid_first: str | None = MISSING
 
 
 @dataclass

@@ -148,3 +148,24 @@ def test_centroids_seen_from_a_pose_are_offsets_cached_or_not_online_or_offline(
     no_heads = MapTokenEncoder(Decoder(6, 8), PointNetAggregator(8, 16), AttentionPool(16))
     with pytest.raises(ValueError, match="semantic heads"):
         MapBankToken(no_heads, centroid_origin=("extra", "tcp_pose"))
+
+
+def test_the_requested_heads_centroid_comes_first():
+    """``centroid_first``: each sample's head (its task id) moves to the first three centroid
+    values, the others follow in order; the pooled part is untouched."""
+    grid = observed_grid(num_maps=2)
+    enc = make_encoder(grid, lattice=True)
+    maps = {i: grid.export_sparse(i) for i in range(2)}
+    plain = MapBankToken(enc).load(maps, grid.config)
+    first = MapBankToken(enc, centroid_first=("extra", "task_id")).load(maps, grid.config)
+    td = TensorDict(
+        {"extra": {"scene_id": torch.tensor([0, 1, 1]), "task_id": torch.tensor([[1], [0], [1]])}},
+        [3],
+    )
+    base, moved = plain(td.clone())["map_token"], first(td.clone())["map_token"]
+    torch.testing.assert_close(moved[:, :4], base[:, :4])
+    torch.testing.assert_close(moved[0, 4:], torch.cat([base[0, 7:], base[0, 4:7]]))
+    torch.testing.assert_close(moved[1, 4:], base[1, 4:])
+    torch.testing.assert_close(moved[2, 4:], torch.cat([base[2, 7:], base[2, 4:7]]))
+    with pytest.raises(ValueError, match=r"head indices must be in \[0, 2\)"):
+        first(td.clone().set(("extra", "task_id"), torch.tensor([[2], [0], [0]])))

@@ -324,6 +324,7 @@ def test_stage2_offline_reads_scene_tokens_from_its_bank_and_evaluates_online(st
         "model.map_token.centroids=2",
         "model.map_token.queries=[red cube]",
         "model.map_token.centroid_origin=extra/tcp_pose",  # offsets from the gripper
+        "model.map_token.centroid_first=extra/task_id",  # the requested object first
         "collector.backend=multi",
         "collector.total_frames=40",
         *EVAL,

@@ -60,6 +60,11 @@ class MapBankToken(TensorDictModuleBase):
             each sample's offset to where the map shows each query. The scenes' tokens are
             still computed once; only that subtraction is per sample. Defaults to ``None``
             (the centroids in the map's frame).
+        centroid_first (NestedKey, optional): an entry holding each sample's head index, e.g.
+            ``("extra", "task_id")`` when the heads' queries are the task's objects in task-id
+            order: that head's centroid comes first
+            (:meth:`~sbp_rl.modules.policy.map_token.MapTokenEncoder.centroids_first`). Defaults
+            to ``None`` (the heads in their order).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -90,18 +95,22 @@ class MapBankToken(TensorDictModuleBase):
         *,
         read_maps: bool = False,
         centroid_origin: NestedKey | None = None,
+        centroid_first: NestedKey | None = None,
     ) -> None:
         super().__init__()
-        if centroid_origin is not None and not getattr(encoder, "centroids", 0):
+        moved = [k for k in (centroid_origin, centroid_first) if k is not None]
+        if moved and not getattr(encoder, "centroids", 0):
             raise ValueError(
-                "MapBankToken: centroid_origin needs an encoder with semantic heads (centroids > 0)"
+                "MapBankToken: centroid_origin and centroid_first need an encoder with semantic "
+                "heads (centroids > 0)"
             )
         self.encoder = encoder
         self.centroid_origin = centroid_origin
+        self.centroid_first = centroid_first
         self.in_keys = (
             [_keys.SCENE_ID]
             + ([_keys.MAP_LATENT, _keys.MAP_COORDS, _keys.MAP_MASK] if read_maps else [])
-            + ([centroid_origin] if centroid_origin is not None else [])
+            + moved
         )
         self.banks = nn.ModuleDict()
         self.active: str | None = None
@@ -172,14 +181,20 @@ class MapBankToken(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         token = self._token(tensordict)
         if self.centroid_origin is not None:
-            origin = tensordict.get(self.centroid_origin, None)
-            if origin is None:
-                raise KeyError(
-                    f"MapBankToken: centroid_origin {self.centroid_origin!r} is not in the input"
-                )
+            origin = self._entry(tensordict, self.centroid_origin, "centroid_origin")
             token = self.encoder.centroids_relative_to(token, origin)
+        if self.centroid_first is not None:
+            head = self._entry(tensordict, self.centroid_first, "centroid_first")
+            token = self.encoder.centroids_first(token, head)
         tensordict.set(_keys.MAP_TOKEN, token)
         return tensordict
+
+    @staticmethod
+    def _entry(tensordict: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"MapBankToken: {what} {key!r} is not in the input")
+        return value
 
     def _token(self, tensordict: TensorDictBase) -> torch.Tensor:
         latent = tensordict.get(_keys.MAP_LATENT, None)

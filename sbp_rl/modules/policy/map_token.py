@@ -267,6 +267,31 @@ class MapTokenEncoder(nn.Module):
             [token[..., : -3 * self.centroids], (own - origin) / self.offset_scale], -1
         )
 
+    def centroids_first(self, token: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
+        """``token`` ``[..., D]`` with head ``head`` ``[...]`` (or ``[..., 1]``, integers in
+        ``[0, C)``)'s centroid first among the centroids, the other heads' after it in their
+        order.
+
+        With the queries listed in task-id order (the task's object names), ``head`` = the task
+        id puts the requested object's centroid in the same three values whatever the task, so
+        a policy reads "where my object is" directly instead of choosing between heads by the
+        task id.
+        """
+        if not self.centroids:
+            raise ValueError("centroids_first: this encoder has no semantic heads (centroids=0)")
+        head = head.long().reshape(token.shape[:-1])
+        if head.numel() and (head.min() < 0 or head.max() >= self.centroids):
+            raise ValueError(
+                f"centroids_first: head indices must be in [0, {self.centroids}), got "
+                f"{sorted(head.unique().tolist())}"
+            )
+        heads = torch.arange(self.centroids, device=token.device)
+        rank = torch.where(heads == head.unsqueeze(-1), -1, heads)  # [..., C]: the chosen first
+        order = rank.argsort(-1)
+        centroids = token[..., -3 * self.centroids :].unflatten(-1, (self.centroids, 3))
+        moved = centroids.gather(-2, order.unsqueeze(-1).expand(*order.shape, 3))
+        return torch.cat([token[..., : -3 * self.centroids], moved.flatten(-2)], -1)
+
     @property
     def offset_scale(self) -> torch.Tensor:
         """``[3 * C]``: each head's scale ``s_h`` of :meth:`centroids_relative_to`, thrice."""
