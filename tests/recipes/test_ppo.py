@@ -356,6 +356,35 @@ def test_stage2_offline_reads_scene_tokens_from_its_bank_and_evaluates_online(st
     assert proc.returncode != 0 and "model.hidden_dim=8" in proc.stderr
 
 
+def test_stage2_resume_continues_identically(stage1, tmp_path):
+    """A stage-2 run (offline maps, the semantic heads, multi-process collection) stopped after
+    one batch and resumed ends with the weights and logs of the run that was not stopped."""
+    maps = tmp_path / "maps"
+    write_maps(tiny_cfg(), maps)
+    common = [
+        "curriculum.stage=2",
+        f"curriculum.init_from={stage1 / 'checkpoints'}",
+        "mapping.mode=offline",
+        f"mapping.map_dir={maps}",
+        "model.map_token.gate_bias=0",
+        "model.map_token.centroids=2",
+        "model.map_token.queries=[red cube]",
+        "model.map_token.centroid_origin=extra/tcp_pose",
+        "collector.backend=multi",
+    ]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    run_recipe(whole, *common)
+    run_recipe(parts, *common, "collector.total_frames=40")
+    assert final_state(parts)["iteration"] == 1
+    run_recipe(parts, *common, "checkpoint.resume=true")
+    resumed, reference = final_state(parts), final_state(whole)
+    assert resumed["iteration"] == reference["iteration"] == 2
+    for key, value in reference["model"].items():
+        torch.testing.assert_close(resumed["model"][key], value, rtol=0, atol=0, msg=key)
+    for name in ("train/loss_objective", "train/reward", "train/map_gate"):
+        assert csv_rows(parts, name) == csv_rows(whole, name), name
+
+
 def test_bank_tokens_give_the_actions_of_the_maps_themselves(stage1, tmp_path):
     """The per-scene token cache of collection (no gradients) gives the same actions as encoding
     each sample's own map."""
