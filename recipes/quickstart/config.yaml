@@ -65,7 +65,8 @@ ppo:                           # recipes/ppo, the same for every method
   num_workers: 2               # collector processes
   stage1_frames: 10000         # stage 1 (no map): shared by No map and Map-RL (a short warm-up: after
                                # 30,000 frames, 40,000 of stage 2 took Map-RL to SR 0.42 / 0.24: docs/ppo.md)
-  stage2_frames: 60000         # then each: No map continued, Map-RL through the gated token
+  stage2_frames: 40000         # then each: No map continued, Map-RL through the gated token (the
+                               # RL study gives it 60,000: rl_study.yaml)
   map_token:
     dim: 64                    # token size D
     num_heads: 4               # attention-pool heads

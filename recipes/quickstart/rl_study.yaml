@@ -11,6 +11,8 @@ defaults:
 seeds: [0, 1, 2]
 methods: [privileged, no_map, map_offline, map_online, displaced, image_rl]
 report_dir: docs/results/rl    # results.json, tables.md and curves.png are copied here
+ppo:
+  stage2_frames: 60000         # 20,000 more than the main job's
 eval:
   interval_frames: 10000       # denser curves than the main job's
 image_rl:
