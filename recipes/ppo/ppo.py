@@ -44,19 +44,10 @@ def main(cfg: DictConfig) -> None:
         ADDED_KEYS,
         EVAL_CONDITIONS,
         RESUME_GROUPS,
-        behaviour_log_ratio,
         check_config,
-        env_factory,
         episode_stats,
-        eval_splits,
-        fit_state_norm,
-        init_map_queries,
         load_eval_checkpoint,
-        load_stage1,
         make_collector,
-        make_ppo_models,
-        shared_text_encoder,
-        token_effect,
         write_eval_json,
     )
 
@@ -85,6 +76,16 @@ def main(cfg: DictConfig) -> None:
     from sbp_rl.train.eval_files import eval_table
     from sbp_rl.train.evaluation import evaluate, random_policy
     from sbp_rl.train.models import trainable
+    from sbp_rl.train.ppo_env import env_factory, evaluates, shared_text_encoder
+    from sbp_rl.train.ppo_models import (
+        behaviour_log_ratio,
+        fit_state_norm,
+        init_map_queries,
+        load_stage1,
+        make_ppo_models,
+        token_effect,
+    )
+    from sbp_rl.train.scene_maps import eval_splits
 
     # Evaluation only: the run is the checkpoint's own config, with eval/logger/seed overrides.
     eval_from, evaluated = None, None
@@ -125,7 +126,7 @@ def main(cfg: DictConfig) -> None:
     policy_device = torch.device(cfg.collector.device) if cfg.collector.device else None
 
     # Envs of the main process: evaluation on each split ("id" also gives the specs).
-    splits = eval_splits(cfg)
+    splits = eval_splits(cfg, evaluates(cfg))
     text_encoder = shared_text_encoder(cfg)
     eval_envs = {name: env_factory(cfg, split, text_encoder)() for name, split in splits.items()}
     spec_env = eval_envs["id"]

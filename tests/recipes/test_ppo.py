@@ -24,6 +24,8 @@ from sbp_rl.mapping.config import encoder_identity
 from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.modules.latent_map.decoder import LatentDecoder
 from sbp_rl.runs import eval_only_config
+from sbp_rl.train.ppo_env import env_factory
+from sbp_rl.train.ppo_models import load_stage1, make_ppo_models
 from tests.recipes import recipe_helpers
 from tests.recipes.recipe_helpers import TINY_MAPPING, compose_config, run_script, write_scene_maps
 
@@ -390,15 +392,14 @@ def test_bank_tokens_give_the_actions_of_the_maps_themselves(stage1, tmp_path):
     each sample's own map."""
     from torchrl.envs import ExplorationType, set_exploration_type
 
-    utils = load_utils()
     maps = tmp_path / "maps"
     write_maps(tiny_cfg(), maps)
     offline = ["curriculum.stage=2", "mapping.mode=offline", f"mapping.map_dir={maps}"]
     cfg = tiny_cfg(*offline, "eval.at_end=true")
-    env = utils.env_factory(cfg, "train")()
+    env = env_factory(cfg, "train")()
     try:
-        parts, actor, _ = utils.make_ppo_models(cfg, env, torch.device("cpu"))
-        utils.load_stage1(parts, latest_checkpoint(stage1 / "checkpoints"))
+        parts, actor, _ = make_ppo_models(cfg, env, torch.device("cpu"))
+        load_stage1(parts, latest_checkpoint(stage1 / "checkpoints"))
         td = env.reset()
         bank = parts["map_token"]
         latent, coords, mask = bank.lookup(td["extra", "scene_id"].reshape(1))
@@ -415,13 +416,12 @@ def test_bank_tokens_give_the_actions_of_the_maps_themselves(stage1, tmp_path):
 
 
 def test_stage1_weights_load_into_stage2(stage1, tmp_path):
-    utils = load_utils()
     cfg = tiny_cfg("curriculum.stage=2", "mapping.mode=online")
-    env = utils.env_factory(cfg, "train")()
+    env = env_factory(cfg, "train")()
     try:
-        parts, actor, critic = utils.make_ppo_models(cfg, env, torch.device("cpu"))
+        parts, actor, critic = make_ppo_models(cfg, env, torch.device("cpu"))
         path = latest_checkpoint(stage1 / "checkpoints")
-        utils.load_stage1(parts, path)
+        load_stage1(parts, path)
         saved = load_checkpoint(path)["model"]
         for key, value in parts.state_dict().items():
             if key.startswith("map_token."):
@@ -597,11 +597,10 @@ def test_sigterm_saves_the_run_and_resume_finishes_it(tmp_path, whole_group):
 def test_online_mapping_env_drops_the_images_it_consumed():
     """With online mapping on camera observations, depth and segmentation feed the map and are then
     left out of the env's output (so of every collected batch); RGB stays for the policy."""
-    utils = load_utils()
     cfg = tiny_cfg(
         "curriculum.stage=2", "mapping.mode=online", "env.obs_mode=rgb+depth+segmentation"
     )
-    env = utils.env_factory(cfg, "train")()
+    env = env_factory(cfg, "train")()
     try:
         keys = [k for k in env.observation_spec.keys(True, True) if k[0] == "sensor_data"]
         assert keys and all(k[-1] not in ("depth", "segmentation") for k in keys), keys
