@@ -41,7 +41,6 @@ def main(cfg: DictConfig) -> None:
         ChunkActor,
         check_config,
         check_env,
-        eval_splits,
         init_distributed,
         load_demos,
         load_map_bank,
@@ -76,6 +75,7 @@ def main(cfg: DictConfig) -> None:
     from sbp_rl.train.eval_files import BC_METHODS, eval_table, write_eval_json
     from sbp_rl.train.evaluation import evaluate, random_policy
     from sbp_rl.train.models import trainable
+    from sbp_rl.train.scene_maps import eval_splits
 
     # Checks first: a bad config fails here, before the data, a model or an env exists.
     eval_only = cfg.eval.checkpoint is not None

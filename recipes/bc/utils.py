@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
@@ -22,7 +22,6 @@ from torch import nn
 
 from sbp_rl import keys as _keys
 from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
-from sbp_rl.envs.registry import task_scene_ids as _task_scene_ids
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder, map_expect
 from sbp_rl.mapping.map_set import MapSet
@@ -31,6 +30,7 @@ from sbp_rl.paths import resolve_path
 from sbp_rl.runs import check_values, nested_key
 from sbp_rl.train.eval_files import BC_METHODS
 from sbp_rl.train.models import map_token_encoder
+from sbp_rl.train.scene_maps import check_maps, eval_splits, scene_ids
 
 # ------------------------------------------------------------------------------------------------
 # Config checks: everything that can be wrong is found before the data, a model or an env exists
@@ -178,7 +178,7 @@ def _check_demos(cfg: DictConfig) -> None:
                 f"{height}x{width}: evaluate with the camera the policy was trained on"
             )
     if cfg.model.method == "map_bc":
-        held = set(scene_ids(cfg, cfg.env.split))
+        held = set(scene_ids(cfg, cfg.env.split) or [0])
         scenes = len(held) > 1  # a task without scenes has one map: scene 0
         for ep in meta["episodes"]:
             if scenes and ep.get("scene_id") is None:
@@ -202,45 +202,6 @@ def _check_demos(cfg: DictConfig) -> None:
                     f"data.path: episode {ep['episode_id']} names map file {ep['map_file']!r}, "
                     f"mapping.map_file gives {expected!r}"
                 )
-
-
-def eval_splits(cfg: DictConfig) -> dict[str, str | None]:
-    """Evaluation name -> task split: ``id`` is the training split, ``ood`` the novel one."""
-    splits: dict[str, str | None] = {"id": cfg.env.split}
-    if cfg.env.split is not None and cfg.eval.ood_split:
-        splits["ood"] = cfg.eval.ood_split
-    return splits
-
-
-def task_scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
-    """The scene ids an env of ``split`` can draw (``env.kwargs.scene_id`` fixes one)."""
-    fixed = OmegaConf.select(cfg, "env.kwargs.scene_id", default=None)
-    if fixed is not None:
-        return [int(fixed)]
-    name = split if split is not None else "train"
-    try:
-        ids = _task_scene_ids(cfg.env.env_id, name)
-    except ValueError as err:
-        raise ConfigError(f"{cfg.env.env_id} has no scene split {name!r}") from err
-    return [0] if ids is None else list(ids)
-
-
-def scene_ids(cfg: DictConfig, split: str | None) -> list[int]:
-    """Scene ids held in the map bank of ``split``: ``mapping.scene_ids``, else the env's."""
-    if cfg.mapping.scene_ids is not None:
-        return [int(i) for i in cfg.mapping.scene_ids]
-    return task_scene_ids(cfg, split)
-
-
-def map_files(cfg: DictConfig, split: str | None) -> dict[int, Path]:
-    """``{scene_id: map file}`` of ``split``."""
-    return MapSet.from_config(cfg.mapping).paths(split, scene_ids(cfg, split))
-
-
-def _check_maps(cfg: DictConfig, decoder: nn.Module, splits: Sequence[str | None]) -> None:
-    expect, maps = map_expect(cfg.mapping, decoder), MapSet.from_config(cfg.mapping)
-    for split in dict.fromkeys(splits):
-        maps.check(split, scene_ids(cfg, split), expect)
 
 
 VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
@@ -338,7 +299,8 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
         if evaluates(cfg):
             splits += list(eval_splits(cfg).values())
             for split in eval_splits(cfg).values():
-                left_out = sorted(set(task_scene_ids(cfg, split)) - set(scene_ids(cfg, split)))
+                every = scene_ids(cfg, split, listed=False) or [0]
+                left_out = sorted(set(every) - set(scene_ids(cfg, split) or [0]))
                 if left_out:
                     shown = left_out[:5] + (["..."] if len(left_out) > 5 else [])
                     raise ConfigError(
@@ -347,7 +309,7 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
                         "them: set mapping.scene_ids=null, or fix one scene with "
                         "+env.kwargs.scene_id=<id>"
                     )
-        _check_maps(cfg, decoder, splits)
+        check_maps(cfg, decoder, splits)
 
 
 def evaluates(cfg: DictConfig) -> bool:
@@ -526,7 +488,8 @@ def load_map_bank(parts: nn.ModuleDict, cfg: DictConfig, split: str | None) -> N
         return
     bank = parts["map_token"]
     expect = map_expect(cfg.mapping, bank.encoder.decoder)
-    maps = {i: load_map(path, expect=expect) for i, path in map_files(cfg, split).items()}
+    files = MapSet.from_config(cfg.mapping).paths(split, scene_ids(cfg, split) or [0])
+    maps = {i: load_map(path, expect=expect) for i, path in files.items()}
     bank.load(maps, grid_config(cfg.mapping))
 
 
