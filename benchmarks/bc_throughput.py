@@ -1,6 +1,6 @@
 """BC training steps per second: every method under each ACT preset, as ratios to Image-BC.
 
-Builds each method's policy with ``recipes/bc``'s own factories (``make_bc_policy``), on
+Builds each method's policy with the BC recipe's factory (``sbp_rl.train.bc_policy.make_bc_policy``), on
 minibatches made from a real observation of the task's env (its camera frames jittered per
 sample, every training scene's synthetic map in the Map-BC bank), and times full optimisation
 steps (forward, ACT loss, backward, gradient clip, AdamW) at the recipe's batch size. Image-BC of
@@ -13,8 +13,6 @@ the same preset is the reference of each ratio, measured in the same run.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
 import time
 from pathlib import Path
 
@@ -22,18 +20,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
+from sbp_rl.train.schemas import register_schemas
+
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("image_bc", "map_bc", "point_cloud", "uplifted")
 PRESETS = {"paper": [], "cpu": ["preset=cpu"]}
-
-
-def load_bc_utils():
-    """``recipes/bc/utils.py`` as a module (it is a recipe file, not part of the package)."""
-    spec = importlib.util.spec_from_file_location("bc_recipe_utils", ROOT / "recipes/bc/utils.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def config(method: str, preset: str):
@@ -87,14 +78,16 @@ def fill_bank(parts, cfg) -> None:
     parts["map_token"].load(maps, grid_cfg)
 
 
-def steps_per_second(utils, cfg, obs, steps: int, warmup: int) -> float:
+def steps_per_second(cfg, obs, steps: int, warmup: int) -> float:
     from sbp_rl.objectives import ACTLoss
+    from sbp_rl.train.bc_data import state_keys
+    from sbp_rl.train.bc_policy import make_bc_policy
     from sbp_rl.train.models import trainable
 
     camera = "hand_camera"
-    dims = {"action": 8, "proprio": sum(int(obs[k].shape[-1]) for k in utils.state_keys(cfg))}
+    dims = {"action": 8, "proprio": sum(int(obs[k].shape[-1]) for k in state_keys(cfg))}
     torch.manual_seed(0)
-    parts, policy = utils.make_bc_policy(cfg, dims, camera, torch.device("cpu"))
+    parts, policy = make_bc_policy(cfg, dims, camera, torch.device("cpu"))
     if "map_token" in parts:
         fill_bank(parts, cfg)
     loss_module = ACTLoss(policy, decay=cfg.loss.decay, beta=cfg.loss.beta)
@@ -123,14 +116,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the recipe's 1)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    utils = load_bc_utils()
+    register_schemas()  # the recipe's config.yaml starts from its schema
     obs = observation(config("image_bc", "paper"))
     print(f"batch 64, {args.threads} torch thread(s), {args.steps} timed steps per row")
     print("| preset | method | steps/s | ratio to Image-BC |\n|---|---|---|---|")
     for preset in args.presets:
         reference = None
         for method in ("image_bc", *[m for m in args.methods if m != "image_bc"]):
-            rate = steps_per_second(utils, config(method, preset), obs, args.steps, args.warmup)
+            rate = steps_per_second(config(method, preset), obs, args.steps, args.warmup)
             reference = reference or rate
             if method in args.methods:
                 print(f"| {preset} | {method} | {rate:.1f} | {rate / reference:.2f} |", flush=True)

@@ -36,20 +36,7 @@ def main(cfg: DictConfig) -> None:
     from omegaconf import OmegaConf
     from torchrl._utils import logger as torchrl_logger
     from torchrl._utils import timeit
-    from utils import (
-        RESUME_GROUPS,
-        ChunkActor,
-        check_config,
-        check_env,
-        init_distributed,
-        load_demos,
-        load_map_bank,
-        make_bc_policy,
-        make_eval_env,
-        make_replay_buffer,
-        parameter_digests,
-        required_obs,
-    )
+    from utils import RESUME_GROUPS, check_config, check_env, make_eval_env
 
     from sbp_rl.checkpoint import (
         checkpoint_path,
@@ -72,6 +59,9 @@ def main(cfg: DictConfig) -> None:
         resolve_device,
         video_paths,
     )
+    from sbp_rl.train.bc_data import load_demos, make_replay_buffer, required_obs
+    from sbp_rl.train.bc_policy import ChunkActor, load_map_bank, make_bc_policy
+    from sbp_rl.train.distributed import init_distributed, parameter_digests
     from sbp_rl.train.eval_files import BC_METHODS, eval_table, write_eval_json
     from sbp_rl.train.evaluation import evaluate, random_policy
     from sbp_rl.train.models import trainable

@@ -21,6 +21,8 @@ from omegaconf import OmegaConf
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.mapping.config import grid_config
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
+from sbp_rl.train.bc_data import load_demos
+from sbp_rl.train.bc_policy import load_map_bank, make_bc_policy
 from tests.recipes import recipe_helpers
 from tests.recipes.recipe_helpers import (
     TINY_MAPPING,
@@ -213,13 +215,13 @@ def test_methods_share_the_act_transformer_and_train(demos, method):
     utils = load_utils()
     cfg = tiny_cfg(demos, f"model.method={method}")
     utils.check_config(cfg)
-    samples, meta, dims, camera = utils.load_demos(cfg)
+    samples, meta, dims, camera = load_demos(cfg)
     assert camera == "hand_camera"
     assert samples.shape[0] == 2 * STEPS and len(meta) == 2
     assert samples["sensor_data", "hand_camera", "rgb"].dtype == torch.uint8
     assert samples["action_chunk"].shape == (2 * STEPS, 4, 8)
-    parts, policy = utils.make_bc_policy(cfg, dims, "hand_camera", torch.device("cpu"))
-    utils.load_map_bank(parts, cfg, "train")
+    parts, policy = make_bc_policy(cfg, dims, "hand_camera", torch.device("cpu"))
+    load_map_bank(parts, cfg, "train")
     act = parts["act"]
     assert len(act.encoder.layers) == 1 and act.chunk_size == 4
     tokens = {
@@ -244,14 +246,13 @@ def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
 
     from sbp_rl.mapping.map_file import load_map
 
-    utils = load_utils()
     cfg = tiny_cfg(demos)
-    parts, _ = utils.make_bc_policy(cfg, {"action": 8, "proprio": 18}, "hand_camera", "cpu")
+    parts, _ = make_bc_policy(cfg, {"action": 8, "proprio": 18}, "hand_camera", "cpu")
     bank = parts["map_token"]
     grid = HashGridMap.from_config(grid_config(cfg.mapping), num_maps=1)
     scenes = torch.tensor([1, 0, 1])
     for split in ("train", "ood"):
-        utils.load_map_bank(parts, cfg, split)
+        load_map_bank(parts, cfg, split)
         latent, coords, mask = bank.lookup(scenes)
         for row, scene in enumerate(scenes.tolist()):
             grid.reset_maps([0], load_map(demos.maps / split / f"scene_{scene:03d}.pt"))
