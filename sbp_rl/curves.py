@@ -12,8 +12,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from sbp_rl._io import atomic_write
+from sbp_rl.train.eval_files import Result
 
-__all__ = ["plot_curves", "read_scalar"]
+__all__ = ["TRAIN_METRIC", "collect_curves", "curve_panels", "plot_curves", "read_scalar"]
+
+TRAIN_METRIC = {"ppo": "train/reward", "bc": "train/loss_act"}
+"""The training curve of each recipe: PPO's mean episode reward, BC's action loss."""
 
 Curve = Sequence[tuple[int, float]]
 
@@ -94,3 +98,61 @@ def plot_curves(
         return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi), suffix=".png")
     finally:
         plt.close(fig)
+
+
+def curve_panels(recipes: Sequence[str]) -> tuple[dict[str, str], str]:
+    """The panels of ``curves.png`` (key -> title) and its x label, for runs of ``recipes``."""
+    kinds = set(recipes)
+    train = {
+        frozenset({"ppo"}): "training reward",
+        frozenset({"bc"}): "training loss (ACT)",
+    }.get(frozenset(kinds), "training: reward (PPO) / loss (BC)")
+    xlabel = {frozenset({"ppo"}): "frames", frozenset({"bc"}): "optimisation steps"}.get(
+        frozenset(kinds), "frames (PPO) / optimisation steps (BC)"
+    )
+    panels = {
+        "train": train,
+        "sr_id": "SR (%) ID",
+        "sr_ood": "SR (%) OOD",
+        "er_id": "ER ID",
+        "er_ood": "ER OOD",
+    }
+    return panels, xlabel
+
+
+def collect_curves(
+    run_dirs: Sequence[Path | None], results: Sequence[Result], sr_metric: str = "success_once"
+) -> tuple[dict[str, dict[str, list]], list[str]]:
+    """Each run's curves from its CSV logs (``ppo_logging/`` or ``bc_logging/``, read by
+    :func:`sbp_rl.curves.read_scalar`), grouped like the tables: per row (``method``, or
+    ``method (task)`` when there are several tasks) and panel, one curve per run (seed). Runs
+    without logs (a lone checkpoint) are left out.
+
+    Returns:
+        tuple: the curves, and the recipe of each run that has any.
+    """
+    several_tasks = len({r.task for r in results}) > 1
+    curves: dict[str, dict[str, list]] = {}
+    recipes = []
+    for run_dir, result in zip(run_dirs, results, strict=True):
+        logged = [
+            r for r in TRAIN_METRIC if run_dir is not None and (run_dir / f"{r}_logging").is_dir()
+        ]
+        if not logged:
+            continue
+        recipe = logged[0]
+        metrics = {
+            "train": TRAIN_METRIC[recipe],
+            "sr_id": f"eval/id/{sr_metric}",
+            "sr_ood": f"eval/ood/{sr_metric}",
+            "er_id": "eval/id/reward",
+            "er_ood": "eval/ood/reward",
+        }
+        found = {key: read_scalar(run_dir, metric) for key, metric in metrics.items()}
+        if not any(found.values()):
+            continue
+        recipes.append(recipe)
+        label = f"{result.method} ({result.task})" if several_tasks else result.method
+        for key, points in found.items():
+            curves.setdefault(label, {}).setdefault(key, []).append(points)
+    return curves, recipes

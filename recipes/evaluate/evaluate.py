@@ -28,24 +28,12 @@ def main(cfg: DictConfig) -> None:
 
     from hydra.utils import get_original_cwd
     from omegaconf import OmegaConf
-    from utils import (
-        EvaluateError,
-        aggregate,
-        collect_curves,
-        curve_panels,
-        expand_runs,
-        format_tables,
-        locate,
-        plot_bars,
-        reevaluate,
-        results_payload,
-        run_config,
-        write_text,
-    )
+    from utils import EvaluateError, expand_runs, locate, reevaluate, run_config, write_text
 
-    from sbp_rl.curves import plot_curves
+    from sbp_rl.curves import collect_curves, curve_panels, plot_curves
     from sbp_rl.runs import write_json
     from sbp_rl.train.eval_files import read_eval_json
+    from sbp_rl.train.tables import aggregate, format_tables, plot_bars, results_payload
 
     base = Path(get_original_cwd())
     out = Path.cwd()
@@ -91,7 +79,7 @@ def main(cfg: DictConfig) -> None:
     write_text(out / cfg.output.tables, tables)
     write_json(out / cfg.output.results, results_payload(results, cells, again))
     plot_bars(cells, out / cfg.output.figure, tasks, cfg.output.dpi)
-    curves, recipes = collect_curves(located, results, cfg.metrics.sr)
+    curves, recipes = collect_curves([loc.run_dir for loc in located], results, cfg.metrics.sr)
     curves_line = "curves: none (no run has CSV logs)"
     if curves:
         panels, xlabel = curve_panels(recipes)

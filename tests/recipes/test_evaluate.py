@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from sbp_rl.curves import collect_curves, curve_panels
 from sbp_rl.train.eval_files import EvalFileError, Result, read_eval_json
+from sbp_rl.train.tables import aggregate, format_tables
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE_DIR = ROOT / "recipes" / "evaluate"
@@ -70,8 +72,8 @@ def test_layout_rows_columns_and_missing_cells(tmp_path):
         make_run(tmp_path / "c", "Map-RL (online)", TASK_B, metrics(1.0, 7.5)),
         make_run(tmp_path / "d", "Map-BC", TASK_A, metrics(0.1, 2.0)),
     ]
-    cells = U.aggregate(results_of(*runs))
-    md = U.format_tables(cells, tasks=[TASK_B, TASK_A])
+    cells = aggregate(results_of(*runs))
+    md = format_tables(cells, tasks=[TASK_B, TASK_A])
 
     rl = table_rows(md, "Table II: reinforcement learning")
     head = rl["Method"]
@@ -113,30 +115,30 @@ def test_seeds_pool_into_mean_and_std(tmp_path):
         make_run(tmp_path / f"s{i}", "Map-RL (online)", TASK_A, metrics(sr, er, random=(0.0, rnd)))
         for i, (sr, er, rnd) in enumerate([(0.5, 4.0, 1.0), (0.7, 6.0, 1.00001), (0.6, 5.0, 1.0)])
     ]
-    cells = U.aggregate(results_of(*runs))
+    cells = aggregate(results_of(*runs))
     sr = next(c for c in cells if (c.method, c.split, c.metric) == ("Map-RL (online)", "id", "sr"))
     assert sr.values == (0.5, 0.7, 0.6)
     torch.testing.assert_close(sr.mean, 0.6)
     torch.testing.assert_close(sr.std, 0.1)
-    rl = table_rows(U.format_tables(cells), "Table II: reinforcement learning")
+    rl = table_rows(format_tables(cells), "Table II: reinforcement learning")
     assert rl["Map-RL (online)"] == ["60.0 ± 10.0", "60.0 ± 10.0", "5.00 ± 1.00", "5.00 ± 1.00"]
     # three equal random baselines (same eval seeds, simulation noise) are one measurement
     assert rl["Random policy"] == ["0.0", "0.0", "1.00", "1.00"]
     assert rl["Image-RL"] == ["-"] * 4
     other = make_run(tmp_path / "s3", "Image-RL", TASK_A, metrics(0.0, 1.0, random=(0.0, 3.0)))
     rl = table_rows(
-        U.format_tables(U.aggregate(results_of(*runs, other))), "Table II: reinforcement learning"
+        format_tables(aggregate(results_of(*runs, other))), "Table II: reinforcement learning"
     )
     assert rl["Random policy"] == ["0.0 ± 0.0", "0.0 ± 0.0", "2.00 ± 1.41", "2.00 ± 1.41"]
 
 
 def test_success_at_end_as_sr(tmp_path):
     run = make_run(tmp_path / "a", "Image-RL", TASK_A, metrics(0.5, 3.0))
-    cells = U.aggregate(results_of(run), sr_metric="success_at_end")
-    rl = table_rows(U.format_tables(cells), "Table II: reinforcement learning")
+    cells = aggregate(results_of(run), sr_metric="success_at_end")
+    rl = table_rows(format_tables(cells), "Table II: reinforcement learning")
     assert rl["Image-RL"][:2] == ["25.0", "25.0"]
-    with pytest.raises(U.EvaluateError, match="metrics.sr must be one of"):
-        U.aggregate(results_of(run), sr_metric="reward_sum")
+    with pytest.raises(ValueError, match="metrics.sr must be one of"):
+        aggregate(results_of(run), sr_metric="reward_sum")
 
 
 def test_method_and_task_from_the_run_config(tmp_path):
@@ -271,7 +273,7 @@ def test_curves_group_runs_like_the_tables(tmp_path):
     runs.append(make_run(tmp_path / "bare", "Image-RL", TASK_A, metrics(0.1, 2.0)))
     located = [U.locate(s) for s in U.expand_runs([str(r) for r in runs], None, Path("/"))]
     results = [read_eval_json(loc.eval_json, config=None) for loc in located]
-    curves, recipes = U.collect_curves(located, results)
+    curves, recipes = collect_curves([loc.run_dir for loc in located], results)
     assert sorted(curves) == ["Map-BC", "Map-RL (offline)"] and sorted(recipes) == [
         "bc",
         "ppo",
@@ -283,11 +285,13 @@ def test_curves_group_runs_like_the_tables(tmp_path):
     ]
     assert curves["Map-RL (offline)"]["sr_id"] == [[(4000, 0.2)], [(4000, 0.4)]]
     assert curves["Map-BC"]["train"] == [[(10, 0.9), (20, 0.5)]]
-    panels, xlabel = U.curve_panels(recipes)
+    panels, xlabel = curve_panels(recipes)
     assert panels["train"] == "training: reward (PPO) / loss (BC)" and "steps" in xlabel
-    assert U.curve_panels(["ppo"]) == ({**panels, "train": "training reward"}, "frames")
+    assert curve_panels(["ppo"]) == ({**panels, "train": "training reward"}, "frames")
     results[2] = Result(results[2].source, "Map-BC", TASK_B, results[2].metrics)
-    assert "Map-BC (OutOfViewPick-v1)" in U.collect_curves(located, results)[0]
+    assert (
+        "Map-BC (OutOfViewPick-v1)" in collect_curves([loc.run_dir for loc in located], results)[0]
+    )
 
 
 def test_recipe_writes_tables_results_and_figure(tmp_path):
