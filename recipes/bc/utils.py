@@ -17,6 +17,7 @@ from sbp_rl.envs.config import DEPTH_OBS_MODES, RGB_OBS_MODES
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder
 from sbp_rl.mapping.map_set import MapSet
+from sbp_rl.modules.points.registry import AGGREGATORS
 from sbp_rl.runs import check_values
 from sbp_rl.train.bc_data import (
     demo_meta,
@@ -159,9 +160,9 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
             f"model.method={m.method!r} reads camera frames, which env.obs_mode="
             f"{cfg.env.obs_mode!r} does not give: set env.obs_mode=rgb"
         )
-    if m.map_token.aggregator not in ("pointnet", "point_transformer"):
+    if m.map_token.aggregator not in AGGREGATORS:
         raise ConfigError(
-            "model.map_token.aggregator must be 'pointnet' or 'point_transformer', got "
+            f"model.map_token.aggregator must be one of {sorted(AGGREGATORS)}, got "
             f"{m.map_token.aggregator!r}"
         )
     if m.point_cloud.frame not in ("world", "camera"):

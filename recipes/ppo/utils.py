@@ -21,6 +21,7 @@ from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
 from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder
+from sbp_rl.modules.points.registry import AGGREGATORS
 from sbp_rl.runs import check_device, check_values, resolve_checkpoint
 from sbp_rl.train import collectors, eval_files
 from sbp_rl.train.ppo_env import env_factory, evaluates
@@ -173,9 +174,9 @@ def check_config(cfg: DictConfig) -> None:
             f"{cfg.env.obs_mode!r} does not give: set env.obs_mode=rgb (or rgb+depth+segmentation "
             "with mapping.mode=online, which then reuses the frames)"
         )
-    if cfg.model.map_token.aggregator not in ("pointnet", "point_transformer"):
+    if cfg.model.map_token.aggregator not in AGGREGATORS:
         raise ConfigError(
-            "model.map_token.aggregator must be 'pointnet' or 'point_transformer', got "
+            f"model.map_token.aggregator must be one of {sorted(AGGREGATORS)}, got "
             f"{cfg.model.map_token.aggregator!r}"
         )
     token = cfg.model.map_token

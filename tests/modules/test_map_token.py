@@ -156,6 +156,41 @@ def test_make_map_token_encoder_from_a_recipe_group(aggregator):
         make_map_token_encoder(decoder, {**token, "aggregator": "mlp"})
 
 
+def test_a_new_aggregator_is_one_registered_factory():
+    """A toy aggregator (the vertices' mean feature, as one point at the origin) written in one
+    place, the decorator, is built from a token config that names it, and the recipes' checks
+    know it."""
+    from sbp_rl.modules.latent_map.decoder import LatentDecoder
+    from sbp_rl.modules.points.pointnet import PointSet
+    from sbp_rl.modules.points.registry import AGGREGATORS, register_aggregator
+    from sbp_rl.modules.policy.map_token import make_map_token_encoder
+
+    class MeanPoint(torch.nn.Module):
+        def forward(self, coords, features, mask):
+            weight = mask.unsqueeze(-1).to(features.dtype)
+            mean = (features * weight).sum(-2, keepdim=True) / weight.sum(-2, keepdim=True)
+            return PointSet(coords[..., :1, :] * 0, mean, mask.any(-1, keepdim=True))
+
+    @register_aggregator("toy_mean")
+    def toy(in_dim, group, device=None):
+        return MeanPoint(), in_dim
+
+    try:
+        token = {"dim": 5, "aggregator": "toy_mean", "num_heads": 1}
+        enc = make_map_token_encoder(LatentDecoder(4, 10, 8, 2), token)
+        assert isinstance(enc.aggregator, MeanPoint)
+        out = enc(torch.randn(2, 16, 4), torch.randn(2, 16, 3), torch.ones(2, 16, dtype=torch.bool))
+        assert out.shape == (2, 5)
+        with pytest.raises(ValueError, match="registered already"):
+            register_aggregator("toy_mean")(lambda in_dim, group, device=None: None)
+    finally:
+        AGGREGATORS.pop("toy_mean")
+    with pytest.raises(
+        ValueError, match=r"one of \['point_transformer', 'pointnet'\], got 'toy_mean'"
+    ):
+        make_map_token_encoder(LatentDecoder(4, 10, 8, 2), token)
+
+
 @pytest.mark.parametrize("kind", ["pointnet", "point_transformer"])
 def test_samples_sharing_a_map_are_encoded_once(kind):
     enc = _encoder(kind)

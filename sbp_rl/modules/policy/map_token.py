@@ -17,6 +17,7 @@ from sbp_rl.modules.latent_map.lattice_readout import LatticeReadout, table_slab
 from sbp_rl.modules.points.attention_pool import AttentionPool
 from sbp_rl.modules.points.low_rank import LowRankFeatures
 from sbp_rl.modules.points.pointnet import PointSet
+from sbp_rl.modules.points.registry import make_aggregator
 
 __all__ = ["MapTokenEncoder", "make_map_token_encoder", "make_map_token_module"]
 
@@ -463,8 +464,9 @@ def make_map_token_encoder(
 
     Args:
         decoder (nn.Module): the frozen decoder ``D_theta`` (its ``out_dim`` is the point feature size).
-        token (Mapping): ``dim`` (token size), ``aggregator`` (``"pointnet"`` or
-            ``"point_transformer"``), ``num_heads`` (attention-pool heads), optionally
+        token (Mapping): ``dim`` (token size), ``aggregator`` (a name of
+            :data:`~sbp_rl.modules.points.registry.AGGREGATORS`: ``"pointnet"``,
+            ``"point_transformer"`` or one registered), ``num_heads`` (attention-pool heads), optionally
             ``normalize``, ``centroids`` (heads), ``centroid_scale``, ``learn_queries``,
             ``coord_center``, ``coord_scale`` and ``centroid_lattice`` (``spacing`` and
             ``heights`` of a :func:`~sbp_rl.modules.latent_map.lattice_readout.table_slab_points` slab
@@ -486,27 +488,8 @@ def make_map_token_encoder(
         >>> enc(torch.randn(3, 20, 4), torch.randn(3, 20, 3), torch.ones(3, 20, dtype=torch.bool)).shape
         torch.Size([3, 8])
     """
-    from sbp_rl.modules.points.point_transformer import PointTransformerAggregator
-    from sbp_rl.modules.points.pointnet import PointNetAggregator
-
-    k = decoder.out_dim
-    if token["aggregator"] == "pointnet":
-        pn = token["pointnet"]
-        aggregator: nn.Module = PointNetAggregator(
-            k, pn["out_dim"], list(pn["hidden_dims"]), device=device
-        )
-        width = pn["out_dim"]
-    elif token["aggregator"] == "point_transformer":
-        pt = token["point_transformer"]
-        aggregator = PointTransformerAggregator(
-            k, list(pt["dims"]), list(pt["num_samples"]), pt["num_neighbors"], device=device
-        )
-        width = pt["dims"][-1]
-    else:
-        raise ValueError(
-            f"map_token.aggregator must be 'pointnet' or 'point_transformer', got "
-            f"{token['aggregator']!r}."
-        )
+    name = token["aggregator"]
+    aggregator, width = make_aggregator(name, decoder.out_dim, token.get(name) or {}, device)
     centroids = int(token.get("centroids") or 0)
     pooled = token["dim"] - 3 * centroids
     if pooled < 1:
