@@ -54,7 +54,9 @@ class CheckpointError(RuntimeError):
 
 
 def rng_state() -> dict[str, Any]:
-    """The states of Python's, NumPy's and torch's global generators (and CUDA's, if available).
+    """The states of Python's, NumPy's and torch's global generators (and those of initialised
+    accelerators): :class:`torchrl.checkpoint.GlobalRNGState`'s, which holds only tensors and
+    plain values, so a checkpoint loads with ``weights_only=True``.
 
     Examples:
         >>> import torch
@@ -64,30 +66,26 @@ def rng_state() -> dict[str, Any]:
         >>> torch.equal(a, torch.rand(2))
         True
     """
-    name, keys, pos, has_gauss, cached = np.random.get_state()
-    state: dict[str, Any] = {
-        "python": random.getstate(),
-        # as a tensor and plain values: a checkpoint then loads with weights_only=True
-        "numpy": {
-            "bit_generator": str(name),
-            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached_gaussian": float(cached),
-        },
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+    from torchrl.checkpoint import GlobalRNGState
+
+    return GlobalRNGState().state_dict()
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore generator states captured by :func:`rng_state`.
+    """Restore generator states captured by :func:`rng_state` (or by this module before it used
+    TorchRL's: ``"python"``, ``"numpy"`` as a dict, ``"torch"``, ``"cuda"``).
 
     Raises:
-        KeyError: if ``state`` lacks the ``"python"``, ``"numpy"`` or ``"torch"`` entry.
+        KeyError: if ``state`` lacks the Python, NumPy or torch generator's entry.
     """
+    if "torch_cpu" in state:
+        missing = [k for k in ("python", "numpy") if k not in state]
+        if missing:
+            raise KeyError(f"rng state lacks {missing}; expected a dict from rng_state()")
+        from torchrl.checkpoint import GlobalRNGState
+
+        GlobalRNGState().load_state_dict(state)
+        return
     missing = [k for k in ("python", "numpy", "torch") if k not in state]
     if missing:
         raise KeyError(f"rng state lacks {missing}; expected a dict from rng_state()")

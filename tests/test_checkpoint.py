@@ -88,6 +88,30 @@ def test_rng_states_round_trip_through_a_checkpoint(tmp_path):
     assert state["step"] == 4
 
 
+def test_rng_states_of_older_checkpoints_still_restore():
+    """Checkpoints written before TorchRL's GlobalRNGState held NumPy's state as a dict."""
+    random.seed(5)
+    np.random.seed(6)
+    torch.manual_seed(7)
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    old = {
+        "python": random.getstate(),
+        "numpy": {
+            "bit_generator": str(name),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "torch": torch.get_rng_state(),
+    }
+    expected = (random.random(), np.random.random(), torch.rand(1).item())
+    set_rng_state(old)
+    assert (random.random(), np.random.random(), torch.rand(1).item()) == expected
+    with pytest.raises(KeyError, match="lacks"):
+        set_rng_state({"torch_cpu": torch.get_rng_state()})
+
+
 def test_rotation_prunes_only_this_runs_past(tmp_path):
     """``keep`` never deletes the file just written, checkpoints of higher steps, or protected ones."""
     for step in (5, 6, 7):  # an earlier run's files
