@@ -79,7 +79,11 @@ class MockRGBDEnv(EnvBase):
             shape=b,
         )
         spec = Composite(
-            agent=Composite(qpos=Unbounded(shape=(*b, 2)), shape=b), extra=extra, shape=b
+            agent=Composite(qpos=Unbounded(shape=(*b, 2)), shape=b),
+            extra=extra,
+            is_grasped=extra["is_grasped"].clone(),  # also at the root, as ManiSkillEnv's info
+            scene_id=extra["scene_id"].clone(),
+            shape=b,
         )
         if obs_mode == "rgbd":
             spec.update(self._camera_spec())
@@ -189,6 +193,8 @@ class MockRGBDEnv(EnvBase):
         data = {
             "agent": {"qpos": torch.stack([self.camera_x, self.grasped.float()], -1)},
             "extra": {"is_grasped": self.grasped.clone(), "scene_id": self.scene.clone()},
+            "is_grasped": self.grasped.clone(),
+            "scene_id": self.scene.clone(),
         }
         td = TensorDict(data, batch_size=self.batch_size)
         if self.obs_mode == "rgbd":

@@ -140,16 +140,12 @@ def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
     from sbp_rl.modules.encoders.patch import OracleSemanticEncoder
     from sbp_rl.transforms import LatentMapTransform
 
-    if isinstance(priors, dict):
-        scene_key = next((k for k in (_keys.SCENE_ID, "scene_id") if k in observation_keys), None)
-        if scene_key is None:
-            base.close()
-            raise ConfigError(
-                f"per-scene prior maps need the scene id, which {base.env_id} with obs_mode="
-                f"{base.obs_mode!r} does not expose: use env.obs_mode=state_dict (or an image mode)"
-            )
-    else:
-        scene_key = _keys.SCENE_ID
+    if isinstance(priors, dict) and "scene_id" not in observation_keys:
+        base.close()
+        raise ConfigError(
+            f"per-scene prior maps need the scene id, which {base.env_id} does not report: "
+            "its evaluate() gives no scene_id"
+        )
     encoder = None
     if cfg_mapping["mode"] == "online":
         enc = cfg_mapping["encoder"]
@@ -172,7 +168,6 @@ def _map_transform(base, cfg_mapping, priors, observation_keys, text_encoder):
         priors=priors,
         pause_while_grasped=cfg_mapping["pause_while_grasped"],
         clear_free_space=cfg_mapping.get("clear_free_space", False),
-        scene_key=scene_key,
     )
 
 

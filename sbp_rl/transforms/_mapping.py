@@ -33,8 +33,6 @@ __all__ = ["LatentMapTransform"]
 PriorLike = SparseMap | str | os.PathLike
 Priors = PriorLike | Mapping[int, PriorLike] | Sequence[PriorLike] | None
 
-_GRASP_KEYS: tuple[NestedKey, ...] = (_keys.IS_GRASPED, "is_grasped")
-_SCENE_KEYS: tuple[NestedKey, ...] = (_keys.SCENE_ID, "scene_id")
 _CAMERA_ENTRIES = (
     (_keys.SENSOR_DATA, _keys.RGB),
     (_keys.SENSOR_DATA, _keys.DEPTH),
@@ -137,11 +135,13 @@ class LatentMapTransform(Transform):
             ``None``. Defaults to ``"robot"``.
         pause_while_grasped (bool): no update from a frame taken while ``grasp_key`` is true.
             Defaults to ``True``.
-        grasp_key (NestedKey, optional): defaults to the first of ``("extra", "is_grasped")``
-            and ``"is_grasped"`` that the env provides.
-        scene_key (NestedKey, optional): selects the prior of each env; defaults to the first of
-            ``("extra", "scene_id")`` and ``"scene_id"`` (ManiSkillEnv's info entry in ``"state"``
-            mode) that the env provides.
+        grasp_key (NestedKey): whether the gripper holds something. Defaults to
+            ``"is_grasped"``, the task's ``evaluate()`` entry that
+            :class:`~sbp_rl.envs.ManiSkillEnv` writes in every obs mode (``("extra",
+            "is_grasped")`` holds the same in the ``state_dict`` and camera modes).
+        scene_key (NestedKey): the scene id that selects each env's prior. Defaults to
+            ``"scene_id"``, the task's ``evaluate()`` entry (``("extra", "scene_id")`` in the
+            ``state_dict`` and camera modes).
         out_keys (sequence of 3 NestedKey): coords, latent and mask keys.
         train_decoder (bool): also train the decoder online (a plain Adam, ``decoder_lr``).
             Defaults to ``False``.
@@ -189,8 +189,8 @@ class LatentMapTransform(Transform):
         priors: Priors = None,
         exclude_ids: Literal["robot"] | Tensor | Sequence[int] | None = "robot",
         pause_while_grasped: bool = True,
-        grasp_key: NestedKey | None = None,
-        scene_key: NestedKey | None = None,
+        grasp_key: NestedKey = "is_grasped",
+        scene_key: NestedKey = "scene_id",
         out_keys: Sequence[NestedKey] = (_keys.MAP_COORDS, _keys.MAP_LATENT, _keys.MAP_MASK),
         train_decoder: bool = False,
         decoder_lr: float = 1e-4,
@@ -346,16 +346,15 @@ class LatentMapTransform(Transform):
             return None
         return torch.as_tensor(self._exclude).flatten().long()
 
-    def _resolve_grasp_key(self, td: TensorDictBase) -> NestedKey | None:
-        if self.grasp_key is None:
-            keys = td.keys(True)
-            self.grasp_key = next((k for k in _GRASP_KEYS if k in keys), None)
-            if self.grasp_key is None and self.pause_while_grasped:
-                raise KeyError(
-                    f"pause_while_grasped=True but the env provides none of {_GRASP_KEYS}; "
-                    "pass grasp_key=... or pause_while_grasped=False"
-                )
-        return self.grasp_key
+    def _grasped(self, td: TensorDictBase) -> Tensor:
+        grasped = td.get(self.grasp_key, None)
+        if grasped is None:
+            raise KeyError(
+                f"{type(self).__name__}: pause_while_grasped=True but the env has no "
+                f"{self.grasp_key!r} entry; pass grasp_key=... (e.g. ('extra', 'is_grasped')) or "
+                "pause_while_grasped=False"
+            )
+        return grasped
 
     # ------------------------------------------------------------------ priors
     def _prior(self, scene: Any) -> SparseMap | None:
@@ -417,9 +416,6 @@ class LatentMapTransform(Transform):
         ids = reset.nonzero().flatten().to(self.grid.table.device)
         if ids.numel():
             flat = tensordict_reset.reshape(-1)
-            if self.scene_key is None:
-                keys = flat.keys(True)
-                self.scene_key = next((k for k in _SCENE_KEYS if k in keys), _keys.SCENE_ID)
             scenes = flat.get(self.scene_key, None)
             priors = [self._prior(None if scenes is None else scenes[i]) for i in ids.tolist()]
             self.grid.reset_maps(ids, values=priors if any(p is not None for p in priors) else None)
@@ -441,10 +437,7 @@ class LatentMapTransform(Transform):
         if self._captures_ahead:
             due = (self.tau + 1) % self.update_every == 0
             if self.pause_while_grasped and due.any():
-                key = self.grasp_key
-                if key is None:  # not resolved yet (that happens at the first update step)
-                    key = next((k for k in _GRASP_KEYS if k in tensordict.keys(True)), None)
-                grasped = None if key is None else tensordict.get(key, None)
+                grasped = tensordict.get(self.grasp_key, None)
                 if grasped is not None:  # grasping now: most likely still grasping, so paused
                     due &= ~grasped.reshape(-1).to(due.device).bool()
             if due.any():
@@ -476,8 +469,7 @@ class LatentMapTransform(Transform):
         if self.mode == "online":
             due = self.tau % self.update_every == 0
             if self.pause_while_grasped and due.any():
-                key = self._resolve_grasp_key(next_tensordict)
-                due &= ~next_tensordict.get(key).reshape(-1).to(due.device).bool()
+                due &= ~self._grasped(next_tensordict).reshape(-1).to(due.device).bool()
             if due.any():
                 frames = self._frames_now(next_tensordict, capture)
                 self._pending.append(
