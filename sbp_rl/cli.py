@@ -82,15 +82,15 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
-RECIPES = {
-    "ppo": ("ppo", "docs/ppo.md"),
-    "bc": ("bc", "docs/bc.md"),
-    "build-maps": ("build_maps", "docs/mapping.md"),
-    "collect-demos": ("collect_demos", "docs/collect_demos.md"),
-    "evaluate": ("evaluate", "docs/evaluate.md"),
-    "quickstart": ("quickstart", "docs/quickstart.md"),
+GUIDES = {
+    "ppo": "docs/ppo.md",
+    "bc": "docs/bc.md",
+    "build_maps": "docs/mapping.md",
+    "collect_demos": "docs/collect_demos.md",
+    "evaluate": "docs/evaluate.md",
+    "quickstart": "docs/quickstart.md",
 }
-"""``sbp-rl`` command -> (the recipe's folder under ``recipes/``, its guide)."""
+"""The guide of each shipped recipe (a recipe folder's name -> its page in the repository)."""
 
 
 def recipes_dir() -> Path:
@@ -106,9 +106,20 @@ def recipes_dir() -> Path:
     return folder
 
 
+def recipe_commands() -> dict[str, str]:
+    """``sbp-rl`` command -> recipe folder, for every ``<name>/<name>.py`` of :func:`recipes_dir`
+    (``build_maps`` is ``build-maps``): a new recipe is a new folder, found by its name."""
+    folder = recipes_dir()
+    names = sorted(p.parent.name for p in folder.glob("*/*.py") if p.stem == p.parent.name)
+    return {name.replace("_", "-"): name for name in names}
+
+
 def recipe_script(command: str) -> Path:
     """The script of an ``sbp-rl`` recipe command (``build-maps`` -> ``build_maps/build_maps.py``)."""
-    name = RECIPES[command][0]
+    commands = recipe_commands()
+    if command not in commands:
+        raise KeyError(f"sbp-rl: no recipe {command!r}; the recipes are {sorted(commands)}")
+    name = commands[command]
     return recipes_dir() / name / f"{name}.py"
 
 
@@ -120,10 +131,10 @@ def recipe_help(command: str) -> str:
     script = recipe_script(command)
     doc = ast.get_docstring(ast.parse(script.read_text())) or ""
     config = (script.parent / "config.yaml").read_text()
-    guide = RECIPES[command][1]
+    guide = GUIDES.get(script.parent.name)
+    where = f"Guide: {guide} (in the repository)\n\n" if guide else ""
     return (
-        f"sbp-rl {command} [key=value ...]: {script}\n\n{doc}\n\nGuide: {guide} (in the "
-        f"repository)\n\nOptions (Hydra overrides, key=value; {script.parent / 'config.yaml'}):"
+        f"sbp-rl {command} [key=value ...]: {script}\n\n{doc}\n\n{where}Options (Hydra overrides, key=value; {script.parent / 'config.yaml'}):"
         f"\n\n{config}"
     )
 
@@ -146,11 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sbp-rl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for command, (name, guide) in RECIPES.items():
+    for command, name in recipe_commands().items():
+        guide = f"; guide {GUIDES[name]}" if name in GUIDES else ""
         sub.add_parser(
             command,
             add_help=False,
-            help=f"run recipes/{name} with Hydra overrides (--help: its options; guide {guide})",
+            help=f"run recipes/{name} with Hydra overrides (--help: its options{guide})",
         )
     render = sub.add_parser("render", help="render one RGB-D frame of a ManiSkill task to a PNG")
     render.add_argument("--env-id", default="PickCube-v1", help="ManiSkill task id")
@@ -165,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the ``sbp-rl`` command line."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in RECIPES:  # the rest is the recipe's: Hydra overrides and flags
+    if argv and argv[0] in recipe_commands():  # the rest is the recipe's: overrides and flags
         return run_recipe(argv[0], argv[1:])
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = build_parser().parse_args(argv)
