@@ -54,9 +54,10 @@ class CheckpointError(RuntimeError):
 
 
 def rng_state() -> dict[str, Any]:
-    """The states of Python's, NumPy's and torch's global generators (and those of initialised
-    accelerators): :class:`torchrl.checkpoint.GlobalRNGState`'s, which holds only tensors and
-    plain values, so a checkpoint loads with ``weights_only=True``.
+    """The states of Python's, NumPy's and torch's global generators (and those of accelerators
+    this process has initialised): :class:`torchrl.checkpoint.GlobalRNGState`'s, which holds only
+    tensors and plain values, so a checkpoint loads with ``weights_only=True``. A CUDA state is
+    left out on restore where CUDA is not available.
 
     Examples:
         >>> import torch
@@ -84,7 +85,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
             raise KeyError(f"rng state lacks {missing}; expected a dict from rng_state()")
         from torchrl.checkpoint import GlobalRNGState
 
-        GlobalRNGState().load_state_dict(state)
+        # a checkpoint of a GPU run resumes on a machine without one: its CUDA state is left out
+        absent = {"torch_cuda": torch.cuda.is_available()}
+        GlobalRNGState().load_state_dict({k: v for k, v in state.items() if absent.get(k, True)})
         return
     missing = [k for k in ("python", "numpy", "torch") if k not in state]
     if missing:

@@ -3,7 +3,8 @@
 ``MockRGBDEnv`` films a floor (z = 0) with one box on it from a camera 1 m above, looking straight
 down and sliding along +x by ``speed`` metres per step. A block of image pixels is "robot" (id 3,
 0.5 m from the camera); the box is id 2, the floor id 1. The action's first entry > 0 means the
-gripper holds something (``("extra", "is_grasped")``). Keys and dtypes follow ManiSkill
+gripper holds something (``("extra", "is_grasped")``, and at the root ``"is_grasped"``, as
+ManiSkillEnv's ``evaluate()`` entry; likewise ``scene_id``). Keys and dtypes follow ManiSkill
 (``("sensor_data", CAM, ...)``, int16 mm depth, ``("sensor_param", CAM, ...)``).
 """
 

@@ -37,11 +37,7 @@ def main(cfg: DictConfig) -> None:
 
     base = Path(get_original_cwd())
     out = Path.cwd()
-    runs = OmegaConf.to_container(cfg.runs, resolve=True) if cfg.runs is not None else None
-    if runs is not None and not isinstance(runs, list):
-        raise EvaluateError(
-            f"runs must be a list of paths or {{path, method?, task?}}, got {runs!r}"
-        )
+    runs = OmegaConf.to_container(cfg.runs, resolve=True)  # a list: the schema's type
     tasks = list(cfg.tasks) if cfg.tasks is not None else None
     overrides = [str(o) for o in cfg.eval_overrides]
 

@@ -186,6 +186,12 @@ def check_config(cfg: DictConfig) -> None:
                 f"model.map_token.{name}={token[name]!r} moves the semantic heads' centroids, and "
                 f"model.map_token.centroids=0 gives none: set centroids >= 1 or {name}=null"
             )
+    tasks = cfg.model.task_embedding.num_tasks
+    if token.get("centroid_first") is not None and 0 < token.centroids < tasks:
+        raise ConfigError(
+            f"model.map_token.centroid_first puts head <task id> first, and "
+            f"model.map_token.centroids={token.centroids} < model.task_embedding.num_tasks={tasks}"
+        )
     if cfg.model.distribution not in ("tanh_normal", "normal"):
         raise ConfigError(
             f"model.distribution must be tanh_normal or normal, got {cfg.model.distribution!r}"

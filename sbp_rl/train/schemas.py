@@ -627,7 +627,7 @@ class TablesOutputSchema:
 class EvaluateSchema:
     """``recipes/evaluate``."""
 
-    runs: list[str] = MISSING
+    runs: list[Any] = MISSING  # paths, or {path, method, task, recipe} mappings
     glob: str | None = MISSING
     reevaluate: bool = MISSING
     eval_overrides: list[str] = MISSING

@@ -76,7 +76,7 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
         if stage.name == "seed_0/no_map":  # stage 1 continued from its newest checkpoint
             assert not cfg.eval.video
             assert stage.seed_checkpoint == tmp_path / "seed_0" / "stage1" / "checkpoints"
-            assert cfg.collector.total_frames == 70_000 and cfg.checkpoint.resume
+            assert cfg.collector.total_frames == 50_000 and cfg.checkpoint.resume
         if stage.name == "maps_ood":
             assert cfg.decoder.load == str(tmp_path / "build_maps_train" / "decoder.pt")
             assert list(cfg.scenes.new_ids) == list(range(20)) and cfg.env.split == "ood"
@@ -217,7 +217,7 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
     cfg = config()
     stages = {s.name: s for s in Q.ppo_stages(cfg, tmp_path, "python")}
     stage = stages["seed_0/map_offline"]
-    assert stage.frames == 60_000 and stages["seed_0/no_map"].frames == 70_000
+    assert stage.frames == 40_000 and stages["seed_0/no_map"].frames == 50_000
     fps = stage.run_dir / "ppo_logging" / "x" / "scalars" / "time" / "fps.csv"
     fps.parent.mkdir(parents=True)
     fps.write_text("2000,150.0\n4000,151.0\n")
@@ -228,7 +228,7 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
     Q.StageProgress(maps, log, interval=0.0)()
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("    seed_0/map_offline, ") and lines[0].endswith(
-        ": 4000 / 60000 frames"
+        ": 4000 / 40000 frames"
     )
     assert lines[1].endswith(": fitting scene 4 / 20")
 

@@ -261,6 +261,11 @@ class MapTokenEncoder(nn.Module):
                 f"centroids_relative_to: position must end in at least 3 values (x, y, z), got "
                 f"shape {list(position.shape)}"
             )
+        if position.shape[:-1] != token.shape[:-1]:
+            raise ValueError(
+                f"centroids_relative_to: position [..., 3+] must share the token's leading "
+                f"dimensions, got {list(position.shape)} and {list(token.shape)}"
+            )
         origin = (position[..., :3].to(token) - self.coord_center) * self.coord_scale
         origin = origin.repeat(*([1] * (origin.dim() - 1)), self.centroids)  # [..., 3 * C]
         own = token[..., -3 * self.centroids :] * self.centroid_std + self.centroid_loc
@@ -281,7 +286,8 @@ class MapTokenEncoder(nn.Module):
         if not self.centroids:
             raise ValueError("centroids_first: this encoder has no semantic heads (centroids=0)")
         head = head.long().reshape(token.shape[:-1])
-        if head.numel() and (head.min() < 0 or head.max() >= self.centroids):
+        checked = not torch.compiler.is_compiling() and head.numel()
+        if checked and (head.min() < 0 or head.max() >= self.centroids):
             raise ValueError(
                 f"centroids_first: head indices must be in [0, {self.centroids}), got "
                 f"{sorted(head.unique().tolist())}"
