@@ -532,6 +532,10 @@ def test_config_errors_name_the_problem(tmp_path):
         "model.map_token.centroids=0 gives none": [
             "model.map_token.centroid_origin=extra/tcp_pose"
         ],
+        "centroids=1 < model.task_embedding.num_tasks=2": [
+            "model.map_token.centroids=1",
+            "model.map_token.centroid_first=extra/task_id",
+        ],
     }
     if not torch.cuda.is_available():
         cases["this machine has no CUDA device"] = ["optim.device=cuda"]
