@@ -269,8 +269,9 @@ def processes_using(path: Path) -> list[str]:
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray")
 def test_ray_backend_two_workers(tmp_path):
     """Two Ray workers on a local cluster: frames per iteration, weights reaching the workers
-    (the collected actions' log-probs are the current policy's), a clean end, and bitwise the
-    run of the multi-process backend (docs/ppo.md, docs/scaling.md)."""
+    (the collected actions' log-probs are the current policy's), a clean end, and, stopped after
+    one iteration and resumed, bitwise the uninterrupted run of the multi-process backend
+    (docs/ppo.md, docs/scaling.md)."""
     ray_tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths
     small = {
         "RAY_TMPDIR": str(ray_tmp),
@@ -285,7 +286,9 @@ def test_ray_backend_two_workers(tmp_path):
     ]
     ray_dir, multi_dir = tmp_path / "ray", tmp_path / "multi"
     try:
-        proc = run_recipe(ray_dir, *overrides, env=small)
+        run_recipe(ray_dir, *overrides, "collector.total_frames=40", env=small)
+        assert final_state(ray_dir)["iteration"] == 1
+        proc = run_recipe(ray_dir, *overrides, "checkpoint.resume=true", env=small)
         for _ in range(50):  # the cluster's processes may take a moment to exit
             if not processes_using(ray_tmp):
                 break
