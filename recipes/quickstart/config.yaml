@@ -2,7 +2,7 @@
 # map (No map) and with it (Map-RL, offline maps) from the same stage-1 run, evaluated on the 100
 # training scenes (ID) and the 20 novel ones (OOD), and the table. A small version of the RL study
 # (rl_study.yaml, which adds seeds and methods; docs/results/rl).
-#   python recipes/quickstart/quickstart.py                 # about 15 minutes on 2 CPU cores
+#   python recipes/quickstart/quickstart.py                 # about 11 minutes on 2 CPU cores
 #   python recipes/quickstart/quickstart.py                 # again: finished stages are skipped
 #   python recipes/quickstart/quickstart.py ppo.stage2_frames=90000 hydra.run.dir=outputs/qs_long
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.

@@ -1,7 +1,7 @@
 """The main job and the RL study: maps, PPO with and without the map, evaluation, tables and curves.
 
 One pipeline, two configs: ``config.yaml`` is the main job (one seed, No map against Map-RL
-with offline maps, about 15 minutes on 2 CPU cores) and ``rl_study.yaml`` the whole study
+with offline maps, about 11 minutes on 2 CPU cores) and ``rl_study.yaml`` the whole study
 (every method, three seeds). Each stage is a recipe run in a subprocess with Hydra overrides,
 all under this run's folder:
 
