@@ -505,7 +505,9 @@ class QuerySchema:
 @dataclass
 class PicturesSchema:
     scene_ids: list[int] | None = MISSING
-    viewpoints: list[list[float]] = MISSING
+    viewpoints: list[Any] = (
+        MISSING  # [elevation, azimuth] pairs (nested lists take no int for float)
+    )
     point_size: float = MISSING
     dpi: int = MISSING
 

@@ -67,6 +67,9 @@ def test_unknown_keys_fail_and_nullable_keys_take_null_or_values():
     assert cfg.env.max_episode_steps == 50 and cfg.env.kwargs.scene_id == 3
     assert cfg.model.map_token.centroid_lattice.heights == [0.06]
     assert composed("ppo", "env.max_episode_steps=null").env.max_episode_steps is None
+    # integers where floats are typed: taken in a flat list, and in build_maps' pairs
+    assert composed("build_maps", "scan.elevation_deg=[30,65]").scan.elevation_deg == [30.0, 65.0]
+    assert composed("build_maps", "pictures.viewpoints=[[40,-60]]").pictures.viewpoints[0][0] == 40
 
 
 def test_schemas_hold_types_only():
