@@ -75,13 +75,19 @@ class EnvSchema:
 
 
 @dataclass
-class GridSchema:
-    """``mapping.grid``: the map geometry (:class:`~sbp_rl.modules.latent_map.grid_config.GridConfig`)."""
+class GridGeometrySchema:
+    """A grid's box, levels and latent width (the quickstart's ``maps.grid``)."""
 
     bounds_min: list[float] = MISSING
     bounds_max: list[float] = MISSING
     resolutions: list[float] = MISSING
     features_per_level: int = MISSING
+
+
+@dataclass
+class GridSchema(GridGeometrySchema):
+    """``mapping.grid``: the map geometry (:class:`~sbp_rl.modules.latent_map.grid_config.GridConfig`)."""
+
     hashed: bool = MISSING
     table_size: int | None = MISSING
     spatial_hash: str = MISSING
@@ -646,14 +652,6 @@ class EvaluateSchema:
 
 
 @dataclass
-class JobGridSchema:
-    bounds_min: list[float] = MISSING
-    bounds_max: list[float] = MISSING
-    resolutions: list[float] = MISSING
-    features_per_level: int = MISSING
-
-
-@dataclass
 class JobDecoderSchema:
     hidden_dim: int = MISSING
     num_layers: int = MISSING
@@ -667,7 +665,7 @@ class JobMapsSchema:
     image_size: int = MISSING
     pretrain_steps: int = MISSING
     new_steps: int = MISSING
-    grid: JobGridSchema = _group(JobGridSchema)
+    grid: GridGeometrySchema = _group(GridGeometrySchema)
     decoder: JobDecoderSchema = _group(JobDecoderSchema)
     overrides: list[str] = MISSING
 
