@@ -105,3 +105,42 @@ def test_displacement_moves_the_objects_away_from_their_mapped_place():
         env.close()
     with pytest.raises(ValueError, match="displacement must be"):
         TabletopReachEnv(displacement=(0.2, 0.1))
+
+
+def test_arm_turned_away_hides_the_objects_and_the_expert_still_reaches_them():
+    from sbp_rl.envs.experts import solve_tabletop_reach
+
+    env = gym.make(
+        "TabletopReach-v1",
+        obs_mode="rgb+segmentation",
+        control_mode="pd_ee_delta_pos",
+        sim_backend="cpu",
+        sensor_configs={"width": 64, "height": 64},
+        max_episode_steps=30,
+        arm_start_yaw=np.pi / 2,
+    )
+    try:
+        u = env.unwrapped
+        ids = [int(t.per_scene_id[0]) for t in u.targets]
+        for scene in (0, 5, 13):
+            obs, _ = env.reset(seed=scene, options={"scene_id": scene})
+            assert u.agent.robot.get_qpos()[0, 0] == pytest.approx(np.pi / 2, abs=0.1)
+            seg = obs["sensor_data"]["hand_camera"]["segmentation"][0, ..., 0]
+            assert not any((seg == i).any() for i in ids)  # neither object in the first view
+            result = solve_tabletop_reach(env, seed=scene, options={"scene_id": scene})
+            assert result.success and result.steps == 30  # to the episode's end, at the goal
+            seg = env.unwrapped.get_obs()["sensor_data"]["hand_camera"]["segmentation"][0, ..., 0]
+            assert (seg == ids[int(result.info["task_id"][0])]).any()  # in view at the goal
+    finally:
+        env.close()
+
+
+def test_expert_refuses_another_controller():
+    from sbp_rl.envs.experts import solve_tabletop_reach
+
+    env = make()
+    try:
+        with pytest.raises(ValueError, match="control_mode must be 'pd_ee_delta_pos'"):
+            solve_tabletop_reach(env, seed=0)
+    finally:
+        env.close()

@@ -42,7 +42,8 @@ def test_task_scene_ids():
 def test_task_experts():
     assert task_expert("SequentialPickPlace-v1").takes_options
     assert task_expert("OutOfViewPick-v1").control_modes == ("pd_joint_pos",)
-    assert task_expert("TabletopReach-v1") is None  # not inherited from SequentialPickPlace
+    reach = task_expert("TabletopReach-v1")  # its own, not SequentialPickPlace's
+    assert reach.function == "solve_tabletop_reach" and reach.control_modes == ("pd_ee_delta_pos",)
     assert task_expert("PickCube-v1") is MANISKILL_EXPERTS["PickCube-v1"]
     assert task_expert("PushT-v1") is None
 

@@ -35,7 +35,10 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
     - with ``displacement=(lo, hi)``, both objects are moved at reset by a distance drawn uniformly
       in ``[lo, hi]`` metres in a random direction on the table, away from where the scene's
       arrangement (and so its offline map) puts them
-    - the robot's initial joint positions get Gaussian noise (std ``robot_init_qpos_noise``)
+    - the robot's initial joint positions get Gaussian noise (std ``robot_init_qpos_noise``); with
+      ``arm_start_yaw=a`` the first arm joint then turns by ``a`` radians, so that the wrist camera
+      starts looking at the table beside the workspace (``pi / 2``: no requested object is in the
+      first view of any scene; it comes into view after 5 to 15 steps of the expert)
 
     **Success Conditions:**
     - the TCP is within ``success_radius`` of the point ``hover_height`` above the object's centre.
@@ -57,7 +60,10 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
         >>> env.close()
     """
 
-    expert: ClassVar[Expert | None] = None  # a reaching task: no demonstrations
+    expert: ClassVar[Expert | None] = Expert(
+        "sbp_rl.envs.experts", "solve_tabletop_reach", ("pd_ee_delta_pos",), "scripted", True
+    )
+    """The demonstration expert (:func:`sbp_rl.envs.registry.task_expert`)."""
 
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
 
@@ -67,6 +73,7 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
         hover_height: float = 0.08,
         success_radius: float = 0.05,
         displacement: tuple[float, float] | None = None,
+        arm_start_yaw: float = 0.0,
         **kwargs,
     ):
         if success_radius <= 0:
@@ -81,6 +88,7 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
         self.hover_height = float(hover_height)
         self.success_radius = float(success_radius)
         self.displacement = displacement
+        self.arm_start_yaw = float(arm_start_yaw)
         super().__init__(*args, **kwargs)
 
     def step(self, action):
@@ -90,6 +98,10 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         super()._initialize_episode(env_idx, options)
+        if self.arm_start_yaw:
+            qpos = self.agent.robot.get_qpos()[env_idx].clone()
+            qpos[:, 0] += self.arm_start_yaw
+            self.agent.robot.set_qpos(qpos)
         if self.displacement is None:
             return
         with torch.device(self.device):
