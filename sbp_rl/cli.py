@@ -85,6 +85,7 @@ def _render(args: argparse.Namespace) -> int:
 GUIDES = {
     "ppo": "docs/ppo.md",
     "bc": "docs/bc.md",
+    "bc_study": "docs/bc.md",
     "build_maps": "docs/mapping.md",
     "collect_demos": "docs/collect_demos.md",
     "evaluate": "docs/evaluate.md",

@@ -64,7 +64,7 @@ def main(cfg: DictConfig) -> None:
     from sbp_rl.train.distributed import init_distributed, parameter_digests
     from sbp_rl.train.eval_files import BC_METHODS, eval_table, write_eval_json
     from sbp_rl.train.evaluation import evaluate, random_policy
-    from sbp_rl.train.models import trainable
+    from sbp_rl.train.models import init_map_queries, trainable
     from sbp_rl.train.scene_maps import eval_splits
 
     # Checks first: a bad config fails here, before the data, a model or an env exists.
@@ -106,6 +106,7 @@ def main(cfg: DictConfig) -> None:
     # Model and loss
     parts, policy = make_bc_policy(cfg, dims, camera, device)
     load_map_bank(parts, cfg, cfg.env.split)
+    init_map_queries(cfg, parts)  # semantic heads, if any (a checkpoint's state replaces them)
     loss_module = ACTLoss(policy, decay=cfg.loss.decay, beta=cfg.loss.beta)
     params = trainable(parts)
     optim = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)

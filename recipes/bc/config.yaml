@@ -53,12 +53,15 @@ mapping:                       # offline maps of Map-BC (the names of recipes/bu
                                # paper's has 5, LatentDecoder.paper)
 
 model:
-  method: map_bc               # map_bc (Map-BC), image_bc (Image-BC), point_cloud (Point Cloud), uplifted (Uplifted)
+  method: map_bc               # map_bc (Map-BC), image_bc (Image-BC), point_cloud (Point Cloud), uplifted
+                               # (Uplifted), proprio_bc (Proprio-BC: proprio and task id alone)
   camera: null                 # policy camera; null: the demonstrations' first camera
   state_keys: [agent/qpos, agent/qvel]  # observation entries concatenated into the proprio token
   image:
     out_dim: 128               # image token size (map_bc, image_bc, point_cloud)
     channels: [16, 32, 32, 64] # stride-2 conv widths (the SmallCNN; also the Uplifted patch CNN)
+    pool_size: 2               # side of the average-pooled grid of conv features the image token reads
+                               # (4 keeps every cell of a 64-pixel image's 4 x 4 map: where things are)
   task_embedding:
     dim: 16                    # learnable per-task embedding size; 0: none
     num_tasks: 2               # number of task ids
@@ -74,6 +77,18 @@ model:
       num_samples: [128, 32]   # points kept (farthest-point sampling) per stage
       num_neighbors: 8         # kNN neighbourhood
     num_heads: 4               # attention-pool heads
+    normalize: false           # LayerNorm on the pooled token
+    centroids: 0               # semantic heads whose centroids end the token (3 values each, part of
+                               # dim; recipes/ppo/config.yaml and docs/ppo.md explain them); 0: the paper's token
+    centroid_scale: 10.0       # initial softmax scale of those heads (over cosine similarities)
+    learn_queries: true        # train those heads' queries and scale; false: fixed where they started
+    queries: []                # names whose oracle text embeddings start the first heads' queries
+    centroid_lattice: null     # where those heads read the map: null, the finest vertices; {spacing: S,
+                               # heights: [z, ...]}, a horizontal lattice interpolated from them
+    centroid_origin: null      # an entry holding a position or pose (e.g. extra/tcp_pose) from which
+                               # the centroids are seen; null: in the map's frame
+    centroid_first: null       # an entry holding each sample's head index (e.g. extra/task_id): that
+                               # head's centroid first; null: heads in order
   point_cloud:                 # point_cloud: PointNet over the back-projected policy-camera depth
     dim: 64                    # token size
     hidden_dims: [64, 128]     # per-point MLP widths

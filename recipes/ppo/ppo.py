@@ -75,12 +75,11 @@ def main(cfg: DictConfig) -> None:
     from sbp_rl.train.collectors import ray_session, reseed
     from sbp_rl.train.eval_files import eval_table
     from sbp_rl.train.evaluation import evaluate, random_policy
-    from sbp_rl.train.models import trainable
+    from sbp_rl.train.models import init_map_queries, trainable
     from sbp_rl.train.ppo_env import env_factory, evaluates, shared_text_encoder
     from sbp_rl.train.ppo_models import (
         behaviour_log_ratio,
         fit_state_norm,
-        init_map_queries,
         load_stage1,
         make_ppo_models,
         token_effect,

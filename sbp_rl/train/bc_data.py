@@ -25,6 +25,7 @@ __all__ = [
     "demo_meta",
     "key_path",
     "load_demos",
+    "map_token_entries",
     "make_replay_buffer",
     "policy_camera",
     "required_obs",
@@ -59,6 +60,16 @@ def task_key(cfg: DictConfig) -> NestedKey | None:
     """The task-id entry of the task embedding, or ``None`` without one."""
     te = cfg.model.task_embedding
     return nested_key(te.key) if te.dim > 0 else None
+
+
+def map_token_entries(cfg: DictConfig) -> dict[str, NestedKey]:
+    """Map-BC's per-sample entries of the map token (``model.map_token.centroid_origin`` and
+    ``centroid_first`` when set), by option name; empty for the other methods."""
+    if cfg.model.method != "map_bc":
+        return {}
+    token = cfg.model.map_token
+    names = ("centroid_origin", "centroid_first")
+    return {n: nested_key(token[n]) for n in names if token.get(n) is not None}
 
 
 def demo_meta(cfg: DictConfig) -> tuple[Path, dict, dict[str, tuple[int, ...]]]:
@@ -122,6 +133,7 @@ def required_obs(cfg: DictConfig, camera: str | None) -> list[NestedKey]:
     keys: list[NestedKey] = list(state_keys(cfg))
     if task_key(cfg) is not None:
         keys.append(task_key(cfg))
+    keys.extend(map_token_entries(cfg).values())
     if camera is not None and (uses_image(cfg) or uses_depth(cfg)):
         keys.append(_keys.camera_key(camera, _keys.RGB))
     if camera is not None and uses_depth(cfg):

@@ -19,7 +19,7 @@ from sbp_rl import keys as _keys
 from sbp_rl.mapping.config import grid_config, map_expect
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.policy.map_bank import MapBankToken
-from sbp_rl.train.bc_data import state_keys, task_key, uses_image
+from sbp_rl.train.bc_data import map_token_entries, state_keys, task_key, uses_image
 from sbp_rl.train.models import map_token_encoder
 from sbp_rl.train.scene_maps import scene_ids
 
@@ -44,7 +44,8 @@ def make_bc_policy(
     - Map-BC: those plus the map token (bank lookup by scene id -> frozen decoder ->
       aggregator -> attention pool, :class:`MapBankToken`);
     - Point Cloud: those plus the egocentric point-cloud token;
-    - Uplifted: the image's patch tokens at their 3D positions (3D RoPE), proprio, task embedding.
+    - Uplifted: the image's patch tokens at their 3D positions (3D RoPE), proprio, task embedding;
+    - Proprio-BC: proprio and task embedding alone (what a policy knows without seeing).
     """
     from sbp_rl.modules.baselines.point_cloud import PointCloudEncoder, make_point_cloud_module
     from sbp_rl.modules.baselines.uplift import (
@@ -65,7 +66,8 @@ def make_bc_policy(
     seq: dict[str, Any] = {}
     parts["proprio"] = TensorDictModule(Concat(), in_keys=state_keys(cfg), out_keys=[_keys.PROPRIO])
     if uses_image(cfg):
-        cnn = SmallCNN(mc.image.out_dim, list(mc.image.channels), device=device)
+        pool = mc.image.get("pool_size", 2)  # configs saved before it existed: 2
+        cnn = SmallCNN(mc.image.out_dim, list(mc.image.channels), pool_size=pool, device=device)
         parts["image"] = make_image_encoder_module(cnn, camera)
         keys.append(_keys.IMAGE_FEATURES)
         token_dims.append(cnn.get_out_dim())
@@ -92,7 +94,7 @@ def make_bc_policy(
         token_dims.append(emb.get_out_dim())
     if method == "map_bc":
         parts["map_token"] = MapBankToken(
-            map_token_encoder(cfg.mapping, cfg.model.map_token, device)
+            map_token_encoder(cfg.mapping, cfg.model.map_token, device), **map_token_entries(cfg)
         ).to(device)
         keys.append(_keys.MAP_TOKEN)
         token_dims.append(mc.map_token.dim)

@@ -47,6 +47,7 @@ BC_METHODS = {
     "image_bc": "Image-BC",
     "point_cloud": "Point Cloud",
     "uplifted": "Uplifted",
+    "proprio_bc": "Proprio-BC",
 }
 """BC's ``model.method`` -> the method's name in tables and ``eval.json``."""
 

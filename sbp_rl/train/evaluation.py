@@ -44,8 +44,9 @@ def evaluate(
     on uncounted until all are done. The global RNG is restored afterwards, so that evaluating
     never changes a training run. The first ``len(videos)`` episodes are recorded
     (:class:`~sbp_rl.envs.episode_video.EpisodeVideo` of ``camera``, the env's first by
-    default, beside the overview; sub-env 0) into those mp4 files. With ``progress`` (its
-    description) a tqdm bar counts the episodes.
+    default, beside the overview; sub-env 0) into those mp4 files, each with a JSON file beside
+    it naming the episode (its env seed, and the scene and task ids where the task has them).
+    With ``progress`` (its description) a tqdm bar counts the episodes.
 
     Returns:
         dict: ``success_once`` (success at any step), ``success_at_end`` (success on the last
@@ -82,6 +83,7 @@ def evaluate(
                 tally = EpisodeTally(max(1, env.batch_size.numel()), device)
                 if video is not None:
                     video.capture()
+                    episode = {"seed": int(seed), **_episode_ids(td)}
                 for _ in range(max_steps):
                     td = act(td)
                     if video is None:
@@ -96,8 +98,27 @@ def evaluate(
                 tallies.append(tally)
                 if video is not None:
                     video.write(videos[k])
+                    _write_json(Path(videos[k]).with_suffix(".json"), episode)
                 bar.update()
     return summarize_episodes(tallies)
+
+
+def _episode_ids(td: TensorDictBase) -> dict[str, int]:
+    """Sub-env 0's ``("extra", "scene_id" | "task_id")`` at a reset, where the task has them."""
+    keys = td.keys(True)
+    return {
+        name: int(td.get(("extra", name)).reshape(-1)[0])
+        for name in ("scene_id", "task_id")
+        if ("extra", name) in keys
+    }
+
+
+def _write_json(path: Path, data: dict) -> None:
+    import json
+
+    from sbp_rl._io import atomic_write
+
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(data) + "\n"))
 
 
 def random_policy(env: EnvBase) -> Callable[[TensorDictBase], TensorDictBase]:

@@ -1,5 +1,5 @@
 """Model pieces the policy recipes build alike: the map-token encoder from the config's groups,
-and the parameters an optimiser trains."""
+the start of its semantic heads, and the parameters an optimiser trains."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from sbp_rl.mapping.config import grid_config, make_decoder
 
-__all__ = ["map_token_encoder", "trainable"]
+__all__ = ["init_map_queries", "map_token_encoder", "trainable"]
 
 
 def map_token_encoder(
@@ -47,3 +47,27 @@ def trainable(parts: nn.Module) -> list[nn.Parameter]:
         2
     """
     return [p for p in parts.parameters() if p.requires_grad]
+
+
+def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
+    """Start the map token's semantic heads (``model.map_token.centroids``): the first at the
+    names of ``model.map_token.queries`` embedded by the oracle encoder's text model (the map's
+    own space), the others at clusters of the training maps' decoded vertices (offline maps);
+    with offline maps, standardise their centroids with the training maps' statistics (those of
+    the bank in use, which must be the training split's)."""
+    token = cfg.model.map_token
+    if "map_token" not in parts or not token.centroids:
+        return
+    bank = parts["map_token"]
+    queries = None
+    if token.queries:
+        from sbp_rl.modules.encoders.text import TextEncoder
+
+        queries = TextEncoder()(list(token.queries))
+    latent = None
+    if bank.names:
+        rows = bank.banks[bank.active + "_maps"]
+        latent = rows.latent[rows.mask]
+    bank.encoder.init_semantic_queries(latent, queries)
+    if bank.names:  # offline maps: centroids standardised like the state, on the training maps
+        bank.encoder.fit_centroid_norm(bank.raw_centroids())

@@ -30,7 +30,6 @@ from sbp_rl.train.scene_maps import eval_splits
 __all__ = [
     "behaviour_log_ratio",
     "fit_state_norm",
-    "init_map_queries",
     "load_map_banks",
     "load_stage1",
     "make_ppo_models",
@@ -147,29 +146,6 @@ def fit_state_norm(parts: nn.ModuleDict, env: EnvBase, steps: int, seed: int) ->
         env.set_seed(seed)
         td = env.rollout(steps, random_policy(env), break_when_any_done=False)
     parts["state_norm"].fit(td[_keys.PROPRIO].reshape(-1, td[_keys.PROPRIO].shape[-1]))
-
-
-def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
-    """Start the map token's semantic heads (``model.map_token.centroids``): the first at the
-    names of ``model.map_token.queries`` embedded by the oracle encoder's text model (the map's
-    own space), the others at clusters of the training maps' decoded vertices (offline maps);
-    with offline maps, standardise their centroids with the training maps' statistics."""
-    token = cfg.model.map_token
-    if "map_token" not in parts or not token.centroids:
-        return
-    bank = parts["map_token"]
-    queries = None
-    if token.queries:
-        from sbp_rl.modules.encoders.text import TextEncoder
-
-        queries = TextEncoder()(list(token.queries))
-    latent = None
-    if bank.names:
-        rows = bank.banks[bank.active + "_maps"]
-        latent = rows.latent[rows.mask]
-    bank.encoder.init_semantic_queries(latent, queries)
-    if bank.names:  # offline maps: centroids standardised like the state, on the training maps
-        bank.encoder.fit_centroid_norm(bank.raw_centroids("id"))
 
 
 def load_map_banks(cfg: DictConfig, bank: nn.Module) -> None:

@@ -110,6 +110,11 @@ class ImageSchema:
 
 
 @dataclass
+class BCImageSchema(ImageSchema):
+    pool_size: int = MISSING
+
+
+@dataclass
 class TaskEmbeddingSchema:
     dim: int = MISSING
     num_tasks: int = MISSING
@@ -131,13 +136,21 @@ class PointTransformerSchema:
 
 @dataclass
 class MapTokenSchema:
-    """``model.map_token`` of BC: the paper's token."""
+    """``model.map_token`` of BC: the paper's token, and the semantic heads."""
 
     dim: int = MISSING
     aggregator: str = MISSING
     pointnet: PointNetSchema = _group(PointNetSchema)
     point_transformer: PointTransformerSchema = _group(PointTransformerSchema)
     num_heads: int = MISSING
+    normalize: bool = MISSING
+    centroids: int = MISSING
+    centroid_scale: float = MISSING
+    learn_queries: bool = MISSING
+    queries: list[str] = MISSING
+    centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
+    centroid_origin: str | None = MISSING
+    centroid_first: str | None = MISSING
 
 
 @dataclass
@@ -188,17 +201,9 @@ class PPOMappingSchema:
 
 @dataclass
 class PPOMapTokenSchema(MapTokenSchema):
-    """``model.map_token`` of PPO: the paper's token, its gate, and the semantic heads."""
+    """``model.map_token`` of PPO: BC's, and the gate."""
 
     gate_bias: float = MISSING
-    normalize: bool = MISSING
-    centroids: int = MISSING
-    centroid_scale: float = MISSING
-    learn_queries: bool = MISSING
-    queries: list[str] = MISSING
-    centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
-    centroid_origin: str | None = MISSING
-    centroid_first: str | None = MISSING
 
 
 @dataclass
@@ -380,7 +385,7 @@ class BCModelSchema:
     method: str = MISSING
     camera: str | None = MISSING
     state_keys: list[str] = MISSING
-    image: ImageSchema = _group(ImageSchema)
+    image: BCImageSchema = _group(BCImageSchema)
     task_embedding: TaskEmbeddingSchema = _group(TaskEmbeddingSchema)
     map_token: MapTokenSchema = _group(MapTokenSchema)
     point_cloud: PointCloudSchema = _group(PointCloudSchema)
@@ -753,8 +758,80 @@ class QuickstartSchema:
     eval: JobEvalSchema = _group(JobEvalSchema)
 
 
+# ------------------------------------------------------------------------------------------------
+# recipes/bc_study
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StudyEnvSchema:
+    control_mode: str = MISSING
+    max_episode_steps: int = MISSING
+    camera_size: int = MISSING
+    kwargs: dict[str, Any] = MISSING
+
+
+@dataclass
+class StudyDemosSchema:
+    num_episodes: int = MISSING
+
+
+@dataclass
+class StudyMapTokenSchema:
+    normalize: bool = MISSING
+    centroids: int = MISSING
+    centroid_scale: float = MISSING
+    queries: list[str] = MISSING
+    learn_queries: bool = MISSING
+    centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
+    centroid_origin: str | None = MISSING
+    centroid_first: str | None = MISSING
+
+
+@dataclass
+class StudyBCSchema:
+    preset: str | None = MISSING
+    state_keys: list[str] = MISSING
+    steps: int = MISSING
+    batch_size: int = MISSING
+    lr: float = MISSING
+    map_token: StudyMapTokenSchema = _group(StudyMapTokenSchema)
+    overrides: list[str] = MISSING
+
+
+@dataclass
+class StudyEvalSchema:
+    seeds: list[int] = MISSING
+    episodes_per_seed: int = MISSING
+    interval_steps: int = MISSING
+    random_baseline: bool = MISSING
+    sr_metric: str = MISSING
+    video: bool = MISSING
+
+
+@dataclass
+class BCStudySchema:
+    """``recipes/bc_study`` (the BC study)."""
+
+    seed: int = MISSING
+    seeds: list[int] = MISSING
+    methods: list[str] = MISSING
+    python: str | None = MISSING
+    jobs: int = MISSING
+    task: str = MISSING
+    scene_id: int | None = MISSING
+    report_dir: str | None = MISSING
+    report_only: bool = MISSING
+    env: StudyEnvSchema = _group(StudyEnvSchema)
+    demos: StudyDemosSchema = _group(StudyDemosSchema)
+    maps: JobMapsSchema = _group(JobMapsSchema)
+    bc: StudyBCSchema = _group(StudyBCSchema)
+    eval: StudyEvalSchema = _group(StudyEvalSchema)
+
+
 SCHEMAS: dict[str, type] = {
     "bc": BCSchema,
+    "bc_study": BCStudySchema,
     "build_maps": BuildMapsSchema,
     "collect_demos": CollectDemosSchema,
     "evaluate": EvaluateSchema,

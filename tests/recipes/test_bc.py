@@ -196,8 +196,11 @@ def test_eval_only_writes_eval_json(demos, map_bc_run, tmp_path):
         "logger.progress_bar=false",
     ]
     run_script("bc", tmp_path, overrides, env={"OMP_NUM_THREADS": "1"})
-    videos = sorted(p.name for p in (tmp_path / "videos").iterdir())
+    videos = sorted(p.name for p in (tmp_path / "videos").glob("*.mp4"))
     assert videos == ["id_000000004_0.mp4", "ood_000000004_0.mp4"]  # the policy's, not random's
+    episode = json.loads((tmp_path / "videos" / "ood_000000004_0.json").read_text())
+    assert episode["seed"] == 1 and set(episode) == {"seed", "scene_id", "task_id"}
+    assert 0 <= episode["scene_id"] < 20 and episode["task_id"] in (0, 1)  # an OOD scene
     out = json.loads((tmp_path / "eval.json").read_text())
     assert out["method"] == "Map-BC" and out["task"] == "SequentialPickPlace-v1"
     assert out["train_steps"] == 4

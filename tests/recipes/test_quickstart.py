@@ -14,6 +14,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from sbp_rl.train import stages as st
+from sbp_rl.train import study
+
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "recipes"
 
@@ -136,18 +139,18 @@ def test_map_files_are_found_or_named(tmp_path):
     scenes = {"train": [0], "ood": [0]}
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "scene_000.pt").write_text("")
-    with pytest.raises(Q.StageError, match="missing map files .*ood/scene_000.pt"):
-        Q.map_file_pattern(tmp_path, scenes)
+    with pytest.raises(st.StageError, match="missing map files .*ood/scene_000.pt"):
+        study.map_file_pattern(tmp_path, scenes)
     (tmp_path / "ood").mkdir()
     (tmp_path / "ood" / "scene_000.pt").write_text("")
-    assert Q.map_file_pattern(tmp_path, scenes) == "{split}/scene_{scene_id:03d}.pt"
+    assert study.map_file_pattern(tmp_path, scenes) == "{split}/scene_{scene_id:03d}.pt"
 
 
 def fake_stage(tmp_path: Path, code: str, resumable: bool = False) -> object:
     run_dir = tmp_path / "stage"
     out = run_dir / "out.txt"
     script = f"import pathlib; p = pathlib.Path({str(out)!r}); {code}"
-    return Q.Stage(
+    return st.Stage(
         "fake", "a test stage", (sys.executable, "-c", script), run_dir, (out,), resumable
     )
 
@@ -156,37 +159,37 @@ def test_finished_stages_are_skipped_and_changed_ones_redone(tmp_path):
     log = tmp_path / "fake.log"
     stage = fake_stage(tmp_path, "p.write_text(p.read_text() + 'x' if p.exists() else 'x')")
     key = stage.key("upstream-a")
-    assert Q.run_stage(stage, key, log) > 0
-    assert Q.is_done(stage, key)
-    assert Q.run_stage(stage, key, log) == 0.0  # skipped: nothing ran
+    assert st.run_stage(stage, key, log) > 0
+    assert st.is_done(stage, key)
+    assert st.run_stage(stage, key, log) == 0.0  # skipped: nothing ran
     assert stage.outputs[0].read_text() == "x"
     other = stage.key("upstream-b")  # an earlier stage changed: this one starts afresh
-    assert other != key and not Q.is_done(stage, other)
-    Q.run_stage(stage, other, log)
+    assert other != key and not st.is_done(stage, other)
+    st.run_stage(stage, other, log)
     assert stage.outputs[0].read_text() == "x"
     stage.outputs[0].unlink()  # a lost output is not a finished stage
-    assert not Q.is_done(stage, other)
+    assert not st.is_done(stage, other)
 
 
 def test_interrupted_resumable_stage_continues_in_its_folder(tmp_path):
     stage = fake_stage(tmp_path, "p.write_text(p.read_text() + 'x' if p.exists() else 'x')", True)
     key = stage.key()
     stage.run_dir.mkdir()
-    (stage.run_dir / Q.MARKER).write_text(json.dumps({"key": key, "done": False}))
+    (stage.run_dir / st.MARKER).write_text(json.dumps({"key": key, "done": False}))
     stage.outputs[0].write_text("partial-")
-    Q.run_stage(stage, key, tmp_path / "fake.log")
+    st.run_stage(stage, key, tmp_path / "fake.log")
     assert stage.outputs[0].read_text() == "partial-x"
 
 
 def test_failing_stage_is_named_with_its_log(tmp_path):
     log = tmp_path / "fake.log"
     stage = fake_stage(tmp_path, "print('something broke'); raise SystemExit(3)")
-    with pytest.raises(Q.StageError, match=r"stage fake failed \(exit code 3\); log: .*fake.log"):
-        Q.run_stage(stage, stage.key(), log)
-    assert not Q.is_done(stage, stage.key())
+    with pytest.raises(st.StageError, match=r"stage fake failed \(exit code 3\); log: .*fake.log"):
+        st.run_stage(stage, stage.key(), log)
+    assert not st.is_done(stage, stage.key())
     quiet = fake_stage(tmp_path, "pass")  # exits 0 but leaves no output
-    with pytest.raises(Q.StageError, match="stage fake failed \\(missing outputs"):
-        Q.run_stage(quiet, quiet.key(), log)
+    with pytest.raises(st.StageError, match="stage fake failed \\(missing outputs"):
+        st.run_stage(quiet, quiet.key(), log)
 
 
 def test_a_continued_run_starts_from_the_newest_checkpoint_of_the_one_it_continues(tmp_path):
@@ -195,8 +198,8 @@ def test_a_continued_run_starts_from_the_newest_checkpoint_of_the_one_it_continu
     for i in (1, 2):
         torch.save({"iteration": i}, source / f"checkpoint_{i:09d}.pt")
     stage = fake_stage(tmp_path, "p.write_text('x')")
-    stage = Q.Stage(**{**vars(stage), "seed_checkpoint": source})
-    Q.run_stage(stage, stage.key(), tmp_path / "fake.log")
+    stage = st.Stage(**{**vars(stage), "seed_checkpoint": source})
+    st.run_stage(stage, stage.key(), tmp_path / "fake.log")
     assert [p.name for p in (stage.run_dir / "checkpoints").iterdir()] == [
         "checkpoint_000000002.pt"
     ]
@@ -223,9 +226,9 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
     fps.write_text("2000,150.0\n4000,151.0\n")
     log = tmp_path / "stage.log"
     log.write_text("fitting scene 3 / 20\rfitting scene 4 / 20\n")
-    Q.StageProgress(stage, log, interval=0.0)()
-    maps = Q.Stage("maps_ood", "maps", ("python",), tmp_path / "maps", ())
-    Q.StageProgress(maps, log, interval=0.0)()
+    st.StageProgress(stage, log, interval=0.0)()
+    maps = st.Stage("maps_ood", "maps", ("python",), tmp_path / "maps", ())
+    st.StageProgress(maps, log, interval=0.0)()
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("    seed_0/map_offline, ") and lines[0].endswith(
         ": 4000 / 40000 frames"
@@ -236,7 +239,7 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
         raise ValueError("a half-written CSV line")
 
     code = "import time; time.sleep(2)"  # showing progress never ends the stage
-    assert Q._run_owned([sys.executable, "-c", code], None, None, broken) == 0
+    assert st._run_owned([sys.executable, "-c", code], None, None, broken) == 0
 
 
 def test_report_has_the_results_shape_tables_and_curves(tmp_path):
@@ -271,25 +274,28 @@ def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     assert curves == [(10000, 1.0), (20000, 2.0), (40000, 1.0)]  # stage 2 after the 30k of stage 1
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
-def test_a_killed_or_interrupted_job_ends_its_stage(tmp_path, how):
-    """No orphan keeps writing a stage that a rerun would resume."""
+def test_a_killed_or_interrupted_job_ends_its_stage(tmp_path, how, jobs):
+    """No orphan keeps writing a stage that a rerun would resume (stages one at a time, or two
+    at once)."""
     import os
     import signal
     import subprocess
     import time
 
-    quickstart = RECIPES / "quickstart" / "quickstart.py"
     pidfile = tmp_path / "stage.pid"
     sleeper = (
         f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
     )
     runner = (  # SIGINT raises KeyboardInterrupt even if the tests run in the background
-        "import importlib.util, signal, sys\n"
+        "import signal, sys\n"
+        "from pathlib import Path\n"
+        "from sbp_rl.train.stages import Stage, run_all\n"
         "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-        f"spec = importlib.util.spec_from_file_location('q', {str(quickstart)!r})\n"
-        "q = sys.modules['q'] = importlib.util.module_from_spec(spec); spec.loader.exec_module(q)\n"
-        f"q._run_owned([sys.executable, '-c', {sleeper!r}], None, None)\n"
+        f"out = Path({str(tmp_path)!r})\n"
+        f"stages = [Stage(n, n, (sys.executable, '-c', {sleeper!r}), out / n, ()) for n in 'ab']\n"
+        f"run_all(stages[:{jobs}], out, out, {{}}, print, jobs={jobs})\n"
     )
     job = subprocess.Popen([sys.executable, "-c", runner])
     deadline = time.monotonic() + 60
