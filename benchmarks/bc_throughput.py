@@ -8,12 +8,14 @@ the same preset is the reference of each ratio, measured in the same run.
 
     python benchmarks/bc_throughput.py                       # both presets, every method
     python benchmarks/bc_throughput.py --presets cpu --steps 30
+    python benchmarks/bc_throughput.py --presets cpu --setting study  # the BC study's maps and token
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -23,12 +25,32 @@ from tensordict import TensorDict
 from sbp_rl.train.schemas import register_schemas
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = ("image_bc", "map_bc", "point_cloud", "uplifted")
+METHODS = ("image_bc", "map_bc", "point_cloud", "uplifted", "proprio_bc")
 PRESETS = {"paper": [], "cpu": ["preset=cpu"]}
 
 
-def config(method: str, preset: str):
-    overrides = [f"model.method={method}", "mapping.map_dir=/unused", *PRESETS[preset]]
+STUDY = [
+    "mapping.grid.bounds_min=[-0.4,-0.4,-0.02]",
+    "mapping.grid.bounds_max=[0.3,0.4,0.18]",
+    "mapping.grid.resolutions=[0.2,0.1]",
+    "mapping.grid.features_per_level=8",
+    "mapping.decoder.hidden_dim=32",
+    "mapping.decoder.num_layers=2",
+    "model.state_keys=[agent/qpos,agent/qvel,extra/tcp_pose]",
+    "model.map_token.centroids=2",
+    "model.map_token.centroid_scale=100.0",
+    "model.map_token.learn_queries=false",
+    "model.map_token.centroid_lattice={spacing:0.02,heights:[0.06]}",
+    "model.map_token.centroid_origin=extra/tcp_pose",
+    "model.map_token.centroid_first=extra/task_id",
+    "model.map_token.normalize=true",
+]
+"""``--setting study``: the BC study's maps (tabletop grid, 32-wide decoder) and map token
+(recipes/bc_study/config.yaml) instead of the recipe's defaults."""
+
+
+def config(method: str, preset: str, extra: Sequence[str] = ()):
+    overrides = [f"model.method={method}", "mapping.map_dir=/unused", *PRESETS[preset], *extra]
     with initialize_config_dir(str(ROOT / "recipes/bc"), version_base="1.3"):
         return compose("config", overrides=overrides)
 
@@ -89,7 +111,10 @@ def steps_per_second(cfg, obs, steps: int, warmup: int) -> float:
     torch.manual_seed(0)
     parts, policy = make_bc_policy(cfg, dims, camera, torch.device("cpu"))
     if "map_token" in parts:
+        from sbp_rl.train.models import init_map_queries
+
         fill_bank(parts, cfg)
+        init_map_queries(cfg, parts)
     loss_module = ACTLoss(policy, decay=cfg.loss.decay, beta=cfg.loss.beta)
     params = trainable(parts)
     optim = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
@@ -114,16 +139,27 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="timed steps per row")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the recipe's 1)")
+    parser.add_argument(
+        "--setting",
+        choices=("recipe", "study"),
+        default="recipe",
+        help="recipe: recipes/bc's maps and token; study: the BC study's (docs/results/bc)",
+    )
     args = parser.parse_args()
+    extra = STUDY if args.setting == "study" else []
     torch.set_num_threads(args.threads)
     register_schemas()  # the recipe's config.yaml starts from its schema
     obs = observation(config("image_bc", "paper"))
-    print(f"batch 64, {args.threads} torch thread(s), {args.steps} timed steps per row")
+    print(
+        f"batch 64, {args.threads} torch thread(s), {args.steps} timed steps per row, "
+        f"{args.setting} setting"
+    )
     print("| preset | method | steps/s | ratio to Image-BC |\n|---|---|---|---|")
     for preset in args.presets:
         reference = None
         for method in ("image_bc", *[m for m in args.methods if m != "image_bc"]):
-            rate = steps_per_second(config(method, preset), obs, args.steps, args.warmup)
+            cfg = config(method, preset, extra)
+            rate = steps_per_second(cfg, obs, args.steps, args.warmup)
             reference = reference or rate
             if method in args.methods:
                 print(f"| {preset} | {method} | {rate:.1f} | {rate / reference:.2f} |", flush=True)

@@ -40,6 +40,7 @@ __all__ = [
     "nested_key",
     "resolve_checkpoint",
     "resolve_device",
+    "timer_means",
     "write_json",
 ]
 
@@ -454,6 +455,28 @@ def eval_only_config(
     out.eval.checkpoint = str(checkpoint)
     OmegaConf.set_struct(out, True)
     return out
+
+
+def timer_means(prefix: str = "time") -> dict[str, float]:
+    """Seconds per call of TorchRL's ``timeit`` timers that ran since the last ``timeit.erase()``,
+    keyed ``<prefix>/<name>``: an erased timer that has not run again is left out (``todict``
+    reports it as 0.0 s, which a logger would plot as a measurement).
+
+    Examples:
+        >>> from torchrl._utils import timeit
+        >>> timeit.erase()
+        >>> with timeit("doc/step"):
+        ...     pass
+        >>> "time/doc/step" in timer_means()
+        True
+        >>> timeit.erase()
+        >>> "time/doc/step" in timer_means()
+        False
+    """
+    from torchrl._utils import timeit
+
+    totals = timeit.todict(percall=False)
+    return {f"{prefix}/{k}": v for k, v in timeit.todict().items() if totals[k] > 0}
 
 
 def write_json(path: str | os.PathLike, data: Any) -> Path:

@@ -57,6 +57,7 @@ def main(cfg: DictConfig) -> None:
         make_logger,
         resolve_checkpoint,
         resolve_device,
+        timer_means,
         video_paths,
     )
     from sbp_rl.train.bc_data import load_demos, make_replay_buffer, required_obs
@@ -179,7 +180,7 @@ def main(cfg: DictConfig) -> None:
     if eval_only:
         stats = run_eval()
         if logger is not None:
-            logger.log_metrics({**stats, **timeit.todict(prefix="time")}, step=step)
+            logger.log_metrics({**stats, **timer_means("time")}, step=step)
         write_results(stats, ckpt, step)
         for env in eval_envs.values():
             env.close()
@@ -252,7 +253,7 @@ def main(cfg: DictConfig) -> None:
         digests = parameter_digests(params, world) if last else None
         if lead:
             if log:
-                log.update(timeit.todict(prefix="time"))
+                log.update(timer_means("time"))
                 timeit.erase()
                 if logger is not None:
                     logger.log_metrics(log, step=step)

@@ -128,7 +128,7 @@ def bc_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
     grid = [override(f"mapping.grid.{k}", plain(v)) for k, v in cfg.maps.grid.items()]
     token = [override(f"model.map_token.{k}", plain(v)) for k, v in b.map_token.items()]
     common = [
-        override("preset", b.preset),
+        *([override("preset", b.preset)] if b.preset else []),  # null: the paper's sizes
         override("env.env_id", cfg.task),
         *_env(cfg),
         override("data.path", out / "demos" / "train.h5"),

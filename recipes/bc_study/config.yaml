@@ -53,7 +53,7 @@ maps:                          # recipes/build_maps, once per split (the main jo
   overrides: []                # more build_maps overrides
 
 bc:                            # recipes/bc, the same for every method
-  preset: cpu                  # recipes/bc/preset/cpu.yaml: the CPU-sized ACT (docs/bc.md)
+  preset: cpu                  # recipes/bc/preset/cpu.yaml: the CPU-sized ACT (docs/bc.md); null: the paper's
   state_keys: [agent/qpos, agent/qvel, extra/tcp_pose]  # proprioception (where the objects are is not in it)
   steps: 3000                  # optimisation steps of every run
   batch_size: 64               # samples per minibatch

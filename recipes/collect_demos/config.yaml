@@ -13,7 +13,7 @@ seed: 0                        # episode i resets with seed + i (the expert draw
 threads: 1                     # torch CPU threads; null: torch's default
 
 env:
-  env_id: SequentialPickPlace-v1  # task with an expert: SequentialPickPlace-v1, OutOfViewPick-v1, or ManiSkill's
+  env_id: SequentialPickPlace-v1  # task with an expert: SequentialPickPlace-v1, OutOfViewPick-v1, TabletopReach-v1 or ManiSkill's
                                # PickCube-v1, StackCube-v1, PushCube-v1 (its motion-planning solutions)
   split: train                 # scene split (SequentialPickPlace: train | ood; OutOfViewPick: train | ood |
                                # pretrain); null for a task without scenes

@@ -70,6 +70,7 @@ def main(cfg: DictConfig) -> None:
         make_logger,
         resolve_checkpoint,
         resolve_device,
+        timer_means,
         video_paths,
     )
     from sbp_rl.train.collectors import ray_session, reseed
@@ -361,7 +362,7 @@ def main(cfg: DictConfig) -> None:
                     last_eval, eval_frames = run_eval(), collected_frames
                     log.update(last_eval)
                     eval_checkpoint = checkpoint_path(cfg.checkpoint.dir, iteration)
-                log.update(timeit.todict(prefix="time"))
+                log.update(timer_means("time"))
                 timeit.erase()
                 if logger is not None:
                     logger.log_metrics(log, step=collected_frames)
@@ -390,9 +391,7 @@ def main(cfg: DictConfig) -> None:
         elif cfg.eval.at_end or eval_from is not None:
             last_eval = run_eval()
             if logger is not None:
-                logger.log_metrics(
-                    {**last_eval, **timeit.todict(prefix="time")}, step=collected_frames
-                )
+                logger.log_metrics({**last_eval, **timer_means("time")}, step=collected_frames)
 
     if last_eval:
         if eval_checkpoint is not None and not Path(eval_checkpoint).is_file():

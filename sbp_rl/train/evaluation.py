@@ -56,6 +56,7 @@ def evaluate(
     from torchrl.envs.utils import step_mdp
 
     from sbp_rl.envs.episode_video import EpisodeVideo
+    from sbp_rl.runs import write_json
 
     tallies = []
     with (
@@ -98,7 +99,7 @@ def evaluate(
                 tallies.append(tally)
                 if video is not None:
                     video.write(videos[k])
-                    _write_json(Path(videos[k]).with_suffix(".json"), episode)
+                    write_json(Path(videos[k]).with_suffix(".json"), episode)
                 bar.update()
     return summarize_episodes(tallies)
 
@@ -111,14 +112,6 @@ def _episode_ids(td: TensorDictBase) -> dict[str, int]:
         for name in ("scene_id", "task_id")
         if ("extra", name) in keys
     }
-
-
-def _write_json(path: Path, data: dict) -> None:
-    import json
-
-    from sbp_rl._io import atomic_write
-
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(data) + "\n"))
 
 
 def random_policy(env: EnvBase) -> Callable[[TensorDictBase], TensorDictBase]:

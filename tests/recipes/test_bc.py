@@ -244,6 +244,43 @@ def test_methods_share_the_act_transformer_and_train(demos, method):
     assert all(g is not None for g in grads) and loss.item() > 0
 
 
+SEMANTIC_HEADS = [
+    "model.map_token.centroids=2",
+    "model.map_token.learn_queries=false",
+    "model.map_token.centroid_lattice={spacing:0.1,heights:[0.05]}",
+    "model.map_token.centroid_origin=extra/tcp_pose",
+    "model.map_token.centroid_first=extra/task_id",
+    "model.map_token.normalize=true",
+]
+"""The BC study's map token (docs/results/bc): semantic heads seen from the gripper."""
+
+
+@pytest.mark.parametrize("token", [[], SEMANTIC_HEADS], ids=["paper", "semantic_heads"])
+def test_cached_map_features_give_the_actions_of_decoding_every_step(demos, token):
+    """The CPU preset's bank decodes each map once at load; a sample carrying its own map is
+    decoded by the frozen decoder at every call: the same action chunks."""
+    from sbp_rl import keys
+    from sbp_rl.train.models import init_map_queries
+
+    cfg = tiny_cfg(demos, "preset=cpu", "model.map_token.dim=14", *token)
+    samples, _, dims, camera = load_demos(cfg)
+    parts, policy = make_bc_policy(cfg, dims, camera, torch.device("cpu"))
+    load_map_bank(parts, cfg, "train")
+    init_map_queries(cfg, parts)
+    policy.eval()
+    batch = samples[:6]
+    with torch.no_grad():
+        cached = policy(batch.clone())["action_chunk"]
+        latent, coords, mask = parts["map_token"].lookup(batch["extra", "scene_id"])
+        own = batch.clone()
+        own[keys.MAP_LATENT], own[keys.MAP_COORDS], own[keys.MAP_MASK] = latent, coords, mask
+        decoded = policy(own)["action_chunk"]
+    assert cached.shape == (6, cfg.model.act.chunk_size, dims["action"])
+    torch.testing.assert_close(cached, decoded, rtol=1e-5, atol=1e-6)
+    if token:  # the requested object's offset from the gripper leads the token's centroids
+        assert parts["map_token"].centroid_origin == ("extra", "tcp_pose")
+
+
 def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
     from tensordict import TensorDict
 
