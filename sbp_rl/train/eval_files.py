@@ -52,7 +52,7 @@ BC_METHODS = {
 """BC's ``model.method`` -> the method's name in tables and ``eval.json``."""
 
 TABLES: dict[str, tuple[str, ...]] = {
-    "Table I: behaviour cloning": ("Map-BC", "Image-BC", "Point Cloud", "Uplifted"),
+    "Table I: behaviour cloning": ("Map-BC", "Image-BC", "Point Cloud", "Uplifted", "Proprio-BC"),
     "Table II: reinforcement learning": (
         "Privileged state",
         "No map",

@@ -104,7 +104,13 @@ def test_layout_rows_columns_and_missing_cells(tmp_path):
     assert rl["Random policy"][4:] == ["0.0", "0.0", "1.00", "1.00"]
 
     bc = table_rows(md, "Table I: behaviour cloning")
-    assert list(bc)[2:] == ["Map-BC", "Image-BC", "Point Cloud", "Uplifted"]  # no random row
+    assert list(bc)[2:] == [
+        "Map-BC",
+        "Image-BC",
+        "Point Cloud",
+        "Uplifted",
+        "Proprio-BC",
+    ]  # no random
     assert bc["Map-BC"] == ["10.0", "10.0", "2.00", "2.00"]
     assert bc["Uplifted"] == ["-"] * 4
     assert md.index("Table I") < md.index("Table II")
