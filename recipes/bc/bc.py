@@ -36,7 +36,7 @@ def main(cfg: DictConfig) -> None:
     from omegaconf import OmegaConf
     from torchrl._utils import logger as torchrl_logger
     from torchrl._utils import timeit
-    from utils import RESUME_GROUPS, check_config, check_env, make_eval_env
+    from utils import ADDED_KEYS, RESUME_GROUPS, check_config, check_env, make_eval_env
 
     from sbp_rl.checkpoint import (
         checkpoint_path,
@@ -84,7 +84,9 @@ def main(cfg: DictConfig) -> None:
         resume_from = latest_checkpoint(cfg.checkpoint.dir) if cfg.checkpoint.resume else None
         saved = load_checkpoint(resume_from) if resume_from is not None else None
         if saved is not None:
-            check_resume(cfg, saved, resume_from, RESUME_GROUPS, ignore=["optim.total_steps"])
+            check_resume(
+                cfg, saved, resume_from, RESUME_GROUPS, ["optim.total_steps"], added=ADDED_KEYS
+            )
         elif cfg.checkpoint.resume:
             torchrl_logger.info(f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, afresh")
 

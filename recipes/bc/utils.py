@@ -28,6 +28,7 @@ from sbp_rl.train.bc_data import (
     uses_image,
 )
 from sbp_rl.train.eval_files import BC_METHODS
+from sbp_rl.train.models import check_semantic_heads
 from sbp_rl.train.scene_maps import check_maps, eval_splits, scene_ids
 
 # ------------------------------------------------------------------------------------------------
@@ -36,6 +37,19 @@ from sbp_rl.train.scene_maps import check_maps, eval_splits, scene_ids
 
 RESUME_GROUPS = ("seed", "env", "data", "mapping", "model", "loss", "optim")
 """Config groups that must not change when a run resumes (the step count may)."""
+ADDED_KEYS = {
+    "model.image.pool_size": 2,
+    "model.map_token.normalize": False,
+    "model.map_token.centroids": 0,
+    "model.map_token.centroid_scale": 10.0,
+    "model.map_token.learn_queries": True,
+    "model.map_token.queries": [],
+    "model.map_token.centroid_lattice": None,
+    "model.map_token.centroid_origin": None,
+    "model.map_token.centroid_first": None,
+}
+"""Keys newer than some checkpoints, with the value those runs had in effect (a resume of such a
+run is compared as if the checkpoint held them)."""
 
 
 def _check_demos(cfg: DictConfig) -> None:
@@ -113,8 +127,10 @@ VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
     "data.num_episodes": (int, 1, None),
     "data.batch_size": (int, 1, None),
     "model.image.out_dim": (int, 1, None),
+    "model.image.pool_size": (int, 1, None),
     "model.task_embedding.dim": (int, 0, None),
     "model.map_token.dim": (int, 1, None),
+    "model.map_token.centroids": (int, 0, None),
     "model.act.chunk_size": (int, 1, None),
     "model.act.d_model": (int, 1, None),
     "model.act.num_heads": (int, 1, None),
@@ -165,6 +181,7 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
             f"model.map_token.aggregator must be one of {sorted(AGGREGATORS)}, got "
             f"{m.map_token.aggregator!r}"
         )
+    check_semantic_heads(cfg)
     if m.point_cloud.frame not in ("world", "camera"):
         raise ConfigError(
             f"model.point_cloud.frame must be world or camera, got {m.point_cloud.frame!r}"

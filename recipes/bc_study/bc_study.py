@@ -75,15 +75,23 @@ cost of an evaluation)."""
 
 
 def check_methods(cfg: DictConfig) -> list[str]:
-    """The configured ``methods``, checked against recipes/bc's."""
+    """The configured ``methods``, checked against recipes/bc's, with the other keys a run of
+    the study would only trip over at its end (seeds, jobs, the SR metric)."""
     methods = list(cfg.methods)
     unknown = [m for m in methods if m not in BC_METHODS]
     if unknown or not methods:
         raise ValueError(f"methods: unknown {unknown} or none; known: {list(BC_METHODS)}")
     if not cfg.seeds:
         raise ValueError("seeds: give at least one BC seed")
+    for key in ("methods", "seeds"):
+        if len(set(cfg[key])) != len(cfg[key]):
+            raise ValueError(f"{key}: {list(cfg[key])} repeats an entry (each run has one folder)")
     if cfg.jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {cfg.jobs}")
+    if cfg.eval.sr_metric not in ("success_at_end", "success_once"):
+        raise ValueError(
+            f"eval.sr_metric must be success_at_end or success_once, got {cfg.eval.sr_metric!r}"
+        )
     return methods
 
 
@@ -175,6 +183,7 @@ def bc_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                     run_dir,
                     (run_dir / "eval.json",),
                     resumable=True,
+                    unkeyed=("eval.random_baseline=",),  # on the first run of this invocation
                     after=("demos", "maps_train", "maps_ood") if method == "map_bc" else ("demos",),
                 )
             )
@@ -275,7 +284,8 @@ def copy_media(cfg: DictConfig, out: Path, stages: Sequence[Stage], folder: Path
         videos = sorted((stage.run_dir / "videos").glob("ood_*_0.mp4"))
         if not videos:
             continue
-        episode = json.loads(videos[-1].with_suffix(".json").read_text())
+        sidecar = videos[-1].with_suffix(".json")
+        episode = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
         (folder / "videos").mkdir(parents=True, exist_ok=True)
         video = Path("videos") / f"{method}.mp4"
         shutil.copy2(videos[-1], folder / video)
@@ -288,7 +298,8 @@ def copy_media(cfg: DictConfig, out: Path, stages: Sequence[Stage], folder: Path
                 (folder / "heatmaps").mkdir(parents=True, exist_ok=True)
                 shutil.copy2(source, folder / "heatmaps" / name)
                 heat = f"[{queries[task]}, OOD scene {scene}](heatmaps/{name})"
-        what = f"seed {episode['seed']}, scene {scene}, target {queries[task] if task is not None else '-'}"
+        target = queries[task] if task is not None and task < len(queries) else task
+        what = f"seed {episode.get('seed', '-')}, scene {scene}, target {target}"
         lines.append(
             f"| {BC_METHODS[method]} | {what} | [{video.name}]({video.as_posix()}) | {heat} |"
         )

@@ -4,7 +4,7 @@
 # Uplifted and Proprio-BC, each for every seed with the same demonstrations, ACT (preset=cpu) and
 # training steps, evaluated on the 100 training scenes (ID) and the 20 novel ones (OOD).
 # Results: docs/results/bc/.
-#   python recipes/bc_study/bc_study.py                # about 60 minutes on 2 CPU cores
+#   python recipes/bc_study/bc_study.py                # about 40 minutes on 2 CPU cores
 #   python recipes/bc_study/bc_study.py                # again: finished stages are skipped
 #   python recipes/bc_study/bc_study.py report_only=true  # the report of what has finished
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.

@@ -24,6 +24,7 @@ from sbp_rl.mapping.config import grid_config, make_decoder
 from sbp_rl.modules.points.registry import AGGREGATORS
 from sbp_rl.runs import check_device, check_values, resolve_checkpoint
 from sbp_rl.train import collectors, eval_files
+from sbp_rl.train.models import check_semantic_heads
 from sbp_rl.train.ppo_env import env_factory, evaluates
 from sbp_rl.train.scene_maps import check_maps, eval_splits
 
@@ -179,19 +180,7 @@ def check_config(cfg: DictConfig) -> None:
             f"model.map_token.aggregator must be one of {sorted(AGGREGATORS)}, got "
             f"{cfg.model.map_token.aggregator!r}"
         )
-    token = cfg.model.map_token
-    for name in ("centroid_origin", "centroid_first"):
-        if token.get(name) is not None and not token.centroids:
-            raise ConfigError(
-                f"model.map_token.{name}={token[name]!r} moves the semantic heads' centroids, and "
-                f"model.map_token.centroids=0 gives none: set centroids >= 1 or {name}=null"
-            )
-    tasks = cfg.model.task_embedding.num_tasks
-    if token.get("centroid_first") is not None and 0 < token.centroids < tasks:
-        raise ConfigError(
-            f"model.map_token.centroid_first puts head <task id> first, and "
-            f"model.map_token.centroids={token.centroids} < model.task_embedding.num_tasks={tasks}"
-        )
+    check_semantic_heads(cfg)
     if cfg.model.distribution not in ("tanh_normal", "normal"):
         raise ConfigError(
             f"model.distribution must be tanh_normal or normal, got {cfg.model.distribution!r}"

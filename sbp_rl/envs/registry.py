@@ -162,8 +162,10 @@ def task_expert(env_id: str) -> Expert | None:
     (:data:`MANISKILL_EXPERTS`); ``None`` when it has none.
 
     Examples:
-        >>> task_expert("SequentialPickPlace-v1").function, task_expert("TabletopReach-v1")
-        ('solve_sequential_pick_place', None)
+        >>> task_expert("SequentialPickPlace-v1").function, task_expert("TabletopReach-v1").function
+        ('solve_sequential_pick_place', 'solve_tabletop_reach')
+        >>> task_expert("PushT-v1") is None
+        True
         >>> task_expert("PickCube-v1").source_type
         'motionplanning'
     """

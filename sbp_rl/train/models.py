@@ -13,7 +13,7 @@ from torch import nn
 
 from sbp_rl.mapping.config import grid_config, make_decoder
 
-__all__ = ["init_map_queries", "map_token_encoder", "trainable"]
+__all__ = ["check_semantic_heads", "init_map_queries", "map_token_encoder", "trainable"]
 
 
 def map_token_encoder(
@@ -71,3 +71,24 @@ def init_map_queries(cfg: DictConfig, parts: nn.ModuleDict) -> None:
     bank.encoder.init_semantic_queries(latent, queries)
     if bank.names:  # offline maps: centroids standardised like the state, on the training maps
         bank.encoder.fit_centroid_norm(bank.raw_centroids())
+
+
+def check_semantic_heads(cfg: DictConfig) -> None:
+    """Raise :class:`~sbp_rl.errors.ConfigError` if ``model.map_token``'s semantic-head options
+    contradict each other: ``centroid_origin`` or ``centroid_first`` without heads
+    (``centroids=0``), or ``centroid_first`` with fewer heads than task ids."""
+    from sbp_rl.errors import ConfigError
+
+    token = cfg.model.map_token
+    for name in ("centroid_origin", "centroid_first"):
+        if token.get(name) is not None and not token.centroids:
+            raise ConfigError(
+                f"model.map_token.{name}={token[name]!r} moves the semantic heads' centroids, and "
+                f"model.map_token.centroids=0 gives none: set centroids >= 1 or {name}=null"
+            )
+    tasks = cfg.model.task_embedding.num_tasks
+    if token.get("centroid_first") is not None and 0 < token.centroids < tasks:
+        raise ConfigError(
+            f"model.map_token.centroid_first puts head <task id> first, and "
+            f"model.map_token.centroids={token.centroids} < model.task_embedding.num_tasks={tasks}"
+        )

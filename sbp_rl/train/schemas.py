@@ -135,14 +135,9 @@ class PointTransformerSchema:
 
 
 @dataclass
-class MapTokenSchema:
-    """``model.map_token`` of BC: the paper's token, and the semantic heads."""
+class SemanticHeadsSchema:
+    """The map token's semantic heads (``MapTokenEncoder``'s centroids), wherever a config sets them."""
 
-    dim: int = MISSING
-    aggregator: str = MISSING
-    pointnet: PointNetSchema = _group(PointNetSchema)
-    point_transformer: PointTransformerSchema = _group(PointTransformerSchema)
-    num_heads: int = MISSING
     normalize: bool = MISSING
     centroids: int = MISSING
     centroid_scale: float = MISSING
@@ -151,6 +146,17 @@ class MapTokenSchema:
     centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
     centroid_origin: str | None = MISSING
     centroid_first: str | None = MISSING
+
+
+@dataclass
+class MapTokenSchema(SemanticHeadsSchema):
+    """``model.map_token`` of BC: the paper's token, and the semantic heads."""
+
+    dim: int = MISSING
+    aggregator: str = MISSING
+    pointnet: PointNetSchema = _group(PointNetSchema)
+    point_transformer: PointTransformerSchema = _group(PointTransformerSchema)
+    num_heads: int = MISSING
 
 
 @dataclass
@@ -676,20 +682,12 @@ class JobMapsSchema:
 
 
 @dataclass
-class JobMapTokenSchema:
+class JobMapTokenSchema(SemanticHeadsSchema):
     dim: int = MISSING
     num_heads: int = MISSING
     pointnet_hidden: list[int] = MISSING
     pointnet_out: int = MISSING
     gate_bias: float = MISSING
-    normalize: bool = MISSING
-    centroids: int = MISSING
-    centroid_scale: float = MISSING
-    queries: list[str] = MISSING
-    learn_queries: bool = MISSING
-    centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
-    centroid_origin: str | None = MISSING
-    centroid_first: str | None = MISSING
 
 
 @dataclass
@@ -777,25 +775,13 @@ class StudyDemosSchema:
 
 
 @dataclass
-class StudyMapTokenSchema:
-    normalize: bool = MISSING
-    centroids: int = MISSING
-    centroid_scale: float = MISSING
-    queries: list[str] = MISSING
-    learn_queries: bool = MISSING
-    centroid_lattice: Any = MISSING  # null or {spacing, heights}: see the note above
-    centroid_origin: str | None = MISSING
-    centroid_first: str | None = MISSING
-
-
-@dataclass
 class StudyBCSchema:
     preset: str | None = MISSING
     state_keys: list[str] = MISSING
     steps: int = MISSING
     batch_size: int = MISSING
     lr: float = MISSING
-    map_token: StudyMapTokenSchema = _group(StudyMapTokenSchema)
+    map_token: SemanticHeadsSchema = _group(SemanticHeadsSchema)
     overrides: list[str] = MISSING
 
 

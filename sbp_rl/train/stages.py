@@ -22,6 +22,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -71,6 +72,9 @@ class Stage:
             ``run_dir/checkpoints`` before a fresh start (a run that continues another).
         frames (int | None): the frames a PPO training stage collects in all (its progress is
             read from its CSV logs); ``None``: its log's last line shows the progress.
+        unkeyed (tuple[str, ...]): more override prefixes than :data:`UNKEYED` that leave the
+            stage's key alone (an extra evaluation whose presence depends on which stages a
+            run holds).
     """
 
     name: str
@@ -82,11 +86,12 @@ class Stage:
     after: tuple[str, ...] = ()
     seed_checkpoint: Path | None = None
     frames: int | None = None
+    unkeyed: tuple[str, ...] = ()
 
     def key(self, upstream: str = "") -> str:
         """Digest of the command (interpreter and what leaves results alone, such as videos,
         left out) and of the stages it depends on."""
-        kept = [a for a in self.command[1:] if not a.startswith(UNKEYED)]
+        kept = [a for a in self.command[1:] if not a.startswith(UNKEYED + self.unkeyed)]
         text = json.dumps([upstream, *kept])
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -173,14 +178,22 @@ def _copy_newest_checkpoint(source: Path, run_dir: Path) -> None:
     shutil.copy2(newest, target / newest.name)
 
 
-def _die_with_parent() -> None:
-    """In the child, before its command: SIGTERM when the job dies, even by ``kill -9`` (Linux)."""
+def _load_prctl() -> Callable[..., int] | None:
     try:
         import ctypes
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
     except (OSError, AttributeError):
-        pass  # not Linux: an interrupted job still ends its stage (see _run_owned)
+        return None  # not Linux: an interrupted job still ends its stage (see _run_owned)
+
+
+_PRCTL = _load_prctl()  # loaded here: a child forked from a threaded job should only call it
+
+
+def _die_with_parent() -> None:
+    """In the child, before its command: SIGTERM when the job dies, even by ``kill -9`` (Linux)."""
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def _run_owned(
@@ -190,15 +203,18 @@ def _run_owned(
     two; if this job is interrupted (Ctrl-C, SIGTERM) or killed, the whole group (the recipe and
     its collector workers) is ended too, so that no orphan keeps writing a stage that a rerun
     resumes."""
-    proc = subprocess.Popen(
-        command,
-        stdout=out,
-        stderr=subprocess.STDOUT,
-        cwd=cwd,
-        start_new_session=True,
-        preexec_fn=_die_with_parent,
-    )
-    _LIVE.add(proc)
+    with _LIVE_LOCK:  # a job being stopped starts no new stage (see run_all)
+        if _STOPPING.is_set():
+            raise StageError("the job is stopping: stage not started")
+        proc = subprocess.Popen(
+            command,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            cwd=cwd,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        _LIVE.add(proc)
     try:
         while True:
             try:
@@ -220,6 +236,8 @@ def _run_owned(
 
 _LIVE: set[subprocess.Popen] = set()
 """The stages' processes now running (ended together when a job with parallel stages stops)."""
+_LIVE_LOCK = threading.Lock()
+_STOPPING = threading.Event()
 
 
 class StageProgress:
@@ -349,10 +367,15 @@ def run_all(
 
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    names = [stage.name for stage in stages]
+    if len(set(names)) != len(names):
+        raise ValueError(
+            f"stages share a name: {sorted(n for n in set(names) if names.count(n) > 1)}"
+        )
     for stage in stages:
         upstream = "|".join(keys[name] for name in stage.after)
         keys[stage.name] = stage.key(upstream)
-    names = {stage.name for stage in stages}
+    listed = set(names)  # an `after` outside the list ran in an earlier run_all
     timings: dict[str, float] = {}
 
     def one(index: int, stage: Stage) -> float:
@@ -381,7 +404,7 @@ def run_all(
                 ready = [
                     (i, st)
                     for i, st in waiting
-                    if all(a in timings or a not in names for a in st.after)
+                    if all(a in timings or a not in listed for a in st.after)
                 ]
                 while failure is None and ready and len(running) < jobs:
                     i, st = ready.pop(0)
@@ -400,12 +423,36 @@ def run_all(
                     except Exception as err:  # raised once the running ones finish
                         failure = failure or err
         except BaseException:  # interrupted (Ctrl-C, SIGTERM): end the running stages too
-            for proc in list(_LIVE):
-                _end_group(proc)
+            _stop_all()
             raise
+        finally:
+            _STOPPING.clear()
     if failure is not None:
         raise failure
     return timings
+
+
+def _stop_all(grace: float = 20.0) -> None:
+    """Start no new stage, SIGTERM every running stage's process group at once, then SIGKILL
+    those still alive after ``grace`` seconds (the worker threads then see their stage fail)."""
+    with _LIVE_LOCK:
+        _STOPPING.set()
+        procs = list(_LIVE)
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+        for proc in procs:
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + wait
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        procs = [p for p in procs if p.poll() is None]
+        if not procs:
+            return
 
 
 def finished_timings(stages: Sequence[Stage]) -> dict[str, float]:

@@ -19,6 +19,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from sbp_rl.checkpoint import latest_checkpoint, load_checkpoint
+from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.train.bc_data import load_demos
@@ -317,6 +318,27 @@ def test_map_bank_looks_up_each_scene_and_encodes_each_once(demos):
         bank.lookup(torch.tensor([0, 500]))
 
 
+def test_a_run_saved_before_the_newer_keys_resumes(demos):
+    """A checkpoint's config without the keys added since (pool size, semantic heads) is
+    compared as if it held the values that run had in effect; a real change is still refused."""
+    from sbp_rl.runs import check_resume
+
+    utils = load_utils()
+    cfg = tiny_cfg(demos)
+    old = OmegaConf.to_container(cfg, resolve=True)
+    del old["model"]["image"]["pool_size"]
+    for key in [k.rsplit(".", 1)[1] for k in utils.ADDED_KEYS if "map_token" in k]:
+        del old["model"]["map_token"][key]
+    check_resume(cfg, {"config": old}, "ckpt.pt", utils.RESUME_GROUPS, added=utils.ADDED_KEYS)
+    with pytest.raises(ConfigError, match="model.image.pool_size"):
+        check_resume(cfg, {"config": old}, "ckpt.pt", utils.RESUME_GROUPS)
+    changed = tiny_cfg(demos, "model.image.pool_size=4")
+    with pytest.raises(ConfigError, match="model.image.pool_size"):
+        check_resume(
+            changed, {"config": old}, "ckpt.pt", utils.RESUME_GROUPS, added=utils.ADDED_KEYS
+        )
+
+
 def test_config_errors_name_the_problem(demos, tmp_path):
     utils = load_utils()
 
@@ -332,6 +354,12 @@ def test_config_errors_name_the_problem(demos, tmp_path):
     fails(r"data.batch_size must be an integer >= 1, got 0", "data.batch_size=0")
     fails(r"model.act.dropout must be a number in \[0.0, 1.0\], got 1.5", "model.act.dropout=1.5")
     fails(r"eval.video_episodes must be an integer >= 1", "eval.video_episodes=0")
+    fails(r"model.image.pool_size must be an integer >= 1", "model.image.pool_size=0")
+    fails(
+        r"centroid_origin='extra/tcp_pose' moves the semantic heads' centroids, and "
+        r"model.map_token.centroids=0 gives none",
+        "model.map_token.centroid_origin=extra/tcp_pose",
+    )
     fails(r"missing map file .*scene_107\.pt", "mapping.scene_ids=[0,1,107]")
     leaves = r"leaves scenes \[2, 3, 4, 5, 6, '...'\] of split 'train'"
     fails(leaves, "mapping.scene_ids=[0,1]", "eval.at_end=true")
@@ -375,7 +403,6 @@ def test_ddp_two_ranks_stay_in_sync(demos, tmp_path):
 
 
 def test_eval_only_config_takes_eval_logger_and_seed_from_the_command_line(demos, tmp_path):
-    from sbp_rl.errors import ConfigError
     from sbp_rl.runs import eval_only_config
 
     saved = tiny_cfg(demos, "model.method=uplifted", "eval.seeds=[1]")

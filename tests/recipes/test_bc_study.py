@@ -3,32 +3,19 @@ overrides for every method, and the report's shape."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 
-ROOT = Path(__file__).resolve().parents[2]
-RECIPES = ROOT / "recipes"
+from tests.recipes.recipe_helpers import compose_config, load_module, recipe_dir
 
-
-def load_study():
-    spec = importlib.util.spec_from_file_location("bc_study", RECIPES / "bc_study" / "bc_study.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
-S = load_study()
+S = load_module("bc_study", recipe_dir("bc_study") / "bc_study.py")
 
 
 def config(*overrides: str):
-    with initialize_config_dir(str(RECIPES / "bc_study"), version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+    return compose_config("bc_study", overrides)
 
 
 def compose_stage(stage):
@@ -68,11 +55,24 @@ def test_methods_differ_only_in_the_method_and_what_it_observes(tmp_path):
     assert videos == [f"seed_0/{m}" for m in cfg.methods]
 
 
-def test_methods_and_jobs_are_checked():
+def test_methods_seeds_jobs_and_the_metric_are_checked():
     with pytest.raises(ValueError, match="unknown \\['act'\\]"):
         S.check_methods(config("methods=[act]"))
     with pytest.raises(ValueError, match="jobs must be >= 1"):
         S.check_methods(config("jobs=0"))
+    with pytest.raises(ValueError, match=r"seeds: \[0, 0\] repeats an entry"):
+        S.check_methods(config("seeds=[0,0]"))
+    with pytest.raises(ValueError, match="eval.sr_metric must be success_at_end or success_once"):
+        S.check_methods(config("eval.sr_metric=reward"))
+
+
+def test_a_subset_of_the_runs_keeps_the_finished_ones(tmp_path):
+    """Which run evaluates the random baseline depends on the invocation's first method and
+    seed; it is left out of the runs' keys, so a rerun with fewer methods redoes nothing."""
+    every = {s.name: s.key() for s in S.bc_stages(config(), tmp_path, "python")}
+    some = S.bc_stages(config("methods=[image_bc]", "seeds=[1,2]"), tmp_path, "python")
+    assert "eval.random_baseline=true" in some[0].command
+    assert all(every[s.name] == s.key() for s in some)
 
 
 def test_report_has_the_results_shape_tables_and_curves(tmp_path):

@@ -151,9 +151,11 @@ def test_eval_only_rebuilds_the_run_from_the_checkpoint(stage1, tmp_path):
     assert used.seed == 5 and not used.logger.backend  # eval/logger/seed overrides apply
     assert (first / "ppo_logging").is_dir() and not (second / "ppo_logging").exists()
     assert not (first / "checkpoints").exists()  # nothing trained
-    videos = sorted(p.name for p in (first / "videos").iterdir())
+    videos = sorted(p.name for p in (first / "videos").glob("*.mp4"))
     frames = reference["collected_frames"]
     assert videos == [f"id_{frames:09d}_0.mp4", f"ood_{frames:09d}_0.mp4"]
+    episode = json.loads((first / "videos" / f"ood_{frames:09d}_0.json").read_text())
+    assert set(episode) == {"seed", "scene_id", "task_id"}  # the recorded episode, named
     clip = iio.imread(first / "videos" / videos[0])  # [T, H, W, 3]: reset + 20 steps, 2 cameras
     assert clip.shape[0] == 21 and clip.shape[2] == 2 * clip.shape[1]
     (listed,) = (first / "ppo_logging").glob("*/videos.txt")

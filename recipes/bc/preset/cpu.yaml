@@ -1,6 +1,7 @@
 # @package _global_
-# A CPU-sized ACT and encoders (preset=cpu): what trains at >= 20 steps/s at batch 64 on 2 CPU cores
-# (benchmarks/bc_throughput.py; docs/bc.md has the figures). Departures from the paper's policy
+# A CPU-sized ACT and encoders (preset=cpu): about 10x the paper's steps/s at batch 64 on 2 CPU cores
+# (benchmarks/bc_throughput.py; docs/bc.md has the figures: Map-BC 26.6 steps/s on 2 threads with the
+# BC study's maps, 17.6 with the paper's 240-wide decoder). Departures from the paper's policy
 # (recipes/bc/config.yaml): 1 encoder and 1 decoder layer instead of 4 and 6, width 96 instead
 # of 192, a PointNet instead of the Point Transformer over the map, narrower image, point
 # and map encoders. Chunk size and temporal ensembling are the paper's.
