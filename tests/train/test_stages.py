@@ -28,7 +28,7 @@ def finished(s: Stage) -> float:
     return float((s.run_dir / "done").read_text())
 
 
-START = "(out / 'start').write_text(str(time.time())); time.sleep(1.0)"
+START = "(out / 'start').write_text(str(time.time())); time.sleep(1.5)"
 
 
 def test_two_at_once_and_a_stage_after_the_ones_it_reads(tmp_path):
