@@ -27,7 +27,7 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import hydra
@@ -47,11 +47,12 @@ from sbp_rl.train.stages import (
 )
 from sbp_rl.train.study import (
     MethodResult,
-    git_commit,
+    format_table,
     map_file_pattern,
     map_stages,
-    mean_ci,
+    results_json,
     scene_ids,
+    write_report_files,
 )
 
 register_schemas()  # the config's types: defaults: [bc_study_schema] in config.yaml
@@ -210,46 +211,6 @@ def collect_results(cfg: DictConfig, stages: Sequence[Stage]) -> dict[str, Metho
     return {name: results[name] for name in order if name in results}
 
 
-def results_json(cfg: DictConfig, results: Mapping[str, MethodResult], wall_s: float, command: str):
-    """``results.json``: the RL study's shape, with ``frames`` the training steps."""
-    return {
-        "task": cfg.task,
-        "frames": int(cfg.bc.steps),
-        "commit": git_commit(),
-        "command": command,
-        "wall_s": round(float(wall_s), 1),
-        "methods": {name: vars(r) for name, r in results.items()},
-    }
-
-
-def format_table(results: Mapping[str, MethodResult], sr_metric: str) -> str:
-    """Markdown: SR (percent) and ER per method and split, mean ± 95 % CI half-width over
-    seeds, and the paper's Table I SR beside (its own task and budget)."""
-
-    def cell(values: Sequence[float], scale: float, digits: int) -> str:
-        m, h = mean_ci(values)
-        return f"{m * scale:.{digits}f}" + (f" ± {h * scale:.{digits}f}" if len(values) > 1 else "")
-
-    lines = [
-        "| Method | seeds | SR ID (%) | SR OOD (%) | ER ID | ER OOD | paper SR ID / OOD |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for name, r in results.items():
-        paper = PAPER_TABLE_I.get(name)
-        ref = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "-"
-        lines.append(
-            f"| {name} | {len(r.seeds)} | {cell(r.sr_id, 100, 1)} | {cell(r.sr_ood, 100, 1)} | "
-            f"{cell(r.er_id, 1, 2)} | {cell(r.er_ood, 1, 2)} | {ref} |"
-        )
-    lines += [
-        "",
-        f"SR: `{sr_metric}` (success on an episode's last step), ER: episode return of the "
-        "normalised dense reward; mean ± half-width of the 95 % confidence interval over seeds "
-        "(Student's t). The paper's column is its Table I (TidyHouse-Pick, GPU budget).",
-    ]
-    return "\n".join(lines) + "\n"
-
-
 def curves(cfg: DictConfig, stages: Sequence[Stage]) -> dict[str, dict[str, list]]:
     """Per method and metric (``sr_id`` ...), one ``(step, value)`` curve per finished seed."""
     from sbp_rl.curves import read_scalar
@@ -266,12 +227,19 @@ def curves(cfg: DictConfig, stages: Sequence[Stage]) -> dict[str, dict[str, list
     return out
 
 
+def _copy(source: Path, target: Path) -> None:
+    """Copy a file atomically (an interrupted report leaves the old copy or none)."""
+    import shutil
+
+    from sbp_rl._io import atomic_write
+
+    atomic_write(target, lambda tmp: shutil.copyfile(source, tmp), suffix=target.suffix)
+
+
 def copy_media(cfg: DictConfig, out: Path, stages: Sequence[Stage], folder: Path) -> str:
     """Copy the first seed's last OOD video of each method into ``folder/videos/<method>.mp4``,
     and the map's heat map of that episode's scene and requested object (the maps stage's
     pictures) into ``folder/heatmaps/``; return a markdown list linking both (``media.md``)."""
-    import shutil
-
     lines = [
         "| Method | OOD episode | video | the map's heat map of the target |",
         "|---|---|---|---|",
@@ -288,7 +256,7 @@ def copy_media(cfg: DictConfig, out: Path, stages: Sequence[Stage], folder: Path
         episode = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
         (folder / "videos").mkdir(parents=True, exist_ok=True)
         video = Path("videos") / f"{method}.mp4"
-        shutil.copy2(videos[-1], folder / video)
+        _copy(videos[-1], folder / video)
         heat = "-"
         scene, task = episode.get("scene_id"), episode.get("task_id")
         if scene is not None and task is not None and task < len(queries):
@@ -296,7 +264,7 @@ def copy_media(cfg: DictConfig, out: Path, stages: Sequence[Stage], folder: Path
             source = out / "build_maps_ood" / "figures" / name
             if source.is_file():
                 (folder / "heatmaps").mkdir(parents=True, exist_ok=True)
-                shutil.copy2(source, folder / "heatmaps" / name)
+                _copy(source, folder / "heatmaps" / name)
                 heat = f"[{queries[task]}, OOD scene {scene}](heatmaps/{name})"
         target = queries[task] if task is not None and task < len(queries) else task
         what = f"seed {episode.get('seed', '-')}, scene {scene}, target {target}"
@@ -313,33 +281,23 @@ CURVE_PANELS = {"sr_id": "SR (%) ID", "sr_ood": "SR (%) OOD"}
 def write_report(
     cfg: DictConfig, out: Path, stages: Sequence[Stage], wall_s: float, command: str
 ) -> str:
-    """``results.json``, ``tables.md`` and ``curves.png`` in ``out`` (and ``report_dir``);
-    returns the table."""
+    """``results.json``, ``tables.md``, ``curves.png`` and ``media.md`` in ``out`` (and
+    ``report_dir``); returns the table."""
     from sbp_rl._io import atomic_write
-    from sbp_rl.curves import plot_curves
 
     results = collect_results(cfg, stages)
-    table = format_table(results, cfg.eval.sr_metric)
-    data = results_json(cfg, results, wall_s, command)
+    note = "The paper's column is its Table I (TidyHouse-Pick, GPU budget)."
+    table = format_table(results, cfg.eval.sr_metric, PAPER_TABLE_I, note)
+    data = results_json(cfg.task, cfg.bc.steps, results, wall_s, command)  # frames: steps
     targets = [out] + (
         [Path(hydra.utils.to_absolute_path(cfg.report_dir))] if cfg.report_dir else []
     )
     for folder in targets:
-        folder.mkdir(parents=True, exist_ok=True)
-        atomic_write(
-            folder / "results.json",
-            lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2) + "\n"),
+        write_report_files(
+            folder, data, table, curves(cfg, stages), CURVE_PANELS, xlabel="training steps"
         )
-        atomic_write(folder / "tables.md", lambda tmp: Path(tmp).write_text(table))
         media = copy_media(cfg, out, stages, folder)
         atomic_write(folder / "media.md", lambda tmp, text=media: Path(tmp).write_text(text))
-        plot_curves(
-            curves(cfg, stages),
-            folder / "curves.png",
-            CURVE_PANELS,
-            scale={"sr_id": 100.0, "sr_ood": 100.0},
-            xlabel="training steps",
-        )
     return table
 
 

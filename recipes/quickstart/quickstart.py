@@ -38,7 +38,7 @@ from __future__ import annotations
 import json
 import signal
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import hydra
@@ -57,11 +57,12 @@ from sbp_rl.train.stages import (
 )
 from sbp_rl.train.study import (
     MethodResult,
-    git_commit,
+    format_table,
     map_file_pattern,
     map_stages,
-    mean_ci,
+    results_json,
     scene_ids,
+    write_report_files,
 )
 
 register_schemas()  # the config's types: defaults: [quickstart_schema] in config.yaml
@@ -332,47 +333,6 @@ def collect_results(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict
     return {n: results[n] for n in order}
 
 
-def results_json(
-    cfg: DictConfig, results: Mapping[str, MethodResult], wall_s: float, command: str
-) -> dict:
-    """The study's ``results.json``: task, frames, commit, command, wall time and per-method lists."""
-    return {
-        "task": cfg.task,
-        "frames": int(cfg.ppo.stage1_frames + cfg.ppo.stage2_frames),
-        "commit": git_commit(),
-        "command": command,
-        "wall_s": round(float(wall_s), 1),
-        "methods": {name: vars(r) for name, r in results.items()},
-    }
-
-
-def format_table(results: Mapping[str, MethodResult], sr_metric: str) -> str:
-    """Markdown: SR (percent) and ER per method and split, mean ± 95 % CI half-width over seeds,
-    and the paper's Table II SR beside (its own tasks and budget)."""
-
-    def cell(values: Sequence[float], scale: float, digits: int) -> str:
-        m, h = mean_ci(values)
-        return f"{m * scale:.{digits}f}" + (f" ± {h * scale:.{digits}f}" if len(values) > 1 else "")
-
-    lines = [
-        "| Method | seeds | SR ID (%) | SR OOD (%) | ER ID | ER OOD | paper SR ID / OOD |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for name, r in results.items():
-        paper = PAPER_TABLE_II.get(name)
-        ref = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "-"
-        lines.append(
-            f"| {name} | {len(r.seeds)} | {cell(r.sr_id, 100, 1)} | {cell(r.sr_ood, 100, 1)} | "
-            f"{cell(r.er_id, 1, 2)} | {cell(r.er_ood, 1, 2)} | {ref} |"
-        )
-    lines.append("")
-    lines.append(
-        f"SR: `{sr_metric}` (success on an episode's last step), ER: episode return of the normalised "
-        "dense reward; mean ± half-width of the 95 % confidence interval over seeds (Student's t)."
-    )
-    return "\n".join(lines) + "\n"
-
-
 def curves(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, dict[str, list]]:
     """Per method and metric (``sr_id`` ...), one ``(frames, value)`` curve per seed. Map-RL's
     curves continue its stage-1 run's (stage-2 frames are counted after the stage-1 ones)."""
@@ -414,28 +374,15 @@ def write_report(
 ) -> str:
     """``results.json``, ``tables.md`` and ``curves.png`` in ``out`` (and ``report_dir``); returns
     the table."""
-    from sbp_rl._io import atomic_write
-    from sbp_rl.curves import plot_curves
-
     results = collect_results(cfg, out, stages)
-    table = format_table(results, cfg.eval.sr_metric)
-    data = results_json(cfg, results, wall_s, command)
+    table = format_table(results, cfg.eval.sr_metric, PAPER_TABLE_II)
+    frames = cfg.ppo.stage1_frames + cfg.ppo.stage2_frames
+    data = results_json(cfg.task, frames, results, wall_s, command)
     targets = [out] + (
         [Path(hydra.utils.to_absolute_path(cfg.report_dir))] if cfg.report_dir else []
     )
     for folder in targets:
-        folder.mkdir(parents=True, exist_ok=True)
-        atomic_write(
-            folder / "results.json",
-            lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2) + "\n"),
-        )
-        atomic_write(folder / "tables.md", lambda tmp: Path(tmp).write_text(table))
-        plot_curves(
-            curves(cfg, out, stages),
-            folder / "curves.png",
-            CURVE_PANELS,
-            scale={"sr_id": 100.0, "sr_ood": 100.0},
-        )
+        write_report_files(folder, data, table, curves(cfg, out, stages), CURVE_PANELS)
     return table
 
 

@@ -228,7 +228,7 @@ def _run_owned(
                     ):  # a half-written log line: showing progress never ends a stage
                         pass
     except BaseException:
-        _end_group(proc)
+        _end_groups([proc])
         raise
     finally:
         _LIVE.discard(proc)
@@ -295,18 +295,23 @@ class StageProgress:
             self.bar.close()
 
 
-def _end_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
-    """SIGTERM to ``proc``'s process group, then SIGKILL after ``grace`` seconds."""
+def _end_groups(procs: Sequence[subprocess.Popen], grace: float = 20.0) -> None:
+    """SIGTERM to every process group of ``procs`` at once, then SIGKILL to those still alive
+    after ``grace`` seconds."""
     for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout=wait)
-            return
-        except subprocess.TimeoutExpired:
-            continue
+        if sig == signal.SIGKILL:  # the groups whose leader outlived the SIGTERM
+            procs = [p for p in procs if p.poll() is None]
+        for proc in procs:
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + wait
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
 
 
 def run_stage(stage: Stage, key: str, log: Path, cwd: Path | None = None) -> float:
@@ -432,27 +437,13 @@ def run_all(
     return timings
 
 
-def _stop_all(grace: float = 20.0) -> None:
-    """Start no new stage, SIGTERM every running stage's process group at once, then SIGKILL
-    those still alive after ``grace`` seconds (the worker threads then see their stage fail)."""
+def _stop_all() -> None:
+    """Start no new stage, then end every running stage's process group (the worker threads
+    then see their stage fail)."""
     with _LIVE_LOCK:
         _STOPPING.set()
         procs = list(_LIVE)
-    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
-        for proc in procs:
-            try:
-                os.killpg(proc.pid, sig)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + wait
-        for proc in procs:
-            try:
-                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        procs = [p for p in procs if p.poll() is None]
-        if not procs:
-            return
+    _end_groups(procs)
 
 
 def finished_timings(stages: Sequence[Stage]) -> dict[str, float]:

@@ -1,5 +1,6 @@
 """What the studies share: the offline maps of every scene as stages, the per-seed results of a
-method, the mean and 95 % confidence interval of a cell, and the commit a study ran at.
+method, the mean and 95 % confidence interval of a cell, the commit a study ran at, and the
+report's files (``results.json``, ``tables.md``, ``curves.png``).
 
     >>> m, h = mean_ci([0.8, 0.9, 1.0])
     >>> round(m, 3), round(h, 3)
@@ -8,6 +9,7 @@ method, the mean and 95 % confidence interval of a cell, and the commit a study 
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 from collections.abc import Mapping, Sequence
@@ -22,11 +24,14 @@ from sbp_rl.train.stages import Stage, StageError, override, plain, recipe
 __all__ = [
     "MethodResult",
     "T_95",
+    "format_table",
     "git_commit",
     "map_file_pattern",
     "map_stages",
     "mean_ci",
+    "results_json",
     "scene_ids",
+    "write_report_files",
 ]
 
 ROOT = Path(__file__).resolve().parents[2]  # the checkout (its git commit goes into results.json)
@@ -187,3 +192,77 @@ def git_commit() -> str:
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def results_json(
+    task: str, frames: int, results: Mapping[str, MethodResult], wall_s: float, command: str
+) -> dict:
+    """A study's ``results.json``: task, frames (or training steps), commit, command, wall time
+    and per-method lists (:class:`MethodResult`)."""
+    return {
+        "task": task,
+        "frames": int(frames),
+        "commit": git_commit(),
+        "command": command,
+        "wall_s": round(float(wall_s), 1),
+        "methods": {name: vars(r) for name, r in results.items()},
+    }
+
+
+def format_table(
+    results: Mapping[str, MethodResult],
+    sr_metric: str,
+    paper: Mapping[str, tuple[float, float]],
+    paper_note: str = "",
+) -> str:
+    """Markdown: SR (percent) and ER per method and split, mean ± 95 % CI half-width over seeds,
+    and the paper's SR (ID, OOD) beside from ``paper``; ``paper_note`` ends the footnote.
+
+    Examples:
+        >>> r = MethodResult([0, 1], [0.8, 1.0], [0.6, 0.8], [5.0, 6.0], [4.0, 5.0])
+        >>> print(format_table({"Map-BC": r}, "success_at_end", {"Map-BC": (0.33, 0.31)}).splitlines()[2])
+        | Map-BC | 2 | 90.0 ± 127.1 | 70.0 ± 127.1 | 5.50 ± 6.35 | 4.50 ± 6.35 | 0.33 / 0.31 |
+    """
+
+    def cell(values: Sequence[float], scale: float, digits: int) -> str:
+        m, h = mean_ci(values)
+        return f"{m * scale:.{digits}f}" + (f" ± {h * scale:.{digits}f}" if len(values) > 1 else "")
+
+    lines = [
+        "| Method | seeds | SR ID (%) | SR OOD (%) | ER ID | ER OOD | paper SR ID / OOD |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        ref = f"{paper[name][0]:.2f} / {paper[name][1]:.2f}" if name in paper else "-"
+        lines.append(
+            f"| {name} | {len(r.seeds)} | {cell(r.sr_id, 100, 1)} | {cell(r.sr_ood, 100, 1)} | "
+            f"{cell(r.er_id, 1, 2)} | {cell(r.er_ood, 1, 2)} | {ref} |"
+        )
+    lines.append("")
+    lines.append(
+        f"SR: `{sr_metric}` (success on an episode's last step), ER: episode return of the normalised "
+        "dense reward; mean ± half-width of the 95 % confidence interval over seeds (Student's t)."
+        + (f" {paper_note}" if paper_note else "")
+    )
+    return "\n".join(lines) + "\n"
+
+
+def write_report_files(
+    folder: Path,
+    data: Mapping,
+    table: str,
+    curves: Mapping[str, Mapping[str, Sequence]],
+    panels: Mapping[str, str],
+    xlabel: str = "frames",
+) -> None:
+    """``results.json`` (``data``), ``tables.md`` (``table``) and ``curves.png`` (SR panels in
+    percent) in ``folder``, each written atomically."""
+    from sbp_rl._io import atomic_write
+    from sbp_rl.curves import plot_curves
+
+    folder.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(data, indent=2) + "\n"
+    atomic_write(folder / "results.json", lambda tmp: Path(tmp).write_text(text))
+    atomic_write(folder / "tables.md", lambda tmp: Path(tmp).write_text(table))
+    scale = {k: 100.0 for k in panels if k.startswith("sr_")}
+    plot_curves(curves, folder / "curves.png", panels, xlabel=xlabel, scale=scale)
