@@ -33,10 +33,11 @@ def test_task_scene_ids():
     assert task_scene_ids("SequentialPickPlace-v1", "train") == tuple(range(100))
     assert task_scene_ids("OutOfViewPick-v1", "pretrain") == tuple(range(2, 18))
     assert task_scene_ids("PickCube-v1", "anything") is None
+    assert task_scene_ids("TabletopReach-v1", "test") == tuple(range(20))
     with pytest.raises(
-        ValueError, match=r"has no scene split 'test'; its splits: \['ood', 'train'"
+        ValueError, match=r"has no scene split 'bogus'; its splits: \['ood', 'test', 'train', 'val'"
     ):
-        task_scene_ids("SequentialPickPlace-v1", "test")
+        task_scene_ids("SequentialPickPlace-v1", "bogus")
 
 
 def test_task_experts():

@@ -13,9 +13,13 @@ import sbp_rl.envs.tasks  # noqa: F401  (registers the tasks)
 from sbp_rl.envs.tasks import OutOfViewPickEnv, SequentialPickPlaceEnv
 from sbp_rl.envs.tasks.scene_splits import (
     FURNITURE,
+    GOAL_JITTER,
+    HELD_OUT_GOALS,
+    NOVEL_GOAL_DISTANCE,
     NUM_START_POSES,
     ROOM_SPLITS,
     TABLETOP_NUM_SCENES,
+    nearest_training_goal,
     room_layout,
     room_split_ids,
     tabletop_scene_set,
@@ -65,6 +69,32 @@ def test_tabletop_split_sizes_and_disjoint():
     assert d_train.min() > 0.05
 
 
+def test_tabletop_val_and_test_goals_are_novel():
+    train = tabletop_scene_set("train")
+    for split in ("val", "test"):
+        held_out = tabletop_scene_set(split)
+        assert len(held_out) == TABLETOP_NUM_SCENES[split] == 20
+        assert (np.abs(held_out.basket[:, 1]) <= 0.07).all()
+        # brute force over every pair, the same object only: at least the success radius apart
+        for target in (0, 1):
+            d = np.linalg.norm(
+                held_out.targets[:, None, target, :2] - train.targets[None, :, target, :2], axis=-1
+            )
+            assert d.min() >= NOVEL_GOAL_DISTANCE
+            np.testing.assert_allclose(nearest_training_goal(split)[:, target], d.min(1))
+        # each target lies at one of its held-out places, and both places are used
+        for target in (0, 1):
+            places = np.asarray(HELD_OUT_GOALS[split][target])
+            d = np.linalg.norm(held_out.targets[:, None, target, :2] - places[None], axis=-1)
+            assert (d.min(1) <= GOAL_JITTER + 1e-9).all()
+            assert set(d.argmin(1)) == {0, 1}
+    # validation and test draw each object at different places
+    for target in (0, 1):
+        assert not set(HELD_OUT_GOALS["val"][target]) & set(HELD_OUT_GOALS["test"][target])
+    # the OOD split's goals are drawn like the training ones: many lie within the success radius
+    assert (nearest_training_goal("ood") < NOVEL_GOAL_DISTANCE).mean() > 0.3
+
+
 def test_tabletop_split_is_seeded():
     from sbp_rl.envs.tasks.scene_splits import _tabletop_scene_set
 
@@ -74,7 +104,7 @@ def test_tabletop_split_is_seeded():
     np.testing.assert_array_equal(first.targets, again.targets)
     assert not first.basket.flags.writeable
     with pytest.raises(ValueError, match="split must be one of"):
-        tabletop_scene_set("test")
+        tabletop_scene_set("bogus")
 
 
 def test_room_layouts_train_ood_differ():
@@ -147,7 +177,7 @@ def test_spp_scene_id_selects_the_arrangement(spp):
     with pytest.raises(ValueError, match="scene_id must be None or in"):
         gym.make(SPP, sim_backend="cpu", split="ood", scene_id=20)
     with pytest.raises(ValueError, match="split must be one of"):
-        gym.make(SPP, sim_backend="cpu", split="val")
+        gym.make(SPP, sim_backend="cpu", split="bogus")
 
 
 @pytest.mark.maniskill

@@ -3,10 +3,17 @@
 Every configuration is generated from a fixed seed, so a ``(split, scene_id)`` pair names the same
 scene on every machine; the offline map prior of that scene is keyed by the same pair.
 
-Tabletop (``SequentialPickPlace-v1``): 100 training and 20 novel (OOD) arrangements of a basket,
-two targets and three clutter boxes. The splits are disjoint by construction: the basket of a
-training scene stands beside the workspace (``|y|`` in ``[0.15, 0.25]``), the basket of an OOD scene
-in its middle (``|y| <= 0.07``), so no OOD scene can equal a training scene.
+Tabletop (``SequentialPickPlace-v1``): arrangements of a basket, two targets (the cube and the
+cylinder) and three clutter boxes, in four splits:
+
+- ``train`` (100): the basket beside the workspace (``|y|`` in ``[0.15, 0.25]``), the targets
+  anywhere in the workspace except near the held-out goal places (``HELD_OUT_GOALS``);
+- ``val`` and ``test`` (20 each): the basket in the workspace's middle (``|y| <= 0.07``) and each
+  target within ``GOAL_JITTER`` of one of its held-out places, so that every validation and test
+  goal lies at least ``NOVEL_GOAL_DISTANCE`` (the reach task's success radius) from every training
+  goal of the same object, by construction (:func:`nearest_training_goal` measures it);
+- ``ood`` (20): novel arrangements (the basket in the middle) whose goals are drawn like the
+  training ones: a scene never seen, at goals close to seen ones.
 
 Room (``OutOfViewPick-v1``): layouts of one furniture kit (dining table, side table, kitchen counter,
 bookshelf) in a 6 m x 6 m room. Layout 0 is the training layout, layout 1 the novel (OOD) one and
@@ -30,18 +37,22 @@ __all__ = [
     "ROOM_SPLITS",
     "TABLETOP_NUM_SCENES",
     "TABLETOP_TASKS",
+    "GOAL_JITTER",
+    "HELD_OUT_GOALS",
+    "NOVEL_GOAL_DISTANCE",
     "FurnitureSpec",
     "RoomLayout",
     "TabletopSceneSet",
     "room_layout",
     "room_split_ids",
+    "nearest_training_goal",
     "tabletop_scene_set",
 ]
 
 # --------------------------------------------------------------------------------------------- #
 # Tabletop
 # --------------------------------------------------------------------------------------------- #
-TABLETOP_NUM_SCENES = {"train": 100, "ood": 20}
+TABLETOP_NUM_SCENES = {"train": 100, "ood": 20, "val": 20, "test": 20}
 """Number of arrangements per split of ``SequentialPickPlace-v1``."""
 
 TABLETOP_TASKS = ("SequentialPickPlace-v1", "TabletopReach-v1")
@@ -56,9 +67,31 @@ BASKET_INNER_HALF = 0.08
 TARGET_RADIUS = 0.03
 """Footprint radius that bounds each target object (m)."""
 
-_TABLETOP_SEEDS = {"train": 1_000, "ood": 2_000}
-# Basket centre regions: x range, |y| range. Disjoint in |y|, hence disjoint splits.
-_BASKET_REGION = {"train": ((-0.15, 0.05), (0.15, 0.25)), "ood": ((-0.05, 0.05), (0.0, 0.07))}
+NOVEL_GOAL_DISTANCE = 0.05
+"""Least distance (m) of a validation or test goal from every training goal of the same object."""
+
+GOAL_JITTER = 0.03
+"""Radius (m) of the disc around its held-out place in which a validation or test target lies."""
+
+_PLACES = {"A": (-0.13, 0.24), "B": (0.03, 0.24), "C": (-0.13, -0.24), "D": (0.03, -0.24)}
+HELD_OUT_GOALS: dict[str, tuple[tuple[tuple[float, float], ...], ...]] = {
+    "val": ((_PLACES["A"], _PLACES["D"]), (_PLACES["B"], _PLACES["C"])),
+    "test": ((_PLACES["B"], _PLACES["C"]), (_PLACES["A"], _PLACES["D"])),
+}
+"""Split -> per target (the cube, the cylinder) the ``(x, y)`` places its goals are drawn around.
+Each place is one object's validation place and the other's test place, so training targets keep
+clear of all four: at least ``GOAL_JITTER + NOVEL_GOAL_DISTANCE`` (plus 5 mm) from each."""
+
+_TRAIN_GOAL_CLEARANCE = GOAL_JITTER + NOVEL_GOAL_DISTANCE + 0.005
+_TABLETOP_SEEDS = {"train": 1_000, "ood": 2_000, "val": 3_000, "test": 4_000}
+# Basket centre regions: x range, |y| range. Disjoint in |y|: no held-out scene equals a training one.
+_MIDDLE = ((-0.05, 0.05), (0.0, 0.07))
+_BASKET_REGION = {
+    "train": ((-0.15, 0.05), (0.15, 0.25)),
+    "ood": _MIDDLE,
+    "val": _MIDDLE,
+    "test": _MIDDLE,
+}
 _TARGET_REGION = ((-0.2, 0.1), (-0.28, 0.28))
 _CLUTTER_REGION = ((-0.3, 0.18), (-0.34, 0.34))
 _BASKET_RADIUS = BASKET_INNER_HALF * math.sqrt(2) + 0.02
@@ -94,6 +127,21 @@ def _uniform(rng: np.random.Generator, box) -> np.ndarray:
     return np.array([rng.uniform(lo, hi) for lo, hi in box])
 
 
+def _target_xy(rng: np.random.Generator, split: str, target: int) -> np.ndarray | None:
+    """A draw of target ``target``'s ``(x, y)`` in ``split`` (None: rejected, draw again)."""
+    if split in HELD_OUT_GOALS:
+        places = HELD_OUT_GOALS[split][target]
+        centre = np.asarray(places[rng.integers(len(places))])
+        radius, angle = GOAL_JITTER * math.sqrt(rng.uniform()), rng.uniform(-math.pi, math.pi)
+        return centre + radius * np.array([math.cos(angle), math.sin(angle)])
+    xy = _uniform(rng, _TARGET_REGION)
+    if split == "train" and any(
+        np.linalg.norm(xy - np.asarray(p)) < _TRAIN_GOAL_CLEARANCE for p in _PLACES.values()
+    ):
+        return None
+    return xy
+
+
 def _sample_tabletop_scene(rng: np.random.Generator, split: str):
     (bx_lo, bx_hi), (by_lo, by_hi) = _BASKET_REGION[split]
     while True:
@@ -101,7 +149,9 @@ def _sample_tabletop_scene(rng: np.random.Generator, split: str):
         basket = np.array([rng.uniform(bx_lo, bx_hi), by, rng.uniform(-math.pi / 4, math.pi / 4)])
         targets = []
         for _ in range(200):
-            xy = _uniform(rng, _TARGET_REGION)
+            xy = _target_xy(rng, split, len(targets))
+            if xy is None:
+                continue
             if np.linalg.norm(xy - basket[:2]) < _BASKET_RADIUS + TARGET_RADIUS + 0.06:
                 continue
             if any(np.linalg.norm(xy - t[:2]) < 0.12 for t in targets):
@@ -156,7 +206,7 @@ def tabletop_scene_set(split: str) -> TabletopSceneSet:
     """The arrangements of a ``SequentialPickPlace-v1`` split (generated once, then cached, read-only).
 
     Args:
-        split (str): ``"train"`` (100 scenes) or ``"ood"`` (20 scenes).
+        split (str): ``"train"`` (100 scenes), ``"val"``, ``"test"`` or ``"ood"`` (20 scenes each).
 
     Examples:
         >>> s = tabletop_scene_set("ood")
@@ -167,6 +217,23 @@ def tabletop_scene_set(split: str) -> TabletopSceneSet:
     """
     _check_split(split, TABLETOP_NUM_SCENES)
     return _tabletop_scene_set(split)
+
+
+def nearest_training_goal(split: str) -> np.ndarray:
+    """Per scene of ``split`` and target, the distance (m) to the nearest training goal of the same
+    target: ``[N, 2]`` (for the cube and the cylinder). At least ``NOVEL_GOAL_DISTANCE`` for the
+    ``val`` and ``test`` splits.
+
+    Examples:
+        >>> bool((nearest_training_goal("test") >= NOVEL_GOAL_DISTANCE).all())
+        True
+    """
+    train = tabletop_scene_set("train").targets[:, :, :2]
+    goals = tabletop_scene_set(split).targets[:, :, :2]
+    dist = np.linalg.norm(goals[:, None] - train[None], axis=-1)  # [N, 100, 2]
+    if split == "train":  # a scene's own goals do not count
+        dist[np.arange(len(goals)), np.arange(len(goals))] = np.inf
+    return dist.min(axis=1)
 
 
 # --------------------------------------------------------------------------------------------- #
