@@ -321,7 +321,7 @@ def main(cfg: DictConfig) -> None:
     uses_maps = "map_bc" in cfg.methods
     prepare = [
         demo_stage(cfg, out, python),
-        *(map_stages(cfg, out, python, ood_pictures=True) if uses_maps else []),
+        *(map_stages(cfg, out, python, all_pictures=True) if uses_maps else []),
     ]
     stages = bc_stages(cfg, out, python)
     summary_path = out / "bc_study.json"

@@ -36,6 +36,8 @@ demos:                         # recipes/collect_demos on the training scenes
   num_episodes: 200            # expert episodes (scenes cycled: 2 per training scene)
 
 maps:                          # recipes/build_maps, once per split (the main job's maps: recipes/quickstart)
+  encoder: oracle              # the maps' patch encoder: oracle (the simulator's segmentation names, the
+                               # committed study's maps: docs/results/bc) or efficientnet_lite0
   pretrain_ids: [0, 1, 2]      # training scenes fitted jointly with the shared decoder
   num_views: 12                # camera poses per scene
   held_out_views: 2            # of those, views kept out of the fit to score the maps

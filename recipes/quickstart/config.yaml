@@ -1,8 +1,10 @@
-# The main job: offline maps of every TabletopReach-v1 scene (oracle encoder), then PPO without the
-# map (No map) and with it (Map-RL, offline maps) from the same stage-1 run, evaluated on the 100
-# training scenes (ID) and the 20 novel ones (OOD), and the table. A small version of the RL study
-# (rl_study.yaml, which adds seeds and methods; docs/results/rl).
-#   python recipes/quickstart/quickstart.py                 # about 11 minutes on 2 CPU cores
+# The main job: offline maps of every TabletopReach-v1 scene from the pretrained backbone
+# (EfficientNet-Lite0, RGB only), then PPO without the map (No map) and with it (Map-RL, offline
+# maps) from the same stage-1 run, and the same Map-RL over the simulator's segmentation (Oracle
+# map: the upper bound). Every run is evaluated on the validation scenes while it trains, and once,
+# at the end, on the test scenes, whose goals no training scene holds (the table). A small version
+# of the RL study (rl_study.yaml, which adds seeds and methods; docs/results/rl).
+#   python recipes/quickstart/quickstart.py                 # about 15 minutes on 2 CPU cores
 #   python recipes/quickstart/quickstart.py                 # again: finished stages are skipped
 #   python recipes/quickstart/quickstart.py ppo.stage2_frames=90000 hydra.run.dir=outputs/qs_long
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.
@@ -13,17 +15,31 @@ defaults:
 
 seed: 0                        # seed of the maps
 seeds: [0]                     # PPO seeds (env and model): every method runs once per seed
-methods: [no_map, map_offline] # of: privileged (the task's full state, first seed only), no_map,
-                               # map_offline, map_online (that policy with online mapping), displaced
-                               # (both, with the objects moved away from their mapped place), image_rl
+methods: [no_map, map_offline, oracle_map]  # of: privileged (the task's full state, first seed
+                               # only), no_map, map_offline, map_online (that policy with online
+                               # mapping), displaced (both, with the objects moved away from their
+                               # mapped place), paper_token (Map-RL with the paper's token: no
+                               # semantic heads), oracle_map (Map-RL over the oracle's maps)
 python: null                   # interpreter of the stages; null: the one running this script
-task: TabletopReach-v1         # the task (it has train / ood scene splits)
+jobs: 1                        # stages run at once, each as soon as what it reads is there (1: a PPO
+                               # run has both cores to itself)
+task: TabletopReach-v1         # the task (it has train, val and test scene splits)
 scene_id: null                 # null: every scene of each split (the policy must find the objects
-                               # from the map); N: train scene N and ood scene N only
+                               # from the map); N: scene N of each split only
+splits:                        # the tabletop scenes (sbp_rl/envs/tasks/scene_splits.py): policies train
+                               # on the train split; val and test goals lie >= 5 cm from every
+                               # training goal of their object
+  val: val                     # evaluated while training (the curves): every choice is made on it
+  test: test                   # evaluated once per final policy, at the end: the report's table
 report_dir: null               # also copy results.json, tables.md and curves.png here
 report_only: false             # write the report from the stages that have finished, run nothing
 
-maps:                          # recipes/build_maps, once per split (the OOD maps reuse the decoder)
+maps:                          # recipes/build_maps, once per split (the held-out splits' maps reuse the decoder)
+  encoder: efficientnet_lite0  # the maps' patch encoder: efficientnet_lite0 (the pretrained backbone,
+                               # RGB only; the token's semantic heads start at the objects' exemplars,
+                               # the mean backbone feature of their pixels in the training scans: the
+                               # only use of labels, at training time) or oracle (the segmentation's
+                               # names: what oracle_map uses)
   pretrain_ids: [0, 1, 2]      # training scenes fitted jointly with the shared decoder (the other
                                # training scenes are fitted afterwards, decoder frozen)
   num_views: 12                # camera poses per scene (about 35 ms of rendering each)
@@ -77,7 +93,8 @@ ppo:                           # recipes/ppo, the same for every method
     normalize: true            # LayerNorm on the pooled token
     centroids: 2               # semantic heads whose vertex centroids end the token (docs/ppo.md)
     centroid_scale: 100.0      # their initial softmax scale
-    queries: [red cube, blue cylinder]  # their start: the task's object names in the map's text space
+    queries: [red cube, blue cylinder]  # their start: the task's objects (their exemplars, or their
+                               # names' text embeddings in the oracle's maps)
     learn_queries: false       # keep them there (trained by PPO they drifted off the objects: docs/ppo.md)
     centroid_lattice: {spacing: 0.02, heights: [0.06]}  # they read the map on a 2 cm lattice 6 cm
                                # above the table (objects lie between the 10 cm vertices: docs/ppo.md)
@@ -85,18 +102,18 @@ ppo:                           # recipes/ppo, the same for every method
     centroid_first: extra/task_id  # the requested object's offset first (queries in task-id order)
   overrides: []                # more ppo overrides for every run, e.g. ['loss.entropy_coeff=0.01']
 
-image_rl:                      # Image-RL: the wrist camera every step (about 35 ms a frame on CPU)
-  seeds: [0]                   # the seeds it runs for (of seeds): rendering makes it the costliest run
-  frames: 10000                # frames of the run (the study gives it 30,000: Map-RL's wall-clock time)
+image:                         # the wrist camera's image for every PPO run, through the frozen backbone
+                               # and a two-layer MLP (E_I): stage 1 is then Image-RL, the paper's
+                               # curriculum, and No map is Image-RL continued (about 35 ms a frame)
+  use: false                   # false: proprioception and task id only (the main job: fast)
   camera_size: 64              # camera width = height (pixels)
-  eval_interval_frames: 10000  # evaluations during the run
 
 online:
   clear_free_space: true       # online updates clear the space in front of observed surfaces (a moved
                                # object leaves its mapped place)
 displacement: [0.05, 0.15]     # objects moved at reset by this many metres (method displaced)
 
-eval:                          # every run's evaluation, on the training scenes (ID) and the OOD ones
+eval:                          # every evaluation: on the training scenes (ID) and a held-out split
   seeds: [1000, 1001, 1002, 1003, 1004, 1005, 1006, 1007, 1008, 1009]  # env seeds
   episodes_per_seed: 5         # deterministic-policy episodes per seed and split (50 in all)
   interval_frames: 20000       # also evaluate every this many frames (the curves; about 12 s each)

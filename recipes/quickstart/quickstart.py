@@ -1,29 +1,33 @@
 """The main job and the RL study: maps, PPO with and without the map, evaluation, tables and curves.
 
-One pipeline, two configs: ``config.yaml`` is the main job (one seed, No map against Map-RL
-with offline maps, about 11 minutes on 2 CPU cores) and ``rl_study.yaml`` the whole study
-(every method, three seeds). Each stage is a recipe run in a subprocess with Hydra overrides,
-all under this run's folder:
+One pipeline, two configs: ``config.yaml`` is the main job (one seed; No map, Map-RL over the
+pretrained backbone's maps and Map-RL over the oracle's, about 15 minutes on 2 CPU cores) and
+``rl_study.yaml`` the whole study (every method, three seeds, the wrist image in every run). Each
+stage is a recipe run in a subprocess with Hydra overrides, all under this run's folder:
 
-1. ``maps_train`` / ``maps_ood``: recipes/build_maps on the training scenes (decoder
-   pre-training, then the other scenes with it frozen) and on the OOD scenes;
-2. per seed ``s`` (``seed_<s>/``), each a recipes/ppo run ending with an ID / OOD evaluation:
+1. ``maps_train`` / ``maps_val`` / ``maps_test``: recipes/build_maps with ``maps.encoder`` on the
+   training scenes (decoder pre-training, then the other scenes with it frozen), then on the
+   validation and test scenes; ``oracle/maps_*`` the same with the oracle encoder (``oracle_map``);
+2. per seed ``s`` (``seed_<s>/``), each a recipes/ppo run evaluated on the training scenes (ID)
+   and the validation scenes while it trains (its curves; every choice is made on them):
 
-   - ``stage1``: stage 1 (proprioception and task id, zero map token), ``ppo.stage1_frames``;
+   - ``stage1``: stage 1 (proprioception and task id, and with ``image.use`` the wrist image:
+     Image-RL), zero map token, ``ppo.stage1_frames``;
    - ``map_offline``: Map-RL, stage 2 from that checkpoint over the offline maps,
-     ``ppo.stage2_frames`` more;
+     ``ppo.stage2_frames`` more; ``paper_token``: the same with the paper's token (no semantic
+     heads); ``oracle_map``: the same over the oracle's maps (the upper bound);
    - ``no_map``: the same stage-1 run continued for those frames (the map-less policy at the
-     same budget);
-   - ``map_online``: the Map-RL policy evaluated with online mapping (Algorithm 1);
-   - ``displaced_offline`` / ``displaced_online``: both evaluated with the objects moved
-     away from where the offline maps show them (``displacement``);
-   - ``image_rl``: stage 1 reading the wrist camera's image every step, for
-     ``image_rl.frames`` frames;
+     same budget: with ``image.use``, Image-RL continued);
 
 3. ``privileged``: stage 1 with the object poses and the TCP-to-goal vector in the state, the
    whole budget (one seed);
-4. the report: ``results.json``, ``tables.md`` (mean and 95 % interval per cell, seeds and episodes bootstrapped) and
-   ``curves.png`` (SR and ER against frames), in the run dir and in ``report_dir``.
+4. ``seed_<s>/test/<run>``: every final policy evaluated once on the test scenes, whose goals lie
+   at least 5 cm from every training goal; ``map_online`` evaluates the Map-RL policy with online
+   mapping (Algorithm 1), ``displaced_offline`` / ``displaced_online`` both with the objects moved
+   away from where the offline maps show them (``displacement``);
+5. the report: ``results.json`` and ``tables.md`` (the test table, mean and 95 % interval per
+   cell with seeds and episodes bootstrapped, then the validation table) and ``curves.png`` (SR
+   and ER on the ID and validation scenes against frames), in the run dir and in ``report_dir``.
 
 ``methods`` picks the stages. A finished stage leaves a marker with the key of its command (and
 of the stages it depends on); a rerun skips the stages whose key still matches, resumes an
@@ -74,20 +78,29 @@ METHODS = (
     "map_offline",
     "map_online",
     "displaced",
-    "image_rl",
+    "paper_token",
+    "oracle_map",
 )
 """What ``methods`` may hold (``map_online`` and ``displaced`` need ``map_offline``)."""
-NAMES = {
-    "privileged": "Privileged state",
-    "no_map": "No map",
-    "map_offline": "Map-RL (offline)",
-    "map_online": "Map-RL (online)",
-    "displaced_offline": "Map-RL (offline), objects displaced",
-    "displaced_online": "Map-RL (online), objects displaced",
-    "image_rl": "Image-RL",
-    "random": "Random policy",
-}
-"""Row names of the report, by run (what each policy observes)."""
+ORACLE = "oracle"
+"""The patch encoder of ``oracle_map``'s maps (the simulator's segmentation names)."""
+
+
+def row_names(cfg: DictConfig) -> dict[str, str]:
+    """Row names of the report, by run (what each policy observes)."""
+    image = cfg.image.use
+    return {
+        "privileged": "Privileged state",
+        **({"stage1": "Image-RL"} if image else {}),
+        "no_map": "Image-RL, continued" if image else "No map",
+        "map_offline": "Map-RL (offline)",
+        "map_online": "Map-RL (online)",
+        "displaced_offline": "Map-RL (offline), objects displaced",
+        "displaced_online": "Map-RL (online), objects displaced",
+        "paper_token": "Map-RL, paper token (offline)",
+        "oracle_map": "Oracle map (offline)",
+        "random": "Random policy",
+    }
 
 
 def check_methods(cfg: DictConfig) -> list[str]:
@@ -101,19 +114,58 @@ def check_methods(cfg: DictConfig) -> list[str]:
             raise ValueError(
                 f"methods: {needs_map} evaluates the map_offline policy: add map_offline"
             )
+    if "oracle_map" in methods and cfg.maps.encoder == ORACLE:
+        raise ValueError(
+            "methods: oracle_map compares the oracle's maps with maps.encoder's, which is the "
+            "oracle: set maps.encoder=efficientnet_lite0 or drop oracle_map"
+        )
     if not cfg.seeds:
         raise ValueError("seeds: give at least one PPO seed")
     return methods
 
 
-def _ppo_common(cfg: DictConfig, out: Path, seed: int) -> list[str]:
-    """The overrides every PPO run of the job shares (task, observation, PPO, evaluation)."""
+def held_out(cfg: DictConfig) -> tuple[str, str]:
+    """The validation and test splits (``splits``), checked to be two different splits."""
+    val, test = cfg.splits.val, cfg.splits.test
+    if val == test or "train" in (val, test):
+        raise ValueError(
+            f"splits: val={val!r} and test={test!r} must be two held-out splits (not train, "
+            "not the same): every choice made on val would otherwise be judged on it"
+        )
+    return val, test
+
+
+def all_map_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
+    """The maps of ``maps.encoder`` (under ``out``) and, for ``oracle_map``, the oracle's (under
+    ``out/oracle``), each of the train, validation and test scenes."""
+    splits = held_out(cfg)
+    stages = map_stages(cfg, out, python, splits)
+    if "oracle_map" in cfg.methods:
+        stages += map_stages(cfg, out / ORACLE, python, splits, encoder=ORACLE, prefix="oracle/")
+    return stages
+
+
+def _ppo_common(cfg: DictConfig, out: Path, seed: int, encoder: str | None = None) -> list[str]:
+    """The overrides every PPO run of the job shares (task, observation, PPO, evaluation on the
+    validation scenes), reading the maps of ``encoder`` (default ``maps.encoder``)."""
     p, e = cfg.ppo, cfg.eval
+    encoder = encoder or cfg.maps.encoder
+    root = out if encoder == cfg.maps.encoder else out / encoder
     grid = [override(f"mapping.grid.{k}", plain(v)) for k, v in cfg.maps.grid.items()]
+    image = (
+        [
+            override("env.obs_mode", "rgb"),
+            override("env.camera_size", cfg.image.camera_size),
+            override("model.use_image", True),
+            override("model.image.type", "efficientnet_lite0"),
+        ]
+        if cfg.image.use
+        else [override("env.obs_mode", "state_dict")]
+    )
     return [
         override("seed", seed),
         override("env.env_id", cfg.task),
-        override("env.obs_mode", "state_dict"),
+        *image,
         override("env.control_mode", p.control_mode),
         override("env.split", "train"),
         *([override("+env.kwargs.scene_id", cfg.scene_id)] if cfg.scene_id is not None else []),
@@ -148,14 +200,21 @@ def _ppo_common(cfg: DictConfig, out: Path, seed: int) -> list[str]:
         override("eval.episodes_per_seed", e.episodes_per_seed),
         override("eval.interval_frames", e.interval_frames),
         override("eval.random_baseline", e.random_baseline),
-        override("eval.ood_split", "ood"),
+        override("eval.ood_split", cfg.splits.val),
         override("logger.progress_bar", False),
         override("checkpoint.resume", True),
-        override("mapping.map_dir", out / "maps"),
+        override("mapping.encoder.type", encoder),
+        override("mapping.map_dir", root / "maps"),
         override("mapping.map_file", MAP_FILE),
-        override("mapping.decoder.path", out / "build_maps_train" / "decoder.pt"),
+        override("mapping.decoder.path", root / "build_maps_train" / "decoder.pt"),
         *grid,
     ]
+
+
+def _maps_read(cfg: DictConfig, encoder: str | None = None) -> tuple[str, ...]:
+    """The map stages a PPO run over ``encoder``'s maps reads (all of its splits)."""
+    prefix = "" if encoder in (None, cfg.maps.encoder) else f"{encoder}/"
+    return tuple(f"{prefix}maps_{split}" for split in ("train", *held_out(cfg)))
 
 
 def _ppo(
@@ -164,10 +223,10 @@ def _ppo(
     run_dir: Path,
     args: Sequence[str],
     python: str,
-    after: Sequence[str] = (),
+    after: Sequence[str],
     seed_checkpoint: Path | None = None,
 ) -> Stage:
-    """A recipes/ppo stage; every one reads the maps (and the decoder), so it follows them."""
+    """A recipes/ppo stage, after the stages it reads (the maps, a run it starts from)."""
     trains = not any(a.startswith("eval.checkpoint=") for a in args)
     totals = [int(a.split("=", 1)[1]) for a in args if a.startswith("collector.total_frames=")]
     return Stage(
@@ -177,20 +236,54 @@ def _ppo(
         run_dir,
         (run_dir / "eval.json",),
         resumable=True,
-        after=("maps_ood", *after),
+        after=tuple(after),
         seed_checkpoint=seed_checkpoint,
         frames=totals[-1] if trains and totals else None,
+    )
+
+
+def _test(
+    cfg: DictConfig,
+    name: str,
+    what: str,
+    trained: Stage,
+    python: str,
+    extra: Sequence[str] = (),
+    random: bool = False,
+) -> Stage:
+    """``trained``'s final policy evaluated once on the test scenes (``<seed>/test/<name>``)."""
+    top = trained.name.split("/")[0] if "/" in trained.name else ""
+    base = trained.run_dir.parent
+    args = [
+        override("eval.checkpoint", trained.run_dir / "checkpoints"),
+        override("eval.ood_split", cfg.splits.test),
+        *extra,
+        override("eval.seeds", list(cfg.eval.seeds)),
+        override("eval.episodes_per_seed", cfg.eval.episodes_per_seed),
+        override("eval.random_baseline", random),
+        override("eval.video", False),
+        override("logger.progress_bar", False),
+    ]
+    stage_name = f"{top}/test/{name}" if top else f"test/{name}"
+    return _ppo(
+        stage_name,
+        f"{what}: evaluated on the test scenes",
+        base / "test" / name,
+        args,
+        python,
+        after=(*_maps_read(cfg, ORACLE if name == "oracle_map" else None), trained.name),
     )
 
 
 def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
     """The PPO runs and evaluations of ``methods``, per seed (see the module docstring)."""
     methods = check_methods(cfg)
+    names = row_names(cfg)
     p = cfg.ppo
     n1, n2 = p.stage1_frames, p.stage2_frames
+    maps = _maps_read(cfg)
     stages: list[Stage] = []
     if "privileged" in methods:
-        run_dir = out / "privileged"
         args = [
             *_ppo_common(cfg, out, cfg.seeds[0]),
             override("model.state_keys", [*p.state_keys, *p.privileged_keys]),
@@ -199,13 +292,15 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
             *p.overrides,
         ]
         what = f"Privileged state (object poses and TCP-to-goal vector), {n1 + n2} frames"
-        stages.append(_ppo("privileged", what, run_dir, args, python))
-    for seed in cfg.seeds:
+        run = _ppo("privileged", what, out / "privileged", args, python, maps)
+        stages += [run, _test(cfg, "privileged", names["privileged"], run, python)]
+    needs_stage1 = {"no_map", "map_offline", "paper_token", "oracle_map"} & set(methods)
+    for seed in cfg.seeds:  # each seed's runs, then their test evaluations
+        tests: list[Stage] = []
         seed_dir = out / f"seed_{seed}"
         common = _ppo_common(cfg, out, seed)
         s1 = seed_dir / "stage1"
         stage1 = f"seed_{seed}/stage1"
-        needs_stage1 = {"no_map", "map_offline"} & set(methods)
         if needs_stage1:
             args = [
                 *common,
@@ -213,29 +308,70 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                 override("collector.total_frames", n1),
                 *p.overrides,
             ]
-            what = f"stage 1 (proprioception and task id), {n1} frames"
-            stages.append(_ppo(stage1, what, s1, args, python))
-        if "map_offline" in methods:
+            seen = (
+                "proprioception, task id and the wrist image"
+                if cfg.image.use
+                else ("proprioception and task id")
+            )
+            run = _ppo(stage1, f"stage 1 ({seen}), {n1} frames", s1, args, python, maps)
+            stages.append(run)
+            if cfg.image.use:
+                tests.append(_test(cfg, "stage1", names["stage1"], run, python))
+        stage2 = {
+            "map_offline": (None, []),
+            "paper_token": (
+                None,
+                [  # the paper's token: PointNet and attention pool, no semantic heads
+                    override("model.map_token.centroids", 0),
+                    override("model.map_token.centroid_origin", None),
+                    override("model.map_token.centroid_first", None),
+                ],
+            ),
+            "oracle_map": (ORACLE, []),
+        }
+        for name, (encoder, extra) in stage2.items():
+            if name not in methods:
+                continue
             args = [
-                *common,
+                *(_ppo_common(cfg, out, seed, encoder) if encoder else common),
                 override("curriculum.stage", 2),
                 override("curriculum.init_from", s1 / "checkpoints"),
                 override("mapping.mode", "offline"),
                 override("collector.total_frames", n2),
-                override("eval.video", cfg.eval.video),
+                *([override("eval.video", cfg.eval.video)] if name == "map_offline" else []),
+                *extra,
                 *p.overrides,
             ]
-            what = f"Map-RL (offline maps), stage 2 from stage 1, {n2} frames"
-            stages.append(
-                _ppo(
-                    f"seed_{seed}/map_offline",
-                    what,
-                    seed_dir / "map_offline",
-                    args,
-                    python,
-                    after=(stage1,),
-                )
+            what = f"{names[name]}, stage 2 from stage 1, {n2} frames"
+            run = _ppo(
+                f"seed_{seed}/{name}",
+                what,
+                seed_dir / name,
+                args,
+                python,
+                after=(*_maps_read(cfg, encoder), stage1),
             )
+            stages.append(run)
+            tests.append(_test(cfg, name, names[name], run, python))
+            if name != "map_offline":
+                continue
+            evals = []
+            if "map_online" in methods:
+                evals.append(("map_online", "online", []))
+            if "displaced" in methods:
+                moved = override("+env.kwargs.displacement", list(cfg.displacement))
+                evals += [
+                    ("displaced_offline", "offline", [moved]),
+                    ("displaced_online", "online", [moved]),
+                ]
+            for eval_name, mode, moved in evals:
+                online = (
+                    [override("mapping.clear_free_space", cfg.online.clear_free_space)]
+                    if mode == "online"
+                    else []
+                )
+                extra_eval = [override("mapping.mode", mode), *online, *moved]
+                tests.append(_test(cfg, eval_name, names[eval_name], run, python, extra_eval))
         if "no_map" in methods:
             args = [
                 *common,
@@ -243,111 +379,78 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                 override("collector.total_frames", n1 + n2),
                 *p.overrides,
             ]
-            what = f"No map: stage 1 continued to {n1 + n2} frames"
-            stages.append(
-                _ppo(
-                    f"seed_{seed}/no_map",
-                    what,
-                    seed_dir / "no_map",
-                    args,
-                    python,
-                    after=(stage1,),
-                    seed_checkpoint=s1 / "checkpoints",
-                )
+            what = f"{names['no_map']}: stage 1 continued to {n1 + n2} frames"
+            run = _ppo(
+                f"seed_{seed}/no_map",
+                what,
+                seed_dir / "no_map",
+                args,
+                python,
+                after=(*maps, stage1),
+                seed_checkpoint=s1 / "checkpoints",
             )
-        checkpoint = seed_dir / "map_offline" / "checkpoints"
-        evals = []
-        if "map_online" in methods:
-            evals.append(("map_online", "online", []))
-        if "displaced" in methods:
-            moved = override("+env.kwargs.displacement", list(cfg.displacement))
-            evals += [
-                ("displaced_offline", "offline", [moved]),
-                ("displaced_online", "online", [moved]),
-            ]
-        for name, mode, extra in evals:
-            run_dir = seed_dir / name
-            online = (
-                [override("mapping.clear_free_space", cfg.online.clear_free_space)]
-                if mode == "online"
-                else []
-            )
-            args = [
-                override("eval.checkpoint", checkpoint),
-                override("mapping.mode", mode),
-                *online,
-                *extra,
-                override("eval.seeds", list(cfg.eval.seeds)),
-                override("eval.episodes_per_seed", cfg.eval.episodes_per_seed),
-                override("logger.progress_bar", False),
-            ]
-            what = f"{NAMES[name]}: the Map-RL policy evaluated"
-            stages.append(
-                _ppo(
-                    f"seed_{seed}/{name}",
-                    what,
-                    run_dir,
-                    args,
-                    python,
-                    after=(f"seed_{seed}/map_offline",),
-                )
-            )
-        if "image_rl" in methods and seed in cfg.image_rl.seeds:
-            i = cfg.image_rl
-            args = [
-                *common,
-                override("env.obs_mode", "rgb"),
-                override("env.camera_size", i.camera_size),
-                override("model.use_image", True),
-                override("curriculum.stage", 1),
-                override("collector.total_frames", i.frames),
-                override("eval.interval_frames", i.eval_interval_frames),
-                *p.overrides,
-            ]
-            what = f"Image-RL (the wrist camera every step), {i.frames} frames"
-            stages.append(_ppo(f"seed_{seed}/image_rl", what, seed_dir / "image_rl", args, python))
+            stages.append(run)
+            tests.append(_test(cfg, "no_map", names["no_map"], run, python, random=True))
+        stages += tests
     return stages
 
 
 # --------------------------------------------------------------------------------------------- #
 # The report
 # --------------------------------------------------------------------------------------------- #
-def collect_results(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, MethodResult]:
-    """Row name -> per-seed results, from the ``eval.json`` of each run that has one (the others
-    are left out); the random policy's from the No-map runs."""
+def _run_of(stage: Stage) -> tuple[str, bool]:
+    """A PPO stage's run name (``map_offline`` ...) and whether it is a test evaluation."""
+    parts = stage.name.split("/")
+    return parts[-1], "test" in parts[:-1]
+
+
+def collect_results(
+    cfg: DictConfig, out: Path, stages: Sequence[Stage], split: str = "test"
+) -> dict[str, MethodResult]:
+    """Row name -> per-seed results on ``split`` (``"test"``: the test evaluations; ``"val"``:
+    the training runs' last evaluation, on the validation scenes), from the ``eval.json`` of each
+    stage that has one (the others are left out); the random policy's from No map's."""
+    names = row_names(cfg)
     sr = cfg.eval.sr_metric
     results: dict[str, MethodResult] = {}
     for stage in stages:
-        if not stage.name.startswith(("seed_", "privileged")) or stage.name.endswith("/stage1"):
+        run, is_test = _run_of(stage)
+        if is_test != (split == "test") or run not in names:
             continue
         if not outputs_exist(stage):  # not run (yet): report_only over a partial run
             continue
-        run = stage.name.rsplit("/", 1)[-1]
         data = json.loads((stage.run_dir / "eval.json").read_text())
-        seed = cfg.seeds[0] if run == "privileged" else int(stage.name.split("/")[0][5:])
-        results.setdefault(NAMES[run], MethodResult()).add(seed, data, sr)
+        top = stage.name.split("/")[0]
+        seed = int(top[5:]) if top.startswith("seed_") else cfg.seeds[0]
+        results.setdefault(names[run], MethodResult()).add(seed, data, sr)
         if f"eval/id/random/{sr}" in data and run == "no_map":
-            results.setdefault(NAMES["random"], MethodResult()).add(seed, data, sr, "random/")
-    order = [n for n in NAMES.values() if n in results]
+            results.setdefault(names["random"], MethodResult()).add(seed, data, sr, "random/")
+    order = [n for n in names.values() if n in results]
     return {n: results[n] for n in order}
 
 
+CURVED = ("privileged", "stage1", "no_map", "map_offline", "paper_token", "oracle_map")
+"""The training runs whose evaluations draw the curves (Map-RL's after its stage 1's)."""
+
+
 def curves(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, dict[str, list]]:
-    """Per method and metric (``sr_id`` ...), one ``(frames, value)`` curve per seed. Map-RL's
-    curves continue its stage-1 run's (stage-2 frames are counted after the stage-1 ones)."""
+    """Per method and metric (``sr_id`` ...), one ``(frames, value)`` curve per seed, on the
+    training and validation scenes. Stage-2 curves continue their stage-1 run's (stage-2 frames
+    are counted after the stage-1 ones)."""
     from sbp_rl.curves import read_scalar
 
+    names = row_names(cfg)
     sr = cfg.eval.sr_metric
     metrics = {
         "sr_id": f"eval/id/{sr}",
-        "sr_ood": f"eval/ood/{sr}",
-        "er_id": "eval/id/reward",
-        "er_ood": "eval/ood/reward",
+        "sr_val": f"eval/ood/{sr}",
+        "er_id": "eval/id/reward_per_step",
+        "er_val": "eval/ood/reward_per_step",
     }
     out_curves: dict[str, dict[str, list]] = {}
     for stage in stages:
-        run = stage.name.rsplit("/", 1)[-1]
-        if run not in ("privileged", "no_map", "map_offline", "image_rl"):
+        run, is_test = _run_of(stage)
+        if is_test or run not in CURVED or run not in names:
             continue
         if not outputs_exist(stage):  # not finished: its curve would end early
             continue
@@ -355,28 +458,55 @@ def curves(cfg: DictConfig, out: Path, stages: Sequence[Stage]) -> dict[str, dic
         n1 = int(cfg.ppo.stage1_frames)
         for key, metric in metrics.items():
             points = read_scalar(stage.run_dir, metric)
-            if run == "map_offline":  # stage 2 counts its frames from 0: after stage 1's
+            if run in ("map_offline", "paper_token", "oracle_map"):  # stage 2 counts from 0
                 head = [(f, v) for f, v in read_scalar(stage1, metric) if f <= n1]
                 points = head + [(f + n1, v) for f, v in points]
             elif run == "no_map":  # stage 1's run continued; where its logs went, both folders
                 points = sorted(dict(read_scalar(stage1, metric) + points).items())
-            out_curves.setdefault(NAMES[run], {}).setdefault(key, []).append(points)
+            out_curves.setdefault(names[run], {}).setdefault(key, []).append(points)
     return out_curves
 
 
-CURVE_PANELS = {"sr_id": "SR (%) ID", "sr_ood": "SR (%) OOD", "er_id": "ER ID", "er_ood": "ER OOD"}
-"""The report's curves: SR and ER on the ID and OOD scenes."""
+CURVE_PANELS = {"sr_id": "SR (%) ID", "sr_val": "SR (%) val", "er_id": "ER ID", "er_val": "ER val"}
+"""The report's curves: SR and ER on the training (ID) and validation scenes."""
+
+
+def goal_novelty(cfg: DictConfig) -> str:
+    """One line: each held-out split's distance to the nearest training goal of the same object."""
+    from sbp_rl.envs.tasks.scene_splits import nearest_training_goal
+
+    if cfg.task not in ("TabletopReach-v1", "SequentialPickPlace-v1"):
+        return ""
+    parts = []
+    for split in held_out(cfg):
+        d = nearest_training_goal(split) * 100
+        parts.append(f"{split} {d.min():.1f} cm at least, {d.mean():.1f} cm on average")
+    return (
+        "Distance of each goal to the nearest training goal of the same object: "
+        + "; ".join(parts)
+        + ".\n"
+    )
 
 
 def write_report(
     cfg: DictConfig, out: Path, stages: Sequence[Stage], wall_s: float, command: str
 ) -> str:
     """``results.json``, ``tables.md`` and ``curves.png`` in ``out`` (and ``report_dir``); returns
-    the table."""
-    results = collect_results(cfg, out, stages)
-    table = format_table(results, cfg.eval.sr_metric, paper.TABLE_II)
+    the tables (test, then validation)."""
+    test = collect_results(cfg, out, stages, "test")
+    val = collect_results(cfg, out, stages, "val")
+    table = (
+        f"## Test: each final policy evaluated once on the {cfg.splits.test} scenes\n\n"
+        + format_table(test, cfg.eval.sr_metric, paper.TABLE_II, held_out=cfg.splits.test)
+        + "\n"
+        + goal_novelty(cfg)
+        + "\n## Validation: the training runs' last evaluation (every choice is made on it)\n\n"
+        + format_table(val, cfg.eval.sr_metric, held_out=cfg.splits.val)
+    )
     frames = cfg.ppo.stage1_frames + cfg.ppo.stage2_frames
-    data = results_json(cfg.task, frames, results, wall_s, command)
+    data = results_json(cfg.task, frames, test, wall_s, command)
+    data["validation"] = results_json(cfg.task, frames, val, wall_s, command)["methods"]
+    data["splits"] = {"ood": cfg.splits.test, "validation": cfg.splits.val}
     targets = [out] + (
         [Path(hydra.utils.to_absolute_path(cfg.report_dir))] if cfg.report_dir else []
     )
@@ -397,6 +527,8 @@ def main(cfg: DictConfig) -> None:
     python = cfg.python or sys.executable
     base = Path(get_original_cwd())
     check_methods(cfg)
+    if cfg.jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {cfg.jobs}")
     lock_run_dir(out)  # one job per run dir (each stage locks its own folder too)
     # SIGTERM (a scheduler's stop, kill): exit through the stages' cleanup, which ends the running one
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
@@ -405,16 +537,17 @@ def main(cfg: DictConfig) -> None:
     def say(line: str) -> None:
         print(line, flush=True)
 
-    maps = map_stages(cfg, out, python)
+    maps = all_map_stages(cfg, out, python)
     stages = ppo_stages(cfg, out, python)
     if cfg.report_only:  # the report of the stages that have finished, nothing run
         timings = finished_timings([*maps, *stages])
     else:
-        timings = run_all(maps, out, base, keys, say)
-        map_file_pattern(out / "maps", scene_ids(cfg))
-        timings |= run_all(stages, out, base, keys, say)
+        timings = run_all(maps, out, base, keys, say, jobs=cfg.jobs)
+        for root in (out, out / ORACLE) if "oracle_map" in cfg.methods else (out,):
+            map_file_pattern(root / "maps", scene_ids(cfg, held_out(cfg)))
+        timings |= run_all(stages, out, base, keys, say, jobs=cfg.jobs)
 
-    wall = sum(timings.values())
+    wall = sum(timings.values())  # stage time (with jobs > 1, more than the wall-clock time)
     hydra_cfg = HydraConfig.get()
     command = " ".join(
         ["python recipes/quickstart/quickstart.py"]

@@ -677,6 +677,7 @@ class JobDecoderSchema:
 
 @dataclass
 class JobMapsSchema:
+    encoder: str = MISSING
     pretrain_ids: list[int] = MISSING
     num_views: int = MISSING
     held_out_views: int = MISSING
@@ -721,11 +722,15 @@ class JobPPOSchema:
 
 
 @dataclass
-class JobImageRLSchema:
-    seeds: list[int] = MISSING
-    frames: int = MISSING
+class JobImageSchema:
+    use: bool = MISSING
     camera_size: int = MISSING
-    eval_interval_frames: int = MISSING
+
+
+@dataclass
+class JobSplitsSchema:
+    val: str = MISSING
+    test: str = MISSING
 
 
 @dataclass
@@ -751,13 +756,15 @@ class QuickstartSchema:
     seeds: list[int] = MISSING
     methods: list[str] = MISSING
     python: str | None = MISSING
+    jobs: int = MISSING
     task: str = MISSING
     scene_id: int | None = MISSING
     report_dir: str | None = MISSING
     report_only: bool = MISSING
+    splits: JobSplitsSchema = _group(JobSplitsSchema)
     maps: JobMapsSchema = _group(JobMapsSchema)
     ppo: JobPPOSchema = _group(JobPPOSchema)
-    image_rl: JobImageRLSchema = _group(JobImageRLSchema)
+    image: JobImageSchema = _group(JobImageSchema)
     online: JobOnlineSchema = _group(JobOnlineSchema)
     displacement: list[float] = MISSING
     eval: JobEvalSchema = _group(JobEvalSchema)

@@ -37,27 +37,40 @@ __all__ = [
 ROOT = Path(__file__).resolve().parents[2]  # the checkout (its git commit goes into results.json)
 
 
-def scene_ids(cfg: DictConfig) -> dict[str, list[int]]:
-    """Split -> the scenes the policy meets: ``scene_id`` of each split, or (``scene_id: null``)
-    every scene of the task's train and ood splits."""
+def scene_ids(cfg: DictConfig, held_out: Sequence[str] = ("ood",)) -> dict[str, list[int]]:
+    """Split -> the scenes the policy meets: ``scene_id`` of each split (``train`` and every
+    ``held_out`` split), or (``scene_id: null``) every scene of those splits of the task."""
+    names = ("train", *held_out)
     if cfg.scene_id is not None:
-        return {"train": [int(cfg.scene_id)], "ood": [int(cfg.scene_id)]}
+        return {split: [int(cfg.scene_id)] for split in names}
     from sbp_rl.envs.registry import task_splits
 
     splits = task_splits(cfg.task)
-    if splits is None or not {"train", "ood"} <= set(splits):
+    if splits is None or not set(names) <= set(splits):
         raise ValueError(
-            f"scene_id=null (every scene) needs a task with train and ood scenes, not {cfg.task}"
+            f"scene_id=null (every scene) needs a task with {' and '.join(names)} scenes, not "
+            f"{cfg.task}"
         )
-    return {split: list(splits[split]) for split in ("train", "ood")}
+    return {split: list(splits[split]) for split in names}
 
 
-def map_stages(cfg: DictConfig, out: Path, python: str, ood_pictures: bool = False) -> list[Stage]:
-    """build_maps on the training scenes (with the decoder), then on the OOD scenes (decoder
-    frozen); with ``ood_pictures`` the OOD stage draws every OOD scene's pictures (PCA colours and
-    each query's heat map), not only its first scene's."""
+def map_stages(
+    cfg: DictConfig,
+    out: Path,
+    python: str,
+    held_out: Sequence[str] = ("ood",),
+    *,
+    encoder: str | None = None,
+    prefix: str = "",
+    all_pictures: bool = False,
+) -> list[Stage]:
+    """build_maps on the training scenes (with the decoder), then on each ``held_out`` split's
+    scenes (decoder frozen), all with the patch encoder ``encoder`` (default ``maps.encoder``),
+    under ``out`` (``maps/``, ``build_maps_<split>/``), the stages named ``<prefix>maps_<split>``.
+    With ``all_pictures`` the held-out stages draw every scene's pictures (PCA colours and each
+    query's heat map), not only their first scene's."""
     m = cfg.maps
-    scenes = scene_ids(cfg)
+    scenes = scene_ids(cfg, held_out)
     missing = [i for i in scenes["train"] if i not in m.pretrain_ids]
     if cfg.scene_id is not None and missing:
         raise ValueError(
@@ -67,6 +80,7 @@ def map_stages(cfg: DictConfig, out: Path, python: str, ood_pictures: bool = Fal
     common = [
         override("seed", cfg.seed),
         override("env.task", cfg.task),
+        override("encoder.name", encoder or m.encoder),
         override("env.image_size", m.image_size),
         override("scan.num_views", m.num_views),
         override("scan.held_out_views", m.held_out_views),
@@ -77,45 +91,52 @@ def map_stages(cfg: DictConfig, out: Path, python: str, ood_pictures: bool = Fal
         override("output.maps_dir", out / "maps"),
         *m.overrides,
     ]
-    train_dir, ood_dir = out / "build_maps_train", out / "build_maps_ood"
+    train_dir = out / "build_maps_train"
     decoder = train_dir / "decoder.pt"
-    train = Stage(
-        "maps_train",
-        f"offline maps of {len(m.pretrain_ids) + len(missing)} training scenes and the shared decoder",
-        (
-            python,
-            recipe("build_maps"),
-            override("hydra.run.dir", train_dir),
-            override("env.split", "train"),
-            override("scenes.pretrain_ids", list(m.pretrain_ids)),
-            override("scenes.new_ids", missing),
-            override("fit.pretrain_steps", m.pretrain_steps),
-            override("fit.new_steps", m.new_steps),
-            *common,
-        ),
-        train_dir,
-        (decoder, train_dir / "summary.json"),
-    )
-    ood = Stage(
-        "maps_ood",
-        f"offline maps of {len(scenes['ood'])} OOD scene(s) with the decoder frozen",
-        (
-            python,
-            recipe("build_maps"),
-            override("hydra.run.dir", ood_dir),
-            override("env.split", "ood"),
-            override("scenes.pretrain_ids", []),
-            override("scenes.new_ids", scenes["ood"]),
-            override("decoder.load", decoder),
-            *([override("pictures.scene_ids", scenes["ood"])] if ood_pictures else []),
-            override("fit.new_steps", m.new_steps),
-            *common,
-        ),
-        ood_dir,
-        (ood_dir / "summary.json",),
-        after=("maps_train",),
-    )
-    return [train, ood]
+    stages = [
+        Stage(
+            f"{prefix}maps_train",
+            f"offline maps of {len(m.pretrain_ids) + len(missing)} training scenes and the shared "
+            "decoder",
+            (
+                python,
+                recipe("build_maps"),
+                override("hydra.run.dir", train_dir),
+                override("env.split", "train"),
+                override("scenes.pretrain_ids", list(m.pretrain_ids)),
+                override("scenes.new_ids", missing),
+                override("fit.pretrain_steps", m.pretrain_steps),
+                override("fit.new_steps", m.new_steps),
+                *common,
+            ),
+            train_dir,
+            (decoder, train_dir / "summary.json"),
+        )
+    ]
+    for split in held_out:
+        run_dir = out / f"build_maps_{split}"
+        stages.append(
+            Stage(
+                f"{prefix}maps_{split}",
+                f"offline maps of {len(scenes[split])} {split} scene(s) with the decoder frozen",
+                (
+                    python,
+                    recipe("build_maps"),
+                    override("hydra.run.dir", run_dir),
+                    override("env.split", split),
+                    override("scenes.pretrain_ids", []),
+                    override("scenes.new_ids", scenes[split]),
+                    override("decoder.load", decoder),
+                    *([override("pictures.scene_ids", scenes[split])] if all_pictures else []),
+                    override("fit.new_steps", m.new_steps),
+                    *common,
+                ),
+                run_dir,
+                (run_dir / "summary.json",),
+                after=(f"{prefix}maps_train",),
+            )
+        )
+    return stages
 
 
 def map_file_pattern(maps_dir: Path, scenes: dict[str, Sequence[int]]) -> str:
@@ -285,10 +306,12 @@ def format_table(
     results: Mapping[str, MethodResult],
     sr_metric: str,
     paper: PaperTable | None = None,
+    held_out: str = "OOD",
 ) -> str:
     """Markdown: SR (percent) and ER (the paper's scale, [0, 1]) per method and split, the mean
     over seeds and episodes with its 95 % interval (:meth:`MethodResult.cell`), the episodes per
     split, and the paper's SR (ID, OOD) beside from ``paper``, its table and task named.
+    ``held_out`` names the columns of eval.json's ``ood`` split (the split it was evaluated on).
 
     Examples:
         >>> r = MethodResult()
@@ -310,7 +333,8 @@ def format_table(
 
     rows = paper.rows if paper is not None else {}
     lines = [
-        "| Method | seeds | episodes ID / OOD | SR ID (%) | SR OOD (%) | ER ID | ER OOD | "
+        f"| Method | seeds | episodes ID / {held_out} | SR ID (%) | SR {held_out} (%) | ER ID | "
+        f"ER {held_out} | "
         + (f"paper SR ID / OOD ({paper.task}) |" if paper is not None else "paper SR ID / OOD |"),
         "|---|---|---|---|---|---|---|---|",
     ]
