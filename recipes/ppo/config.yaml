@@ -183,6 +183,11 @@ eval:
                                # (videos/<split>_<frames>_<k>.mp4; W&B shows them): the policy's camera
                                # beside the task's overview camera, about 0.15 s per step on a CPU
   video_episodes: 1            # episodes recorded per split and evaluation
+  policy: trained              # trained: the policy; token_follower: instead, a scripted controller that
+                               # moves the gripper eval.follower_gain of the way to the map token's
+                               # first centroid each step (stage 2 with semantic heads seen from the
+                               # gripper; sbp_rl.modules.policy.token_follower): what the token allows
+  follower_gain: 0.3           # token_follower: the fraction of the offset moved per step
   checkpoint: null             # evaluate only: a checkpoint file, or a folder (its newest); env and model
                                # come from the config saved in it, and only eval.*, logger.*, seed and
                                # hydra.* overrides apply; writes eval.json, and that config to .hydra/config.yaml

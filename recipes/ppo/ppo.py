@@ -193,6 +193,14 @@ def main(cfg: DictConfig) -> None:
 
     random_stats: dict[str, EvalStats] = {}  # the random policy never changes: evaluated once
 
+    act = actor  # what the evaluations run
+    if cfg.eval.policy == "token_follower":  # the scripted reference over the same token
+        from sbp_rl.modules.policy.token_follower import TokenFollower
+
+        act = TokenFollower(
+            parts["map_token"], spec_env.action_spec.shape[-1], gain=cfg.eval.follower_gain
+        )
+
     def run_eval() -> EvalStats:
         actor.eval()
         out = EvalStats()
@@ -209,7 +217,7 @@ def main(cfg: DictConfig) -> None:
             with timeit(f"eval/{name}"):
                 bar = f"eval {name}" if cfg.logger.progress_bar else None
                 camera = cfg.model.camera if cfg.model.use_image else None  # the policy's view
-                stats = evaluate(actor, env, **args, videos=videos, progress=bar, camera=camera)
+                stats = evaluate(act, env, **args, videos=videos, progress=bar, camera=camera)
             out.add(f"eval/{name}/", stats)
             if logger is not None:
                 for k, path in enumerate(videos):

@@ -36,6 +36,8 @@ MAP_MODES = ("none", "offline", "online")
 BACKENDS = ("single", "multi", "ray")
 RESUME_GROUPS = ("seed", "env", "mapping", "model", "curriculum", "loss", "optim")
 """Config groups that must not change when a run resumes (the total frame count may)."""
+EVAL_POLICIES = ("trained", "token_follower")
+"""What ``eval.policy`` may name: the trained policy, or the scripted follower of its map token."""
 EVAL_CONDITIONS = (
     "env.kwargs",
     "mapping.mode",
@@ -197,6 +199,26 @@ def check_config(cfg: DictConfig) -> None:
         )
     if evaluates(cfg) and not cfg.eval.seeds:
         raise ConfigError("eval.seeds must be non-empty")
+    if cfg.eval.policy not in EVAL_POLICIES:
+        raise ConfigError(f"eval.policy must be one of {EVAL_POLICIES}, got {cfg.eval.policy!r}")
+    if cfg.eval.policy == "token_follower":
+        token = cfg.model.map_token
+        if (
+            stage != 2
+            or not token.centroids
+            or None
+            in (
+                token.centroid_origin,
+                token.centroid_first,
+            )
+        ):
+            raise ConfigError(
+                "eval.policy=token_follower follows the map token's first centroid: it needs "
+                "curriculum.stage=2 with model.map_token.centroids >= 1, centroid_origin and "
+                "centroid_first set (the requested object's offset from the gripper)"
+            )
+        if cfg.eval.follower_gain <= 0:
+            raise ConfigError(f"eval.follower_gain must be > 0, got {cfg.eval.follower_gain}")
     if m.mode != "none":
         grid_config(cfg.mapping)
         decoder = make_decoder(cfg.mapping)

@@ -19,7 +19,8 @@ methods: [no_map, map_offline, oracle_map]  # of: privileged (the task's full st
                                # only), no_map, map_offline, map_online (that policy with online
                                # mapping), displaced (both, with the objects moved away from their
                                # mapped place), paper_token (Map-RL with the paper's token: no
-                               # semantic heads), oracle_map (Map-RL over the oracle's maps)
+                               # semantic heads), oracle_map (Map-RL over the oracle's maps),
+                               # token_follower (a scripted controller on Map-RL's token)
 python: null                   # interpreter of the stages; null: the one running this script
 jobs: 1                        # stages run at once, each as soon as what it reads is there (1: a PPO
                                # run has both cores to itself)
@@ -117,7 +118,7 @@ eval:                          # every evaluation: on the training scenes (ID) a
   seeds: [1000, 1001, 1002, 1003, 1004, 1005, 1006, 1007, 1008, 1009]  # env seeds
   episodes_per_seed: 5         # deterministic-policy episodes per seed and split (50 in all)
   interval_frames: 20000       # also evaluate every this many frames (the curves; about 12 s each)
-  random_baseline: true        # the same episodes with a uniform random policy
+  random_baseline: true        # the test episodes with a uniform random policy too (in No map's)
   sr_metric: success_at_end    # SR: success on the episode's last step
   video: true                  # Map-RL's evaluations record an episode per split as mp4 (its camera
                                # beside the overview: seed_<n>/map_offline/videos/, about 3 s each)

@@ -24,7 +24,8 @@ stage is a recipe run in a subprocess with Hydra overrides, all under this run's
 4. ``seed_<s>/test/<run>``: every final policy evaluated once on the test scenes, whose goals lie
    at least 5 cm from every training goal; ``map_online`` evaluates the Map-RL policy with online
    mapping (Algorithm 1), ``displaced_offline`` / ``displaced_online`` both with the objects moved
-   away from where the offline maps show them (``displacement``);
+   away from where the offline maps show them (``displacement``), ``token_follower`` a scripted
+   controller that moves the gripper to the Map-RL policy's token's first centroid (no learning);
 5. the report: ``results.json`` and ``tables.md`` (the test table, mean and 95 % interval per
    cell with seeds and episodes bootstrapped, then the validation table) and ``curves.png`` (SR
    and ER on the ID and validation scenes against frames), in the run dir and in ``report_dir``.
@@ -80,8 +81,10 @@ METHODS = (
     "displaced",
     "paper_token",
     "oracle_map",
+    "token_follower",
 )
-"""What ``methods`` may hold (``map_online`` and ``displaced`` need ``map_offline``)."""
+"""What ``methods`` may hold (``map_online``, ``displaced`` and ``token_follower`` need
+``map_offline``)."""
 ORACLE = "oracle"
 """The patch encoder of ``oracle_map``'s maps (the simulator's segmentation names)."""
 
@@ -99,6 +102,7 @@ def row_names(cfg: DictConfig) -> dict[str, str]:
         "displaced_online": "Map-RL (online), objects displaced",
         "paper_token": "Map-RL, paper token (offline)",
         "oracle_map": "Oracle map (offline)",
+        "token_follower": "Token follower (offline)",
         "random": "Random policy",
     }
 
@@ -109,7 +113,7 @@ def check_methods(cfg: DictConfig) -> list[str]:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; known: {list(METHODS)}")
-    for needs_map in ("map_online", "displaced"):
+    for needs_map in ("map_online", "displaced", "token_follower"):
         if needs_map in methods and "map_offline" not in methods:
             raise ValueError(
                 f"methods: {needs_map} evaluates the map_offline policy: add map_offline"
@@ -199,7 +203,7 @@ def _ppo_common(cfg: DictConfig, out: Path, seed: int, encoder: str | None = Non
         override("eval.seeds", list(e.seeds)),
         override("eval.episodes_per_seed", e.episodes_per_seed),
         override("eval.interval_frames", e.interval_frames),
-        override("eval.random_baseline", e.random_baseline),
+        override("eval.random_baseline", False),  # once, in No map's test evaluation
         override("eval.ood_split", cfg.splits.val),
         override("logger.progress_bar", False),
         override("checkpoint.resume", True),
@@ -356,6 +360,10 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
             if name != "map_offline":
                 continue
             evals = []
+            if "token_follower" in methods:  # a scripted controller on that policy's token
+                evals.append(
+                    ("token_follower", "offline", [override("eval.policy", "token_follower")])
+                )
             if "map_online" in methods:
                 evals.append(("map_online", "online", []))
             if "displaced" in methods:
@@ -390,7 +398,8 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                 seed_checkpoint=s1 / "checkpoints",
             )
             stages.append(run)
-            tests.append(_test(cfg, "no_map", names["no_map"], run, python, random=True))
+            random = cfg.eval.random_baseline
+            tests.append(_test(cfg, "no_map", names["no_map"], run, python, random=random))
         stages += tests
     return stages
 

@@ -14,7 +14,8 @@ defaults:
   - _self_
 
 seeds: [0, 1, 2]
-methods: [privileged, no_map, map_offline, map_online, displaced, paper_token, oracle_map]
+methods: [privileged, no_map, map_offline, map_online, displaced, paper_token, oracle_map,
+          token_follower]
 report_dir: docs/results/rl    # results.json, tables.md and curves.png are copied here
 image:
   use: true                    # the wrist image through the frozen backbone in every run

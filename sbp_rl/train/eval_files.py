@@ -84,7 +84,8 @@ PROPRIOCEPTIVE_KEYS = ("extra/tcp_pose", "extra/is_grasped")
 def ppo_method_name(config: Mapping[str, Any]) -> str | None:
     """The method a PPO run's config trains, named by what its policy observes.
 
-    Stage 2 reads the map token: ``Map-RL (offline)`` or ``Map-RL (online)``. Stage 1 does not:
+    Stage 2 reads the map token: ``Map-RL (offline)`` or ``Map-RL (online)`` (``Token follower
+    (offline)`` when ``eval.policy`` is the scripted follower of that token). Stage 1 does not:
     ``Image-RL`` when the policy reads images (``model.use_image``), ``Privileged state`` when
     its state holds more than proprioception (``agent/*``, :data:`PROPRIOCEPTIVE_KEYS`; a
     ``null`` ``model.state_keys`` in ``obs_mode=state`` is the whole flat state, object poses
@@ -93,6 +94,9 @@ def ppo_method_name(config: Mapping[str, Any]) -> str | None:
     Examples:
         >>> ppo_method_name({"curriculum": {"stage": 2}, "mapping": {"mode": "online"}})
         'Map-RL (online)'
+        >>> ppo_method_name({"curriculum": {"stage": 2}, "mapping": {"mode": "offline"},
+        ...                  "eval": {"policy": "token_follower"}})
+        'Token follower (offline)'
         >>> model = {"use_image": False, "state_keys": ["agent/qpos", "extra/tcp_pose"]}
         >>> ppo_method_name({"curriculum": {"stage": 1}, "model": model})
         'No map'
@@ -107,7 +111,9 @@ def ppo_method_name(config: Mapping[str, Any]) -> str | None:
     stage = config["curriculum"].get("stage")
     if stage == 2:
         mode = (config.get("mapping") or {}).get("mode")
-        return f"Map-RL ({mode})" if mode in ("offline", "online") else None
+        follows = (config.get("eval") or {}).get("policy") == "token_follower"
+        name = "Token follower" if follows else "Map-RL"
+        return f"{name} ({mode})" if mode in ("offline", "online") else None
     if stage != 1:
         return None
     model = config.get("model") or {}

@@ -297,6 +297,8 @@ class EvalSchema:
 @dataclass
 class PPOEvalSchema(EvalSchema):
     interval_frames: int = MISSING
+    policy: str = MISSING
+    follower_gain: float = MISSING
 
 
 @dataclass

@@ -171,3 +171,32 @@ def test_the_requested_heads_centroid_comes_first():
     torch.testing.assert_close(moved[2, 4:], torch.cat([base[2, 7:], base[2, 4:7]]))
     with pytest.raises(ValueError, match=r"head indices must be in \[0, 2\)"):
         first(td.clone().set(("extra", "task_id"), torch.tensor([[2], [0], [0]])))
+
+
+def test_the_token_follower_moves_the_gripper_towards_the_requested_heads_centroid():
+    """The scripted reference: its action is the metric offset from the gripper to where the
+    requested object's head finds it (standardisation undone), a fraction of it per step."""
+    from sbp_rl.modules.policy.token_follower import TokenFollower
+
+    grid = observed_grid(num_maps=3)
+    enc = make_encoder(grid, lattice=True)
+    enc.coord_scale = 2.0
+    enc.coord_center.fill_(0.1)
+    maps = {i: grid.export_sparse(i) for i in range(3)}
+    bank = MapBankToken(
+        enc, centroid_origin=("extra", "tcp_pose"), centroid_first=("extra", "task_id")
+    ).load(maps, grid.config)
+    enc.fit_centroid_norm(bank.raw_centroids())
+    follower = TokenFollower(bank, action_dim=4, gain=0.05, max_step=0.1)
+    scenes, task = torch.tensor([2, 0, 2, 1]), torch.tensor([1, 0, 0, 1])
+    pose = torch.rand(4, 7) * 0.5
+    td = TensorDict({"extra": {"scene_id": scenes, "tcp_pose": pose, "task_id": task}}, [4])
+    action = follower(td)["action"]
+    raw = bank.raw_centroids()[scenes].unflatten(-1, (2, 3))[torch.arange(4), task]
+    goal = raw / 2.0 + 0.1  # the requested head's centroid in metres
+    torch.testing.assert_close(action[:, :3], 0.05 * (goal - pose[:, :3]) / 0.1)
+    assert (action[:, 3] == 0).all() and action.abs().max() < 1  # not clipped here
+    far = TokenFollower(bank, action_dim=4, gain=10.0)  # a long way per step: clipped
+    assert far(td.clone())["action"][:, :3].abs().max() == 1.0
+    with pytest.raises(ValueError, match="centroid_origin and centroid_first"):
+        TokenFollower(MapBankToken(enc), action_dim=4)

@@ -95,8 +95,9 @@ def test_every_recipe_composes_as_a_command(tmp_path):
 
 
 def table_rows(tables_md: Path) -> list[str]:
-    """The method names of a report's table (its first column, header and rule left out)."""
-    lines = [line for line in tables_md.read_text().splitlines() if line.startswith("| ")]
+    """The method names of a report's first table (its first column, header and rule left out)."""
+    first = tables_md.read_text().split("\n\n## ")[0]  # the main job's test table, then others
+    lines = [line for line in first.splitlines() if line.startswith("| ")]
     return [line.split("|")[1].strip() for line in lines[1:] if not line.startswith("|---")]
 
 
@@ -106,7 +107,7 @@ def test_the_main_job_and_the_bc_study_run_end_to_end_as_commands(tmp_path):
     """``sbp-rl quickstart`` and ``sbp-rl bc-study`` with their smoke configs from an empty folder
     (both at once, one core each): exit 0, and the report's three files with every method's row."""
     jobs = {
-        "quickstart": ["No map", "Map-RL (offline)", "Random policy"],
+        "quickstart": ["No map", "Map-RL (offline)", "Oracle map (offline)", "Random policy"],
         "bc-study": [
             "Map-BC",
             "Image-BC",
@@ -121,7 +122,7 @@ def test_the_main_job_and_the_bc_study_run_end_to_end_as_commands(tmp_path):
         folder = tmp_path / command
         folder.mkdir()
         args = [str(SBP_RL), command, "--config-name", "smoke", f"hydra.run.dir={folder / 'run'}"]
-        return run(args, folder, timeout=300)
+        return run(args, folder, timeout=480)
 
     with ThreadPoolExecutor(max_workers=2) as pool:
         done = dict(zip(jobs, pool.map(one, jobs), strict=True))

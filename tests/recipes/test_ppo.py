@@ -361,6 +361,17 @@ def test_stage2_offline_reads_scene_tokens_from_its_bank_and_evaluates_online(st
         tiny=False,
     )
     assert json.loads((online / "eval.json").read_text())["method"] == "Map-RL (online)"
+    follower = tmp_path / "follower"  # the scripted reference over the same checkpoint's token
+    run_recipe(
+        follower,
+        f"eval.checkpoint={run_dir / 'checkpoints'}",
+        "eval.policy=token_follower",
+        *EVAL[1:],
+        tiny=False,
+    )
+    followed = json.loads((follower / "eval.json").read_text())
+    assert followed["method"] == "Token follower (offline)"
+    assert followed["episodes"] != result["episodes"]  # another controller, other episodes
     proc = run_recipe(
         tmp_path / "refused",
         f"eval.checkpoint={run_dir / 'checkpoints'}",

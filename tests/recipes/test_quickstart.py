@@ -40,7 +40,7 @@ def config(*overrides: str):
 
 
 def all_stages(cfg, out: Path):
-    return [*Q.map_stages(cfg, out, "python"), *Q.ppo_stages(cfg, out, "python")]
+    return [*Q.all_map_stages(cfg, out, "python"), *Q.ppo_stages(cfg, out, "python")]
 
 
 def compose_stage(stage):
@@ -56,36 +56,64 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
     names = [s.name for s in stages]
     assert names == [
         "maps_train",
-        "maps_ood",
+        "maps_val",
+        "maps_test",
+        "oracle/maps_train",
+        "oracle/maps_val",
+        "oracle/maps_test",
         "seed_0/stage1",
         "seed_0/map_offline",
+        "seed_0/oracle_map",
         "seed_0/no_map",
+        "seed_0/test/map_offline",
+        "seed_0/test/oracle_map",
+        "seed_0/test/no_map",
     ]
+    maps = ("maps_train", "maps_val", "maps_test")
     for stage in stages:
         cfg = compose_stage(stage)
         assert all(Path(p).is_relative_to(tmp_path) for p in stage.outputs)
         if stage.name == "seed_0/map_offline":
             assert cfg.mapping.mode == "offline" and cfg.curriculum.stage == 2
+            assert cfg.mapping.encoder.type == "efficientnet_lite0"  # the default: real perception
             assert cfg.mapping.map_dir == str(tmp_path / "maps")
             assert list(cfg.mapping.grid.resolutions) == [0.2, 0.1]
             assert cfg.curriculum.init_from == str(tmp_path / "seed_0" / "stage1" / "checkpoints")
-            assert cfg.env.env_id == "TabletopReach-v1" and cfg.eval.random_baseline
+            assert cfg.env.env_id == "TabletopReach-v1" and not cfg.eval.random_baseline
+            assert cfg.env.split == "train" and cfg.eval.ood_split == "val"  # never test
             assert cfg.eval.video  # Map-RL's episodes are recorded
             # ... which changes no result: a finished stage of a job without videos is kept
             plain = tuple(a for a in stage.command if not a.startswith("eval.video="))
             assert len(plain) < len(stage.command)
             assert dataclasses.replace(stage, command=plain).key("x") == stage.key("x")
-            assert stage.after == ("maps_ood", "seed_0/stage1")
+            assert stage.after == (*maps, "seed_0/stage1")
+        if stage.name == "seed_0/oracle_map":  # the same run over the oracle's maps
+            assert cfg.mapping.encoder.type == "oracle" and cfg.curriculum.stage == 2
+            assert cfg.mapping.map_dir == str(tmp_path / "oracle" / "maps")
+            oracle_decoder = tmp_path / "oracle" / "build_maps_train" / "decoder.pt"
+            assert cfg.mapping.decoder.path == str(oracle_decoder)
+            assert stage.after == tuple(f"oracle/{m}" for m in maps) + ("seed_0/stage1",)
         if stage.name == "seed_0/no_map":  # stage 1 continued from its newest checkpoint
             assert not cfg.eval.video
             assert stage.seed_checkpoint == tmp_path / "seed_0" / "stage1" / "checkpoints"
             assert cfg.collector.total_frames == 50_000 and cfg.checkpoint.resume
-        if stage.name == "maps_ood":
+        if stage.name.startswith("seed_0/test/"):  # the final policy, once, on the test scenes
+            run = stage.name.rsplit("/", 1)[-1]
+            assert cfg.eval.checkpoint == str(tmp_path / "seed_0" / run / "checkpoints")
+            assert cfg.eval.ood_split == "test" and not cfg.eval.video
+            assert cfg.eval.random_baseline == (run == "no_map")
+            assert stage.after[-1] == f"seed_0/{run}"
+            assert stage.run_dir == tmp_path / "seed_0" / "test" / run
+        if stage.name == "maps_val":
             assert cfg.decoder.load == str(tmp_path / "build_maps_train" / "decoder.pt")
-            assert list(cfg.scenes.new_ids) == list(range(20)) and cfg.env.split == "ood"
+            assert list(cfg.scenes.new_ids) == list(range(20)) and cfg.env.split == "val"
+            assert cfg.encoder.name == "efficientnet_lite0"
+        if stage.name == "oracle/maps_test":
+            assert cfg.encoder.name == "oracle" and cfg.env.split == "test"
+            assert cfg.output.maps_dir == str(tmp_path / "oracle" / "maps")
 
 
-def test_the_study_runs_every_method_per_seed_with_the_same_ppo(tmp_path):
+def test_the_study_runs_every_method_per_seed_with_the_same_ppo_and_perception(tmp_path):
     with initialize_config_dir(str(RECIPES / "quickstart"), version_base="1.3"):
         cfg = compose("rl_study")
     stages = all_stages(cfg, tmp_path)
@@ -93,28 +121,48 @@ def test_the_study_runs_every_method_per_seed_with_the_same_ppo(tmp_path):
     assert per_seed == [
         "stage1",
         "map_offline",
+        "paper_token",
+        "oracle_map",
         "no_map",
-        "map_online",
-        "displaced_offline",
-        "displaced_online",
-        "image_rl",
+        "test/stage1",
+        "test/map_offline",
+        "test/token_follower",
+        "test/map_online",
+        "test/displaced_offline",
+        "test/displaced_online",
+        "test/paper_token",
+        "test/oracle_map",
+        "test/no_map",
     ]
-    assert not any(s.name.startswith("seed_1/image_rl") for s in stages)  # image_rl.seeds
     assert [s.name for s in stages].count("privileged") == 1
-    ppo = stages[2:]
+    ppo = [s for s in stages if "maps_" not in s.name]
     trained = {s.name: compose_stage(s) for s in ppo if "eval.checkpoint" not in str(s.command)}
-    shared = ("optim", "loss", "env.control_mode", "model.hidden_dim", "model.num_layers")
+    shared = (
+        "optim",
+        "loss",
+        "env.control_mode",
+        "env.obs_mode",
+        "model.image",
+        "model.use_image",
+        "model.hidden_dim",
+        "model.num_layers",
+    )
     first = next(iter(trained.values()))
     for cfg_run in trained.values():
         for key in shared:
             assert OmegaConf.select(cfg_run, key) == OmegaConf.select(first, key), key
+    # the paper's curriculum: every run sees the wrist image through the frozen backbone
+    assert first.model.use_image and first.model.image.type == "efficientnet_lite0"
     assert "extra/red_cube_pose" in trained["privileged"].model.state_keys
     assert "extra/red_cube_pose" not in trained["seed_1/no_map"].model.state_keys
-    assert trained["seed_0/image_rl"].model.use_image
-    online = next(s for s in stages if s.name == "seed_2/displaced_online")
+    paper_token, heads = trained["seed_1/paper_token"], trained["seed_1/map_offline"]
+    assert paper_token.model.map_token.centroids == 0 and heads.model.map_token.centroids == 2
+    assert paper_token.model.map_token.centroid_origin is None
+    assert Q.row_names(cfg)["no_map"] == "Image-RL, continued"
+    online = next(s for s in stages if s.name == "seed_2/test/displaced_online")
     assert "+env.kwargs.displacement=[0.05,0.15]" in online.command
-    assert "mapping.mode=online" in online.command
-    assert online.after == ("maps_ood", "seed_2/map_offline")
+    assert "mapping.mode=online" in online.command and "eval.ood_split=test" in online.command
+    assert online.after[-1] == "seed_2/map_offline"
 
 
 def test_methods_are_checked(tmp_path):
@@ -122,27 +170,34 @@ def test_methods_are_checked(tmp_path):
         Q.ppo_stages(config("methods=[mapless]"), tmp_path, "python")
     with pytest.raises(ValueError, match="map_online evaluates the map_offline policy"):
         Q.ppo_stages(config("methods=[no_map,map_online]"), tmp_path, "python")
+    with pytest.raises(ValueError, match="oracle_map compares the oracle's maps"):
+        Q.ppo_stages(config("maps.encoder=oracle"), tmp_path, "python")
+    with pytest.raises(ValueError, match="must be two held-out splits"):
+        Q.ppo_stages(config("splits.val=test"), tmp_path, "python")
 
 
 def test_scene_must_be_mapped(tmp_path):
     with pytest.raises(ValueError, match="must hold scene_id=5"):
-        Q.map_stages(config("scene_id=5"), tmp_path, "python")
+        Q.all_map_stages(config("scene_id=5"), tmp_path, "python")
 
 
 def test_user_overrides_come_last(tmp_path):
     cfg = config("ppo.overrides=['collector.backend=single']")
     for stage in Q.ppo_stages(cfg, tmp_path, "python"):
-        assert stage.command[-1] == "collector.backend=single"
+        if "/test/" in stage.name:  # an evaluation takes its checkpoint's config, refuses others
+            assert "collector.backend=single" not in stage.command
+        else:
+            assert stage.command[-1] == "collector.backend=single"
 
 
 def test_map_files_are_found_or_named(tmp_path):
-    scenes = {"train": [0], "ood": [0]}
+    scenes = {"train": [0], "test": [0]}
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "scene_000.pt").write_text("")
-    with pytest.raises(st.StageError, match="missing map files .*ood/scene_000.pt"):
+    with pytest.raises(st.StageError, match="missing map files .*test/scene_000.pt"):
         study.map_file_pattern(tmp_path, scenes)
-    (tmp_path / "ood").mkdir()
-    (tmp_path / "ood" / "scene_000.pt").write_text("")
+    (tmp_path / "test").mkdir()
+    (tmp_path / "test" / "scene_000.pt").write_text("")
     assert study.map_file_pattern(tmp_path, scenes) == "{split}/scene_{scene_id:03d}.pt"
 
 
@@ -254,7 +309,7 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
 def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     cfg = config(
         "seeds=[0,1]",
-        "methods=[no_map,map_offline]",
+        "methods=[no_map,map_offline,oracle_map]",
         f"report_dir={tmp_path / 'docs'}",
         "ppo.stage1_frames=30000",
         "ppo.stage2_frames=40000",
@@ -262,17 +317,25 @@ def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     out = tmp_path / "run"
     stages = Q.ppo_stages(cfg, out, "python")
     for seed in (0, 1):
-        write_eval(out / f"seed_{seed}" / "no_map" / "eval.json", 0.1 * seed, 0.1, random=True)
-        write_eval(out / f"seed_{seed}" / "map_offline" / "eval.json", 0.6 + 0.2 * seed, 0.45)
+        seed_dir = out / f"seed_{seed}"
+        write_eval(seed_dir / "test" / "no_map" / "eval.json", 0.1 * seed, 0.1, random=True)
+        write_eval(seed_dir / "test" / "map_offline" / "eval.json", 0.6 + 0.2 * seed, 0.45)
+        write_eval(seed_dir / "test" / "oracle_map" / "eval.json", 0.9, 0.6)
+        write_eval(seed_dir / "map_offline" / "eval.json", 0.3, 0.3)  # validation
         for run, frames in (("stage1", (10000, 20000)), ("map_offline", (10000,))):
-            log = out / f"seed_{seed}" / run / "ppo_logging" / "x" / "scalars" / "eval" / "id"
+            log = seed_dir / run / "ppo_logging" / "x" / "scalars" / "eval" / "id"
             log.mkdir(parents=True)
-            (log / "reward.csv").write_text("".join(f"{f},{f / 1e4}\n" for f in frames))
+            (log / "reward_per_step.csv").write_text("".join(f"{f},{f / 1e4}\n" for f in frames))
     table = Q.write_report(cfg, out, stages, 12.5, "python recipes/quickstart/quickstart.py")
     data = json.loads((tmp_path / "docs" / "results.json").read_text())
-    assert set(data) == {"task", "frames", "commit", "command", "wall_s", "methods"}
+    assert set(data) == {
+        "task", "frames", "commit", "command", "wall_s", "methods", "validation", "splits"
+    }  # fmt: skip
     assert data["task"] == "TabletopReach-v1" and data["frames"] == 70_000
-    assert list(data["methods"]) == ["No map", "Map-RL (offline)", "Random policy"]
+    assert data["splits"] == {"ood": "test", "validation": "val"}
+    names = ["No map", "Map-RL (offline)", "Oracle map (offline)", "Random policy"]
+    assert list(data["methods"]) == names
+    assert list(data["validation"]) == ["Map-RL (offline)"]  # the runs that have finished
     for entry in data["methods"].values():
         assert {"seeds", "sr_id", "sr_ood", "er_id", "er_ood", "sr_episodes_id"} <= set(entry)
         assert entry["seeds"] == [0, 1] and entry["episodes_id"] == [10, 10]
@@ -287,6 +350,10 @@ def test_report_has_the_results_shape_tables_and_curves(tmp_path):
     assert "| No map | 2 | 20 / 20 | 5.0 [0.0, 24.9] |" in table  # 1 / 20: never narrower than
     # the exact binomial interval, and inside [0, 1] where Student's t over 2 seeds gave 5 +- 64
     assert "Random policy | 2 | 20 / 20 | 0.0 [0.0, 16.8] | 0.0 [0.0, 16.8] | - | - |" in table
+    test_part, val_part = table.split("## Validation")
+    assert "SR test (%)" in test_part and "SR val (%)" in val_part
+    assert "| Map-RL (offline) | 2 | 20 / 20 | 30.0" in val_part
+    assert "val 6.3 cm at least" in test_part  # each split's distance to the training goals
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 0
     curves = Q.curves(cfg, out, stages)["Map-RL (offline)"]["er_id"][0]
     assert curves == [(10000, 1.0), (20000, 2.0), (40000, 1.0)]  # stage 2 after the 30k of stage 1
