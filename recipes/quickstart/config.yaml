@@ -6,7 +6,7 @@
 # of the RL study (rl_study.yaml, which adds seeds and methods; docs/results/rl).
 #   python recipes/quickstart/quickstart.py                 # about 15 minutes on 2 CPU cores
 #   python recipes/quickstart/quickstart.py                 # again: finished stages are skipped
-#   python recipes/quickstart/quickstart.py ppo.stage2_frames=90000 hydra.run.dir=outputs/qs_long
+#   python recipes/quickstart/quickstart.py ppo.stage2_frames=40000 hydra.run.dir=outputs/qs_long
 # Every stage is a recipe run in a subprocess; its outputs and log live under the run dir.
 
 defaults:
@@ -22,8 +22,8 @@ methods: [no_map, map_offline, oracle_map]  # of: privileged (the task's full st
                                # semantic heads), oracle_map (Map-RL over the oracle's maps),
                                # token_follower (a scripted controller on Map-RL's token)
 python: null                   # interpreter of the stages; null: the one running this script
-jobs: 1                        # stages run at once, each as soon as what it reads is there (1: a PPO
-                               # run has both cores to itself)
+jobs: 2                        # stages run at once, each as soon as what it reads is there (two PPO
+                               # runs fill each other's pauses: one collects while the other trains)
 task: TabletopReach-v1         # the task (it has train, val and test scene splits)
 scene_id: null                 # null: every scene of each split (the policy must find the objects
                                # from the map); N: scene N of each split only
@@ -82,8 +82,9 @@ ppo:                           # recipes/ppo, the same for every method
   num_workers: 2               # collector processes
   stage1_frames: 10000         # stage 1 (no map): shared by No map and Map-RL (a short warm-up: after
                                # 30,000 frames, 40,000 of stage 2 took Map-RL to SR 0.42 / 0.24: docs/ppo.md)
-  stage2_frames: 40000         # then each: No map continued, Map-RL through the gated token (the
-                               # RL study gives it 60,000: rl_study.yaml)
+  stage2_frames: 20000         # then each: No map continued, Map-RL through the gated token. Chosen
+                               # on the validation scenes: Map-RL SR 0.22 there after 20,000 frames,
+                               # 0.24 after 40,000; the Oracle map 1.00 after 20,000 (docs/quickstart.md)
   map_token:
     dim: 64                    # token size D
     num_heads: 4               # attention-pool heads

@@ -149,10 +149,14 @@ def all_map_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
     return stages
 
 
-def _ppo_common(cfg: DictConfig, out: Path, seed: int, encoder: str | None = None) -> list[str]:
+def _ppo_common(
+    cfg: DictConfig, out: Path, seed: int, encoder: str | None = None, image: bool | None = None
+) -> list[str]:
     """The overrides every PPO run of the job shares (task, observation, PPO, evaluation on the
-    validation scenes), reading the maps of ``encoder`` (default ``maps.encoder``)."""
+    validation scenes), reading the maps of ``encoder`` (default ``maps.encoder``) and, with
+    ``image`` (default ``image.use``), the wrist image."""
     p, e = cfg.ppo, cfg.eval
+    image_on = cfg.image.use if image is None else image
     encoder = encoder or cfg.maps.encoder
     root = out if encoder == cfg.maps.encoder else out / encoder
     grid = [override(f"mapping.grid.{k}", plain(v)) for k, v in cfg.maps.grid.items()]
@@ -163,7 +167,7 @@ def _ppo_common(cfg: DictConfig, out: Path, seed: int, encoder: str | None = Non
             override("model.use_image", True),
             override("model.image.type", "efficientnet_lite0"),
         ]
-        if cfg.image.use
+        if image_on
         else [override("env.obs_mode", "state_dict")]
     )
     return [
@@ -289,7 +293,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
     stages: list[Stage] = []
     if "privileged" in methods:
         args = [
-            *_ppo_common(cfg, out, cfg.seeds[0]),
+            *_ppo_common(cfg, out, cfg.seeds[0], image=False),  # the state has it all
             override("model.state_keys", [*p.state_keys, *p.privileged_keys]),
             override("curriculum.stage", 1),
             override("collector.total_frames", n1 + n2),

@@ -96,7 +96,7 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
         if stage.name == "seed_0/no_map":  # stage 1 continued from its newest checkpoint
             assert not cfg.eval.video
             assert stage.seed_checkpoint == tmp_path / "seed_0" / "stage1" / "checkpoints"
-            assert cfg.collector.total_frames == 50_000 and cfg.checkpoint.resume
+            assert cfg.collector.total_frames == 30_000 and cfg.checkpoint.resume
         if stage.name.startswith("seed_0/test/"):  # the final policy, once, on the test scenes
             run = stage.name.rsplit("/", 1)[-1]
             assert cfg.eval.checkpoint == str(tmp_path / "seed_0" / run / "checkpoints")
@@ -147,13 +147,17 @@ def test_the_study_runs_every_method_per_seed_with_the_same_ppo_and_perception(t
         "model.hidden_dim",
         "model.num_layers",
     )
-    first = next(iter(trained.values()))
-    for cfg_run in trained.values():
+    first = trained["seed_0/stage1"]
+    for name, cfg_run in trained.items():
+        if name == "privileged":  # the task's full state, no image: the ceiling
+            continue
         for key in shared:
             assert OmegaConf.select(cfg_run, key) == OmegaConf.select(first, key), key
     # the paper's curriculum: every run sees the wrist image through the frozen backbone
     assert first.model.use_image and first.model.image.type == "efficientnet_lite0"
     assert "extra/red_cube_pose" in trained["privileged"].model.state_keys
+    assert trained["privileged"].env.obs_mode == "state_dict"  # rgb modes leave the poses out
+    assert not trained["privileged"].model.use_image
     assert "extra/red_cube_pose" not in trained["seed_1/no_map"].model.state_keys
     paper_token, heads = trained["seed_1/paper_token"], trained["seed_1/map_offline"]
     assert paper_token.model.map_token.centroids == 0 and heads.model.map_token.centroids == 2
@@ -284,7 +288,7 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
     cfg = config()
     stages = {s.name: s for s in Q.ppo_stages(cfg, tmp_path, "python")}
     stage = stages["seed_0/map_offline"]
-    assert stage.frames == 40_000 and stages["seed_0/no_map"].frames == 50_000
+    assert stage.frames == 20_000 and stages["seed_0/no_map"].frames == 30_000
     fps = stage.run_dir / "ppo_logging" / "x" / "scalars" / "time" / "fps.csv"
     fps.parent.mkdir(parents=True)
     fps.write_text("2000,150.0\n4000,151.0\n")
@@ -295,7 +299,7 @@ def test_stage_progress_shows_frames_from_the_logs_or_the_last_log_line(tmp_path
     st.StageProgress(maps, log, interval=0.0)()
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("    seed_0/map_offline, ") and lines[0].endswith(
-        ": 4000 / 40000 frames"
+        ": 4000 / 20000 frames"
     )
     assert lines[1].endswith(": fitting scene 4 / 20")
 
