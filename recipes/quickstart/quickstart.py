@@ -43,6 +43,7 @@ from __future__ import annotations
 import json
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -552,6 +553,9 @@ def main(cfg: DictConfig) -> None:
 
     maps = all_map_stages(cfg, out, python)
     stages = ppo_stages(cfg, out, python)
+    summary_path = out / "quickstart.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    start = time.perf_counter()
     if cfg.report_only:  # the report of the stages that have finished, nothing run
         timings = finished_timings([*maps, *stages])
     else:
@@ -559,8 +563,9 @@ def main(cfg: DictConfig) -> None:
         for root in (out, out / ORACLE) if "oracle_map" in cfg.methods else (out,):
             map_file_pattern(root / "maps", scene_ids(cfg, held_out(cfg)))
         timings |= run_all(stages, out, base, keys, say, jobs=cfg.jobs)
-
-    wall = sum(timings.values())  # stage time (with jobs > 1, more than the wall-clock time)
+        # wall-clock time over every invocation (stages run `jobs` at once: their sum is more)
+        summary["wall_s"] = summary.get("wall_s", 0.0) + time.perf_counter() - start
+    wall = summary.get("wall_s", 0.0)
     hydra_cfg = HydraConfig.get()
     command = " ".join(
         ["python recipes/quickstart/quickstart.py"]
@@ -572,11 +577,14 @@ def main(cfg: DictConfig) -> None:
         + list(hydra_cfg.overrides.task)
     )
     table = write_report(cfg, out, stages, wall, command)
-    summary = {"timings_s": timings, "total_s": wall}
-    atomic_write(out / "quickstart.json", lambda tmp: Path(tmp).write_text(json.dumps(summary)))
+    summary |= {"timings_s": timings, "stage_s": sum(timings.values())}
+    atomic_write(summary_path, lambda tmp: Path(tmp).write_text(json.dumps(summary)))
     print()
     print(table)
-    print(f"compute: {wall / 60:.1f} min over {len(timings)} stages")
+    print(
+        f"wall-clock: {wall / 60:.1f} min over every run of this job; {len(timings)} stages, "
+        f"{summary['stage_s'] / 60:.1f} min of stage time ({cfg.jobs} at once)"
+    )
     print(
         f"run dir: {out}\n  table: {out / 'tables.md'}  results: {out / 'results.json'}  curves: {out / 'curves.png'}"
     )

@@ -127,7 +127,7 @@ def task_splits(env_id: str) -> dict[str, tuple[int, ...]] | None:
 
     Examples:
         >>> {s: len(ids) for s, ids in task_splits("SequentialPickPlace-v1").items()}
-        {'train': 100, 'ood': 20}
+        {'train': 100, 'ood': 20, 'val': 20, 'test': 20}
         >>> task_splits("OutOfViewPick-v1")["ood"]
         (1,)
         >>> task_splits("PickCube-v1") is None

@@ -159,7 +159,7 @@ def test_config_errors_name_the_problem(tmp_path):
             r"env.task 'PickCub-v1' is not a registered .* did you mean \['PickCube-v1'",
         ),
         (["scenes.new_ids=[1]"], r"scenes \[1\] are in both"),
-        (["env.split=test"], "env.split must be one of"),
+        (["env.split=bogus"], "env.split must be one of"),
         (["scan.held_out_views=20"], "scan.held_out_views"),
         (["encoder.name=dinov2"], r"encoder: the patch encoder must be one of \['oracle'"),
         (["encoder.name=efficientnet_lite0", "encoder.strides=[12]"], "encoder.strides"),

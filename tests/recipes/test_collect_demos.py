@@ -139,7 +139,7 @@ def test_config_errors_name_the_problem(tmp_path):
             ["env.env_id=PlaceSphere-v1", "env.split=null", "episodes.scene_ids=null"],
             "no expert for",
         ),
-        (["env.split=pretrain"], "env.split must be one of \\['ood', 'train'\\]"),
+        (["env.split=pretrain"], "env.split must be one of \\['ood', 'test', 'train', 'val'\\]"),
         (["env.env_id=PickCube-v1", "episodes.scene_ids=null"], "has no scene splits"),
         (["episodes.scene_ids=[3,100]"], "\\[100\\] are not scenes of split 'train'"),
         (["env.env_id=OutOfViewPick-v1", "episodes.scene_ids=[1]"], "\\[1\\] are not scenes"),

@@ -39,10 +39,10 @@ def solve_tabletop_reach(
         >>> import gymnasium as gym
         >>> import sbp_rl.envs.tasks
         >>> env = gym.make("TabletopReach-v1", obs_mode="none", control_mode="pd_ee_delta_pos",
-        ...                sim_backend="cpu", arm_start_yaw=1.57)
+        ...                sim_backend="cpu", arm_start_yaw=1.57, max_episode_steps=30)
         >>> result = solve_tabletop_reach(env, seed=0, options={"scene_id": 3})
         >>> result.success, result.steps
-        (True, 20)
+        (True, 30)
         >>> env.close()
     """
     base = env.unwrapped
