@@ -453,3 +453,30 @@ def test_ms_hab_without_the_package_says_so(tmp_path, monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "mshab", None)  # import of mshab fails
     with pytest.raises(ImportError, match="mshab"):
         ms_hab.ms_hab_env_kwargs("set_table", "pick", "val")
+
+
+def test_grasps_are_asked_only_within_reach_of_the_tcp():
+    """``grasped_objects`` asks ManiSkill's (costly) ``is_grasping`` only for objects some TCP is
+    near, and reports the far ones as not held; near ones keep its answer, per sub-env."""
+    from types import SimpleNamespace
+
+    from sbp_rl.envs.tasks._grasp import GRASP_REACH, grasped_objects
+
+    asked = []
+
+    def is_grasping(obj):
+        asked.append(obj.name)
+        return torch.tensor([True, False, True])
+
+    tcp = torch.zeros(3, 3)
+    agent = SimpleNamespace(tcp_pose=SimpleNamespace(p=tcp), is_grasping=is_grasping)
+
+    def obj(name, xs):
+        p = torch.tensor([[x, 0.0, 0.0] for x in xs])
+        return SimpleNamespace(name=name, pose=SimpleNamespace(p=p))
+
+    near = obj("near", [0.05, 0.05, GRASP_REACH + 0.01])  # the third sub-env's is out of reach
+    far = obj("far", [0.5, 0.6, 0.7])
+    held = grasped_objects(agent, [near, far])
+    assert asked == ["near"]
+    assert held.tolist() == [[True, False], [False, False], [False, False]]

@@ -18,6 +18,7 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
 from sbp_rl.envs.registry import JOINT_POS, Expert
+from sbp_rl.envs.tasks._grasp import grasped_objects
 from sbp_rl.envs.tasks._primitives import (
     build_basket,
     build_upright_cylinder,
@@ -250,7 +251,7 @@ class SequentialPickPlaceEnv(BaseEnv):
         )
 
     def evaluate(self):
-        grasped = torch.stack([self.agent.is_grasping(t) for t in self.targets], dim=1)
+        grasped = grasped_objects(self.agent, self.targets)
         placed = self._in_basket() & ~grasped
         first_placed = placed.gather(1, self._order[:, :1])[:, 0]
         second_placed = placed.gather(1, self._order[:, 1:])[:, 0]

@@ -17,6 +17,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
 from sbp_rl.envs.registry import Expert
+from sbp_rl.envs.tasks._grasp import grasped_objects
 from sbp_rl.envs.tasks.sequential_pick_place import SequentialPickPlaceEnv
 
 __all__ = ["TabletopReachEnv"]
@@ -126,7 +127,7 @@ class TabletopReachEnv(SequentialPickPlaceEnv):
 
     def evaluate(self):
         distance = torch.linalg.norm(self.goal_pos - self.agent.tcp_pose.p, dim=1)
-        grasped = torch.stack([self.agent.is_grasping(t) for t in self.targets], dim=1)
+        grasped = grasped_objects(self.agent, self.targets)
         return {
             "success": distance <= self.success_radius,
             "distance": distance,
