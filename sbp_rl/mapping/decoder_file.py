@@ -83,6 +83,12 @@ def save_decoder(
         raise TypeError(f"decoder must be a LatentDecoder, got {type(decoder).__name__}")
     if not isinstance(encoder_name, str) or not encoder_name:
         raise ValueError(f"encoder_name must be a non-empty string, got {encoder_name!r}")
+    bad = [k for k, v in decoder.state_dict().items() if not bool(torch.isfinite(v).all())]
+    if bad:  # refused where it is made: a NaN decoder would only fail a policy much later
+        raise ValueError(
+            f"save_decoder: the weights {bad} hold NaN or inf (a diverged fit?); nothing was "
+            f"written to {os.fspath(path)!r}"
+        )
     fingerprint = decoder.fingerprint()
     payload = {
         "format": FORMAT,
@@ -161,6 +167,17 @@ def load_decoder(
     if differences:
         raise DecoderMismatchError(path, differences)
     decoder = LatentDecoder(**arch)
+    bad = [
+        k
+        for k, v in (state.items() if isinstance(state, Mapping) else ())
+        if isinstance(v, torch.Tensor)
+        and v.is_floating_point()
+        and not bool(torch.isfinite(v).all())
+    ]
+    if bad:
+        raise DecoderFileError(
+            f"decoder file {os.fspath(path)!r}: the weights {bad} hold NaN or inf"
+        )
     try:
         decoder.load_state_dict(state)
     except (RuntimeError, TypeError) as err:

@@ -120,6 +120,12 @@ def save_map(
         sparse = source
     else:
         raise TypeError(f"source must be a HashGridMap or a SparseMap, got {type(source)}.")
+    for level, values in enumerate(sparse.values):
+        if not bool(torch.isfinite(values).all()):  # refused where it is made, not at the reader
+            raise ValueError(
+                f"save_map: level {level} of the map for {os.fspath(path)!r} holds NaN or inf "
+                "values (a diverged fit?); nothing was written"
+            )
     sparse = SparseMap(
         config=sparse.config,
         rows=tuple(_cpu(r) for r in sparse.rows),

@@ -13,6 +13,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -184,6 +185,15 @@ def write_eval_json(
         >>> json.loads(out.read_text())
         {'method': 'Map-BC', 'task': 'PickCube-v1', 'eval/id/reward': 1.5, 'train_steps': 4, 'checkpoint': None}
     """
+    bad = [k for k, v in metrics.items() if not math.isfinite(float(v))]
+    bad += [
+        f"episodes/{name}/{metric}"
+        for name, outcomes in (episodes or {}).items()
+        for metric, values in outcomes.items()
+        if not all(math.isfinite(float(v)) for v in values)
+    ]
+    if bad:  # JSON has no NaN: a file with one would only fail the study's tables later
+        raise ValueError(f"write_eval_json: {os.fspath(path)!r}: {bad} are NaN or infinite")
     summary: dict[str, Any] = {"method": method, "task": task, **metrics}
     summary.update({name: int(value) for name, value in counts.items()})
     summary["checkpoint"] = None if checkpoint is None else str(Path(checkpoint).resolve())
@@ -218,9 +228,13 @@ def read_eval_json(
     evaluated split (``eval/id/...``, ``eval/ood/...`` and their ``random/`` baselines) must carry
     all of :data:`METRICS`, and ``eval/id/`` must be there.
     """
+
+    def refuse(constant: str) -> None:  # json accepts NaN and Infinity, which JSON has not
+        raise ValueError(f"{constant} is not a JSON number")
+
     try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        data = json.loads(Path(path).read_text(), parse_constant=refuse)
+    except (OSError, ValueError) as err:  # JSONDecodeError is a ValueError
         raise EvalFileError(f"{str(path)!r}: not a readable eval.json ({err})") from err
     if not isinstance(data, dict):
         raise EvalFileError(f"{str(path)!r}: eval.json must hold one JSON object")
