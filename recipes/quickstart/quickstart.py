@@ -304,8 +304,9 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
         run = _ppo("privileged", what, out / "privileged", args, python, maps)
         stages += [run, _test(cfg, "privileged", names["privileged"], run, python)]
     needs_stage1 = {"no_map", "map_offline", "paper_token", "oracle_map"} & set(methods)
-    for seed in cfg.seeds:  # each seed's runs, then their test evaluations
-        tests: list[Stage] = []
+    # per seed: each run, then its test evaluation (a study in parts reports what has finished);
+    # No map (Image-RL continued) first, the comparison every Map-RL variant is measured against
+    for seed in cfg.seeds:
         seed_dir = out / f"seed_{seed}"
         common = _ppo_common(cfg, out, seed)
         s1 = seed_dir / "stage1"
@@ -325,7 +326,27 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
             run = _ppo(stage1, f"stage 1 ({seen}), {n1} frames", s1, args, python, maps)
             stages.append(run)
             if cfg.image.use:
-                tests.append(_test(cfg, "stage1", names["stage1"], run, python))
+                stages.append(_test(cfg, "stage1", names["stage1"], run, python))
+        if "no_map" in methods:
+            args = [
+                *common,
+                override("curriculum.stage", 1),
+                override("collector.total_frames", n1 + n2),
+                *p.overrides,
+            ]
+            what = f"{names['no_map']}: stage 1 continued to {n1 + n2} frames"
+            run = _ppo(
+                f"seed_{seed}/no_map",
+                what,
+                seed_dir / "no_map",
+                args,
+                python,
+                after=(*maps, stage1),
+                seed_checkpoint=s1 / "checkpoints",
+            )
+            stages.append(run)
+            random = cfg.eval.random_baseline
+            stages.append(_test(cfg, "no_map", names["no_map"], run, python, random=random))
         stage2 = {
             "map_offline": (None, []),
             "paper_token": (
@@ -360,8 +381,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                 python,
                 after=(*_maps_read(cfg, encoder), stage1),
             )
-            stages.append(run)
-            tests.append(_test(cfg, name, names[name], run, python))
+            stages += [run, _test(cfg, name, names[name], run, python)]
             if name != "map_offline":
                 continue
             evals = []
@@ -384,28 +404,7 @@ def ppo_stages(cfg: DictConfig, out: Path, python: str) -> list[Stage]:
                     else []
                 )
                 extra_eval = [override("mapping.mode", mode), *online, *moved]
-                tests.append(_test(cfg, eval_name, names[eval_name], run, python, extra_eval))
-        if "no_map" in methods:
-            args = [
-                *common,
-                override("curriculum.stage", 1),
-                override("collector.total_frames", n1 + n2),
-                *p.overrides,
-            ]
-            what = f"{names['no_map']}: stage 1 continued to {n1 + n2} frames"
-            run = _ppo(
-                f"seed_{seed}/no_map",
-                what,
-                seed_dir / "no_map",
-                args,
-                python,
-                after=(*maps, stage1),
-                seed_checkpoint=s1 / "checkpoints",
-            )
-            stages.append(run)
-            random = cfg.eval.random_baseline
-            tests.append(_test(cfg, "no_map", names["no_map"], run, python, random=random))
-        stages += tests
+                stages.append(_test(cfg, eval_name, names[eval_name], run, python, extra_eval))
     return stages
 
 

@@ -62,12 +62,12 @@ def test_every_stage_command_composes_with_its_recipe_config(tmp_path):
         "oracle/maps_val",
         "oracle/maps_test",
         "seed_0/stage1",
-        "seed_0/map_offline",
-        "seed_0/oracle_map",
         "seed_0/no_map",
-        "seed_0/test/map_offline",
-        "seed_0/test/oracle_map",
         "seed_0/test/no_map",
+        "seed_0/map_offline",
+        "seed_0/test/map_offline",
+        "seed_0/oracle_map",
+        "seed_0/test/oracle_map",
     ]
     maps = ("maps_train", "maps_val", "maps_test")
     for stage in stages:
@@ -118,21 +118,21 @@ def test_the_study_runs_every_method_per_seed_with_the_same_ppo_and_perception(t
         cfg = compose("rl_study")
     stages = all_stages(cfg, tmp_path)
     per_seed = [s.name.split("/", 1)[1] for s in stages if s.name.startswith("seed_0/")]
-    assert per_seed == [
+    assert per_seed == [  # each run's test evaluation right after it: a part reports it
         "stage1",
-        "map_offline",
-        "paper_token",
-        "oracle_map",
-        "no_map",
         "test/stage1",
+        "no_map",
+        "test/no_map",
+        "map_offline",
         "test/map_offline",
         "test/token_follower",
         "test/map_online",
         "test/displaced_offline",
         "test/displaced_online",
+        "paper_token",
         "test/paper_token",
+        "oracle_map",
         "test/oracle_map",
-        "test/no_map",
     ]
     assert [s.name for s in stages].count("privileged") == 1
     ppo = [s for s in stages if "maps_" not in s.name]
