@@ -28,6 +28,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "EVAL_OVERRIDES",
+    "SEED_MAX",
+    "check_seed_list",
     "eval_only_config",
     "check_device",
     "check_fresh_checkpoint_dir",
@@ -95,6 +97,34 @@ def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
     if not path.is_file():
         raise ConfigError(f"{what}: no checkpoint at {str(path)!r}")
     return path
+
+
+SEED_MAX = 2**32 - 1
+"""The largest seed (numpy's and the env's generators take 32-bit seeds)."""
+
+
+def check_seed_list(cfg: DictConfig, key: str) -> None:
+    """Check that ``key`` holds a list of integer seeds in ``[0, SEED_MAX]``, before any work
+    (an evaluation seed of -5 would otherwise fail after the whole training).
+
+    Raises:
+        ConfigError: naming the key and the bad entries.
+
+    Examples:
+        >>> try:
+        ...     check_seed_list(OmegaConf.create({"eval": {"seeds": [1, -5]}}), "eval.seeds")
+        ... except ConfigError as err:
+        ...     print(err)
+        eval.seeds must hold integers in [0, 4294967295], got [-5]
+    """
+    values = OmegaConf.select(cfg, key)
+    if values is None or isinstance(values, str | int | float):
+        raise ConfigError(f"{key} must be a list of integer seeds, got {values!r}")
+    bad = [
+        v for v in values if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= SEED_MAX
+    ]
+    if bad:
+        raise ConfigError(f"{key} must hold integers in [0, {SEED_MAX}], got {bad}")
 
 
 def check_values(

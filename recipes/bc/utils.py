@@ -18,7 +18,7 @@ from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.points.registry import AGGREGATORS
-from sbp_rl.runs import check_values
+from sbp_rl.runs import SEED_MAX, check_seed_list, check_values
 from sbp_rl.train.bc_data import (
     demo_meta,
     key_path,
@@ -125,7 +125,7 @@ def _check_demos(cfg: DictConfig) -> None:
 
 
 VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
-    "seed": (int, 0, None),
+    "seed": (int, 0, SEED_MAX),
     "env.num_envs": (int, 1, None),
     "env.max_episode_steps": (int, 1, None),
     "env.camera_size": (int, 1, None),
@@ -168,6 +168,7 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
     splits (present, matching the grid, the encoder and the decoder).
     """
     check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps", "data.num_episodes"])
+    check_seed_list(cfg, "eval.seeds")
     m = cfg.model
     if m.method not in BC_METHODS:
         raise ConfigError(f"model.method must be one of {list(BC_METHODS)}, got {m.method!r}")

@@ -21,7 +21,7 @@ from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder
 from sbp_rl.modules.points.registry import AGGREGATORS
-from sbp_rl.runs import check_device, check_values, resolve_checkpoint
+from sbp_rl.runs import SEED_MAX, check_device, check_seed_list, check_values, resolve_checkpoint
 from sbp_rl.train import collectors, eval_files
 from sbp_rl.train.evaluation import EvalStats
 from sbp_rl.train.models import check_semantic_heads
@@ -74,7 +74,7 @@ ADDED_KEYS = {
 
 
 VALUE_RULES: dict[str, tuple[type, float | None, float | None]] = {
-    "seed": (int, 0, None),
+    "seed": (int, 0, SEED_MAX),
     "env.max_episode_steps": (int, 1, None),
     "env.camera_size": (int, 1, None),
     "collector.total_frames": (int, 1, None),
@@ -111,6 +111,7 @@ def check_config(cfg: DictConfig) -> None:
     decoder) and the stage-1 checkpoint of stage 2.
     """
     check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps"])
+    check_seed_list(cfg, "eval.seeds")
     for key in ("optim.device", "collector.device", "env.device"):
         check_device(key, OmegaConf.select(cfg, key))
     m, c = cfg.mapping, cfg.collector

@@ -178,6 +178,10 @@ def test_spp_scene_id_selects_the_arrangement(spp):
         gym.make(SPP, sim_backend="cpu", split="ood", scene_id=20)
     with pytest.raises(ValueError, match="split must be one of"):
         gym.make(SPP, sim_backend="cpu", split="bogus")
+    with pytest.raises(ValueError, match="scene_id must be None or an integer, got 3.7"):
+        gym.make(SPP, sim_backend="cpu", scene_id=3.7)  # not scene 3
+    with pytest.raises(ValueError, match="scene_id must be None or an integer, got True"):
+        gym.make(OOVP, sim_backend="cpu", scene_id=True)
 
 
 @pytest.mark.maniskill

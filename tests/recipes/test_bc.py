@@ -354,6 +354,7 @@ def test_config_errors_name_the_problem(demos, tmp_path):
     fails(r"data.batch_size must be an integer >= 1, got 0", "data.batch_size=0")
     fails(r"model.act.dropout must be a number in \[0.0, 1.0\], got 1.5", "model.act.dropout=1.5")
     fails(r"eval.video_episodes must be an integer >= 1", "eval.video_episodes=0")
+    fails(r"eval.seeds must hold integers in \[0, 4294967295\], got \[-5\]", "eval.seeds=[-5]")
     fails(r"model.image.pool_size must be an integer >= 1", "model.image.pool_size=0")
     fails(
         r"centroid_origin='extra/tcp_pose' moves the semantic heads' centroids, and "

@@ -31,6 +31,7 @@ from sbp_rl.envs.tasks.scene_splits import (
     ROOM_HALF_EXTENT,
     ROOM_SPLITS,
     TARGET_HALF_SIZE,
+    check_scene_id,
     room_layout,
 )
 
@@ -108,6 +109,7 @@ class OutOfViewPickEnv(BaseEnv):
         if split not in ROOM_SPLITS:
             raise ValueError(f"split must be one of {tuple(ROOM_SPLITS)}, got {split!r}")
         all_ids = sorted(i for ids in ROOM_SPLITS.values() for i in ids)
+        check_scene_id(scene_id)
         if scene_id is not None and int(scene_id) not in all_ids:
             raise ValueError(
                 f"scene_id must be None or a layout id in 0..{all_ids[-1]}, got {scene_id!r}"

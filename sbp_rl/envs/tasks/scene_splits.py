@@ -43,6 +43,7 @@ __all__ = [
     "FurnitureSpec",
     "RoomLayout",
     "TabletopSceneSet",
+    "check_scene_id",
     "room_layout",
     "room_split_ids",
     "nearest_training_goal",
@@ -116,6 +117,23 @@ class TabletopSceneSet:
 
     def __len__(self) -> int:
         return len(self.basket)
+
+
+def check_scene_id(scene_id) -> None:
+    """Raise ``ValueError`` unless ``scene_id`` is ``None`` or an integer (``3.7`` would read
+    scene 3, ``True`` scene 1).
+
+    Examples:
+        >>> check_scene_id(3); check_scene_id(None)
+        >>> check_scene_id(3.7)
+        Traceback (most recent call last):
+        ...
+        ValueError: scene_id must be None or an integer, got 3.7
+    """
+    if scene_id is not None and (
+        isinstance(scene_id, bool) or not isinstance(scene_id, int | np.integer)
+    ):
+        raise ValueError(f"scene_id must be None or an integer, got {scene_id!r}")
 
 
 def _check_split(split: str, allowed) -> None:

@@ -29,6 +29,7 @@ from sbp_rl.envs.tasks.scene_splits import (
     BASKET_INNER_HALF,
     CLUTTER_HALF_SIZES,
     TABLETOP_NUM_SCENES,
+    check_scene_id,
     tabletop_scene_set,
 )
 
@@ -100,6 +101,7 @@ class SequentialPickPlaceEnv(BaseEnv):
         if split not in TABLETOP_NUM_SCENES:
             raise ValueError(f"split must be one of {tuple(TABLETOP_NUM_SCENES)}, got {split!r}")
         n = TABLETOP_NUM_SCENES[split]
+        check_scene_id(scene_id)
         if scene_id is not None and not (0 <= int(scene_id) < n):
             raise ValueError(
                 f"scene_id must be None or in [0, {n}) for split {split!r}, got {scene_id!r}"
