@@ -558,12 +558,16 @@ def main(cfg: DictConfig) -> None:
     if cfg.report_only:  # the report of the stages that have finished, nothing run
         timings = finished_timings([*maps, *stages])
     else:
-        timings = run_all(maps, out, base, keys, say, jobs=cfg.jobs)
-        for root in (out, out / ORACLE) if "oracle_map" in cfg.methods else (out,):
-            map_file_pattern(root / "maps", scene_ids(cfg, held_out(cfg)))
-        timings |= run_all(stages, out, base, keys, say, jobs=cfg.jobs)
-        # wall-clock time over every invocation (stages run `jobs` at once: their sum is more)
-        summary["wall_s"] = summary.get("wall_s", 0.0) + time.perf_counter() - start
+        try:
+            timings = run_all(maps, out, base, keys, say, jobs=cfg.jobs)
+            for root in (out, out / ORACLE) if "oracle_map" in cfg.methods else (out,):
+                map_file_pattern(root / "maps", scene_ids(cfg, held_out(cfg)))
+            timings |= run_all(stages, out, base, keys, say, jobs=cfg.jobs)
+        finally:  # wall-clock time over every invocation, an interrupted part's too (stages
+            # run `jobs` at once: their sum is more)
+            summary["wall_s"] = summary.get("wall_s", 0.0) + time.perf_counter() - start
+            text = json.dumps(summary)
+            atomic_write(summary_path, lambda tmp: Path(tmp).write_text(text))
     wall = summary.get("wall_s", 0.0)
     hydra_cfg = HydraConfig.get()
     command = " ".join(

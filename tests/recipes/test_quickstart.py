@@ -407,3 +407,25 @@ def test_a_killed_or_interrupted_job_ends_its_stage(tmp_path, how, jobs):
         return
     os.kill(stage_pid, signal.SIGKILL)
     pytest.fail(f"the stage (pid {stage_pid}) outlived its job ({how})")
+
+
+def test_an_interrupted_job_still_records_its_wall_clock_time(tmp_path):
+    """A part that stops early (here its first stage fails at once) adds its time to
+    quickstart.json, so that a report over several parts counts every one."""
+    import subprocess
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(RECIPES / "quickstart" / "quickstart.py"),
+            "python=/bin/false",  # every stage's interpreter fails at once
+            f"hydra.run.dir={run_dir}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0 and "maps_train failed (exit code 1)" in proc.stderr
+    summary = json.loads((run_dir / "quickstart.json").read_text())
+    assert summary["wall_s"] > 0
