@@ -128,9 +128,10 @@ def make_patch_encoder(
     where: str = "encoder",
 ) -> nn.Module:
     """The patch encoder a config group describes (see :func:`patch_encoder_identity`): the
-    oracle over ``segmentation_id_map`` (its ``rename`` applied; ``patch_size`` and ``pooling``
-    from the group), or the frozen, pretrained EfficientNet-Lite0 (``strides``,
-    ``image_size``), which reads RGB alone.
+    oracle over ``segmentation_id_map`` (``rename``, or else the group's own ``rename``, applied;
+    ``patch_size`` and ``pooling`` from the group), or the frozen, pretrained EfficientNet-Lite0
+    (``strides``, ``image_size``), which reads RGB alone. The ``encoder`` group a map build
+    recorded (``summary.json``'s ``config.encoder``) rebuilds the encoder of its maps.
 
     Examples:
         >>> enc = make_patch_encoder({"type": "efficientnet_lite0", "strides": [8]})
@@ -145,7 +146,7 @@ def make_patch_encoder(
             raise ConfigError(f"{where}: the oracle encoder needs the env's segmentation ids")
         return OracleSemanticEncoder.from_segmentation_id_map(
             segmentation_id_map,
-            dict(rename or {}),
+            dict(encoder.get("rename") or {} if rename is None else rename),
             patch_size=encoder.get("patch_size", 8),
             pooling=encoder.get("pooling", "mean"),
         )

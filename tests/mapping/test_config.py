@@ -7,7 +7,13 @@ import torch
 from omegaconf import OmegaConf
 
 from sbp_rl.errors import ConfigError
-from sbp_rl.mapping.config import encoder_identity, grid_config, make_decoder, map_expect
+from sbp_rl.mapping.config import (
+    encoder_identity,
+    grid_config,
+    make_decoder,
+    make_patch_encoder,
+    map_expect,
+)
 from sbp_rl.mapping.decoder_file import save_decoder
 from sbp_rl.mapping.map_file import save_map
 from sbp_rl.mapping.map_set import MapSet
@@ -57,6 +63,23 @@ def test_encoder_identity_names_the_oracle_or_the_backbone_and_nothing_else(tmp_
         match=r"mapping.encoder: .*one of \['oracle', 'efficientnet_lite0'\], got 'dinov2'",
     ):
         encoder_identity(m)
+
+
+def test_a_recorded_encoder_group_rebuilds_its_oracle_with_its_own_renames():
+    """summary.json's ``config.encoder`` of a build gives back the encoder of its maps: the
+    group's ``rename`` applies unless one is passed (the names decide what the oracle embeds)."""
+    from types import SimpleNamespace as Obj
+
+    ids = {16: Obj(name="table-workspace"), 18: Obj(name="cube"), 19: Obj(name="basket")}
+    group = {"type": "oracle", "rename": {"cube": "red cube", "basket": ""}}
+    assert make_patch_encoder(group, ids).id_to_name == {16: "table-workspace", 18: "red cube"}
+    assert make_patch_encoder(group, ids, {}).id_to_name == {
+        16: "table-workspace",
+        18: "cube",
+        19: "basket",
+    }
+    with pytest.raises(ConfigError, match="needs the env's segmentation ids"):
+        make_patch_encoder(group)
 
 
 def test_make_decoder_seeded_frozen_and_from_file(tmp_path):
