@@ -185,6 +185,23 @@ def test_spp_scene_id_selects_the_arrangement(spp):
 
 
 @pytest.mark.maniskill
+def test_spp_scene_ids_draws_every_episode_from_the_subset():
+    env = gym.make(SPP, sim_backend="cpu", split="val", scene_ids=[3, 11])
+    drawn = {int(env.reset(seed=k)[1]["scene_id"][0]) for k in range(12)}
+    assert drawn == {3, 11}
+    assert int(env.reset(seed=0, options={"scene_id": 5})[1]["scene_id"][0]) == 5  # a reset's own
+    env.close()
+    for bad, match in (
+        ({"scene_ids": [3, 20]}, r"scene_ids \[20\] do not exist in split 'val'"),
+        ({"scene_ids": []}, "non-empty list"),
+        ({"scene_ids": [1.5]}, "got 1.5"),
+        ({"scene_ids": [1], "scene_id": 1}, "not both"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            gym.make(SPP, sim_backend="cpu", split="val", **bad)
+
+
+@pytest.mark.maniskill
 def test_spp_reward_in_unit_interval(spp):
     spp.reset(seed=1)
     spp.action_space.seed(0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -43,9 +44,10 @@ episode. ``("extra", "task_id")`` says which object to move now (0: red cube, 1:
 stand next to the objects and hide them from some viewpoints.
 
 **Randomizations:**
-- the scene arrangement (basket, objects and clutter poses) is one of 100 training or 20 novel (OOD)
-  arrangements, chosen by the ``split`` and ``scene_id`` env kwargs (or ``options["scene_id"]`` at reset);
-  with ``scene_id=None`` it is drawn uniformly from the split per episode. Training baskets stand beside
+- the scene arrangement (basket, objects and clutter poses) is one of the split's arrangements
+  (100 training; 20 each for ood, val and test), chosen by the ``split`` and ``scene_id`` env kwargs
+  (or ``options["scene_id"]`` at reset); with ``scene_id=None`` it is drawn uniformly per episode
+  from the split, or from its subset ``scene_ids`` (fewer arrangements to train on). Training baskets stand beside
   the workspace, OOD baskets in its middle, so the splits never share an arrangement
 - the order of the two objects is drawn uniformly per episode
 - the robot's initial joint positions get Gaussian noise (std ``robot_init_qpos_noise``, default 0.02)
@@ -95,6 +97,7 @@ class SequentialPickPlaceEnv(BaseEnv):
         robot_uids: str = "panda_wristcam",
         split: str = "train",
         scene_id: int | None = None,
+        scene_ids: Sequence[int] | None = None,
         robot_init_qpos_noise: float = 0.02,
         **kwargs,
     ):
@@ -106,8 +109,21 @@ class SequentialPickPlaceEnv(BaseEnv):
             raise ValueError(
                 f"scene_id must be None or in [0, {n}) for split {split!r}, got {scene_id!r}"
             )
+        if scene_ids is not None:
+            if scene_id is not None:
+                raise ValueError("give scene_id (one scene) or scene_ids (a subset), not both")
+            if isinstance(scene_ids, str | int) or not len(scene_ids):
+                raise ValueError(f"scene_ids must be a non-empty list of ids, got {scene_ids!r}")
+            for i in scene_ids:
+                check_scene_id(i)
+            bad = sorted({int(i) for i in scene_ids if not 0 <= int(i) < n})
+            if bad:
+                raise ValueError(
+                    f"scene_ids {bad} do not exist in split {split!r} (ids 0..{n - 1})"
+                )
         self.split = split
         self.scene_id = None if scene_id is None else int(scene_id)
+        self.scene_ids = None if scene_ids is None else tuple(int(i) for i in scene_ids)
         self.scene_set = tabletop_scene_set(split)
         self.robot_init_qpos_noise = robot_init_qpos_noise
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -192,7 +208,10 @@ class SequentialPickPlaceEnv(BaseEnv):
             self.table_scene.initialize(env_idx)
             scene_id = options.get("scene_id", self.scene_id)
             n_scenes = len(self.scene_set)
-            if scene_id is None:
+            if scene_id is None and self.scene_ids is not None:
+                pool = torch.tensor(self.scene_ids)
+                ids = pool[torch.randint(len(pool), (b,))]
+            elif scene_id is None:
                 ids = torch.randint(n_scenes, (b,))
             else:
                 ids = torch.as_tensor(scene_id, dtype=torch.long).reshape(-1).expand(b).clone()
