@@ -88,10 +88,23 @@ class Stage:
     frames: int | None = None
     unkeyed: tuple[str, ...] = ()
 
-    def key(self, upstream: str = "") -> str:
+    def key(self, upstream: str = "", out: Path | None = None) -> str:
         """Digest of the command (interpreter and what leaves results alone, such as videos,
-        left out) and of the stages it depends on."""
-        kept = [a for a in self.command[1:] if not a.startswith(UNKEYED + self.unkeyed)]
+        left out) and of the stages it depends on. Paths under the job's folder ``out`` and
+        the recipes' folder count relative to them, so that a job moved or copied to another
+        folder or checkout keeps its finished stages."""
+        from sbp_rl.cli import recipes_dir
+
+        roots = [(str(recipes_dir().resolve()), "<recipes>")]
+        if out is not None:
+            roots.insert(0, (str(Path(out).resolve()), "<out>"))
+        kept = []
+        for arg in self.command[1:]:
+            if arg.startswith(UNKEYED + self.unkeyed):
+                continue
+            for root, name in roots:
+                arg = arg.replace(root, name)
+            kept.append(arg)
         text = json.dumps([upstream, *kept])
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -379,7 +392,7 @@ def run_all(
         )
     for stage in stages:
         upstream = "|".join(keys[name] for name in stage.after)
-        keys[stage.name] = stage.key(upstream)
+        keys[stage.name] = stage.key(upstream, out)
     listed = set(names)  # an `after` outside the list ran in an earlier run_all
     timings: dict[str, float] = {}
 

@@ -230,6 +230,21 @@ def test_finished_stages_are_skipped_and_changed_ones_redone(tmp_path):
     assert not st.is_done(stage, other)
 
 
+def test_a_job_moved_to_another_folder_keeps_its_stage_keys(tmp_path):
+    """Paths under the job's folder and the recipes' folder count relative to them: a job
+    copied elsewhere (another checkout, a results archive) skips what it had finished; any
+    other path is part of the key."""
+
+    def stage(root: Path, data: str = "/data/a") -> st.Stage:
+        command = (sys.executable, st.recipe("ppo"), f"mapping.map_dir={root / 'maps'}", data)
+        return st.Stage("s", "a stage", command, root / "s", ())
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert stage(a).key("u", a) == stage(b).key("u", b)
+    assert stage(a).key("u", a) != stage(a, "/data/b").key("u", a)
+    assert stage(a).key("u") != stage(b).key("u")  # no job folder given: absolute paths
+
+
 def test_interrupted_resumable_stage_continues_in_its_folder(tmp_path):
     stage = fake_stage(tmp_path, "p.write_text(p.read_text() + 'x' if p.exists() else 'x')", True)
     key = stage.key()
