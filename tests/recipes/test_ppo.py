@@ -482,11 +482,11 @@ def test_unknown_key_fails_before_any_work(tmp_path):
 def test_a_run_dir_in_use_is_refused(tmp_path):
     """A second run in a run dir whose owner lives (here: this test's process) stops at once."""
     import os
-    import socket
 
-    owner = {"pid": os.getpid(), "host": socket.gethostname(), "started": 0.0}
-    (tmp_path / ".run.lock").write_text(json.dumps(owner))
-    proc = run_recipe(tmp_path, check=False)
+    from sbp_rl.run_lock import RunLock
+
+    with RunLock(tmp_path):
+        proc = run_recipe(tmp_path, check=False)
     assert proc.returncode != 0 and f"is in use by pid {os.getpid()}" in proc.stderr
     assert not (tmp_path / "checkpoints").exists()
 
