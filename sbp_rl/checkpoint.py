@@ -22,7 +22,7 @@ import io
 import os
 import random
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -223,15 +223,56 @@ def load_checkpoint(
         weights_only=True,
     )
     if payload["version"] < 2:
-        return payload["state"]
+        return _checked(payload["state"], path)
     data, digest = payload.get("state_bytes"), payload.get("sha256")
     if not isinstance(data, bytes) or hashlib.sha256(data).hexdigest() != digest:
         raise CheckpointError(
             f"checkpoint {os.fspath(path)!r} is corrupt: its state does not match its SHA-256"
         )
     try:
-        return torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as err:
         raise CheckpointError(
             f"cannot read checkpoint {os.fspath(path)!r} ({type(err).__name__}: {err})"
         ) from err
+    return _checked(state, path)
+
+
+def _checked(state: Any, path: Path) -> Any:
+    """``state``, once nothing in it can reach outside the run: its saved ``config`` holds
+    resolved values only (an ``${...}`` string would be resolved, ``${oc.env:...}`` reading
+    the environment), and every logger ``exp_name`` is a plain folder name (the resumed logger
+    rewrites the CSV files under it)."""
+
+    def walk(node: Any, where: str, check) -> None:
+        if isinstance(node, Mapping):
+            for key, value in node.items():
+                walk(value, f"{where}.{key}" if where else str(key), check)
+                check(f"{where}.{key}" if where else str(key), key, value)
+        elif isinstance(node, list | tuple):
+            for i, value in enumerate(node):
+                walk(value, f"{where}[{i}]", check)
+                check(f"{where}[{i}]", None, value)
+
+    def no_interpolation(where: str, key: Any, value: Any) -> None:
+        if isinstance(value, str) and "${" in value:
+            raise CheckpointError(
+                f"checkpoint {os.fspath(path)!r}: its config holds an interpolation at {where} "
+                f"({value!r}); a saved config holds resolved values only"
+            )
+
+    def plain_exp_name(where: str, key: Any, value: Any) -> None:
+        if key == "exp_name" and (
+            not isinstance(value, str)
+            or value in ("", ".", "..")
+            or any(c in value for c in ("/", "\\", "\0"))
+        ):
+            raise CheckpointError(
+                f"checkpoint {os.fspath(path)!r}: its logger state's {where} ({value!r}) is "
+                "not a plain folder name"
+            )
+
+    if isinstance(state, Mapping):
+        walk(state.get("config"), "config", no_interpolation)
+        walk(state.get("logger"), "logger", plain_exp_name)
+    return state
