@@ -44,6 +44,7 @@ __all__ = [
     "resolve_device",
     "timer_means",
     "write_json",
+    "write_hydra_record",
 ]
 
 
@@ -174,6 +175,29 @@ def check_device(key: str, device: str | None) -> None:
             torch.device(device)
         except RuntimeError as err:
             raise ConfigError(f"{key}: {err}") from err
+
+
+def write_hydra_record(cfg: DictConfig, folder: str | os.PathLike = ".hydra") -> None:
+    """Write what Hydra records in a run dir (``config.yaml``: the run's config, ``hydra.yaml``,
+    ``overrides.yaml``) into ``folder``, once the run owns the dir.
+
+    The recipes set ``hydra.output_subdir: null`` so that Hydra writes nothing there before the
+    run's lock and resume checks: a refused launch (a second run, ``seed=7`` against a seed-0
+    checkpoint) then leaves the live run's record as it was, where Hydra would have rewritten it
+    with the refused command's config. Each file is replaced atomically.
+    """
+    from hydra.core.hydra_config import HydraConfig
+
+    hydra_cfg = HydraConfig.instance().cfg
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    texts = {
+        "config.yaml": OmegaConf.to_yaml(cfg),
+        "hydra.yaml": OmegaConf.to_yaml(hydra_cfg),
+        "overrides.yaml": OmegaConf.to_yaml(hydra_cfg.hydra.overrides.task),
+    }
+    for name, text in texts.items():
+        atomic_write(folder / name, lambda tmp, text=text: Path(tmp).write_text(text))
 
 
 def check_fresh_checkpoint_dir(folder: str | os.PathLike, resume: bool) -> None:

@@ -60,6 +60,7 @@ def main(cfg: DictConfig) -> None:
         resolve_device,
         timer_means,
         video_paths,
+        write_hydra_record,
     )
     from sbp_rl.train.bc_data import load_demos, make_replay_buffer, required_obs
     from sbp_rl.train.bc_policy import EXECUTION, ChunkActor, load_map_bank, make_bc_policy
@@ -95,6 +96,7 @@ def main(cfg: DictConfig) -> None:
     lead = rank == 0  # only the first rank logs, checkpoints and evaluates
     if lead:
         lock_run_dir()  # one run per run dir (Hydra runs this inside it)
+        write_hydra_record(cfg)  # the run owns its dir now: .hydra/ records its config
     torch.manual_seed(cfg.seed)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)

@@ -165,5 +165,7 @@ checkpoint:
   resume: false                # continue from the newest checkpoint in dir (same run dir: hydra.run.dir=...)
 
 hydra:
+  output_subdir: null         # .hydra/ is written by the run once it owns the dir (a refused launch
+                               # leaves the live run's record alone)
   job:
     chdir: true                # run inside the run dir (logs, checkpoints, eval.json land there)

@@ -52,7 +52,6 @@ def main(cfg: DictConfig) -> None:
     )
 
     from sbp_rl import keys as _keys
-    from sbp_rl._io import atomic_write
     from sbp_rl.checkpoint import (
         checkpoint_path,
         latest_checkpoint,
@@ -72,6 +71,7 @@ def main(cfg: DictConfig) -> None:
         resolve_device,
         timer_means,
         video_paths,
+        write_hydra_record,
     )
     from sbp_rl.train.collectors import ray_session, reseed
     from sbp_rl.train.eval_files import eval_table
@@ -94,11 +94,6 @@ def main(cfg: DictConfig) -> None:
         cfg = eval_only_config(
             cfg, evaluated["config"], HydraConfig.get().overrides.task, eval_from, EVAL_CONDITIONS
         )
-        # The run dir's resolved config is the one evaluated (the command line: overrides.yaml).
-        subdir = HydraConfig.get().output_subdir
-        if subdir is not None:
-            text = OmegaConf.to_yaml(cfg)
-            atomic_write(Path(subdir) / "config.yaml", lambda tmp: Path(tmp).write_text(text))
         torchrl_logger.info(f"evaluating {eval_from}")
 
     # Checks first: a bad config fails here, before any env, model or worker exists.
@@ -118,6 +113,8 @@ def main(cfg: DictConfig) -> None:
         torchrl_logger.info(
             f"checkpoint.resume: no checkpoint in {cfg.checkpoint.dir}, starting afresh"
         )
+    # the run owns its dir now: .hydra/ records its config (an evaluation's: the one evaluated)
+    write_hydra_record(cfg)
 
     torch.manual_seed(cfg.seed)
     if cfg.num_threads:

@@ -140,12 +140,13 @@ def demos(tmp_path_factory) -> Demos:
     return d
 
 
-def run_recipe(demos, run_dir: Path, *overrides: str, torchrun: bool = False):
+def run_recipe(demos, run_dir: Path, *overrides: str, torchrun: bool = False, check: bool = True):
     launcher = []
     if torchrun:
         launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
     overrides = (*TINY, *demos.overrides, *overrides)
-    return run_script("bc", run_dir, overrides, launcher=launcher, env={"OMP_NUM_THREADS": "1"})
+    env = {"OMP_NUM_THREADS": "1"}
+    return run_script("bc", run_dir, overrides, launcher=launcher, env=env, check=check)
 
 
 def csv_rows(run_dir: Path, metric: str) -> list[str]:
@@ -185,6 +186,11 @@ def test_resume_continues_identically(demos, map_bc_run, tmp_path):
     for key, value in reference["optimizer"]["state"].items():
         torch.testing.assert_close(resumed["optimizer"]["state"][key], value, rtol=0, atol=0)
     assert csv_rows(run_dir, "train/loss_act") == csv_rows(map_bc_run, "train/loss_act")
+    # a refused resume (another seed) leaves the run's record alone
+    record = {p.name: p.read_bytes() for p in (run_dir / ".hydra").iterdir()}
+    refused = run_recipe(demos, run_dir, "checkpoint.resume=true", "seed=7", check=False)
+    assert refused.returncode != 0 and "seed" in refused.stderr
+    assert {p.name: p.read_bytes() for p in (run_dir / ".hydra").iterdir()} == record
 
 
 def test_eval_only_writes_eval_json(demos, map_bc_run, tmp_path):

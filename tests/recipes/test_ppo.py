@@ -223,9 +223,13 @@ def test_resume_continues_identically(stage1, tmp_path):
     assert csv_rows(tmp_path, "train/reward") == csv_rows(stage1, "train/reward")
     # a fresh run in that run dir is refused: it would prune or later resume the other run's files
     kept = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
-    fresh = run_recipe(tmp_path, check=False)
+    record = {p.name: p.read_bytes() for p in (tmp_path / ".hydra").iterdir()}
+    fresh = run_recipe(tmp_path, "seed=7", check=False)
     assert fresh.returncode != 0 and "checkpoint.resume=true to continue it" in fresh.stderr
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == kept
+    # ... and leaves the run's record alone (Hydra wrote the refused config there before)
+    assert {p.name: p.read_bytes() for p in (tmp_path / ".hydra").iterdir()} == record
+    assert set(record) == {"config.yaml", "hydra.yaml", "overrides.yaml"}
 
 
 def test_an_evaluation_between_batches_leaves_training_unchanged(stage1, tmp_path):
@@ -488,7 +492,7 @@ def test_a_run_dir_in_use_is_refused(tmp_path):
     with RunLock(tmp_path):
         proc = run_recipe(tmp_path, check=False)
     assert proc.returncode != 0 and f"is in use by pid {os.getpid()}" in proc.stderr
-    assert not (tmp_path / "checkpoints").exists()
+    assert not (tmp_path / "checkpoints").exists() and not (tmp_path / ".hydra").exists()
 
 
 def test_missing_map_file_fails_before_any_work(tmp_path):
