@@ -37,6 +37,8 @@ class RunLock:
 
     Args:
         run_dir (str | os.PathLike): the run dir (created if needed).
+        name (str): the lock file's name in it. Defaults to ``".run.lock"``; an output file
+            shared by runs of different dirs takes its own (``".demos.h5.lock"``).
 
     Raises:
         RunLockError: on :meth:`acquire`, while another process holds the lock (the message
@@ -53,8 +55,8 @@ class RunLock:
         run dir ... is in use by pid ...
     """
 
-    def __init__(self, run_dir: str | os.PathLike) -> None:
-        self.path = Path(run_dir).resolve() / LOCK_NAME
+    def __init__(self, run_dir: str | os.PathLike, name: str = LOCK_NAME) -> None:
+        self.path = Path(run_dir).resolve() / name
         self._fd: int | None = None
 
     @property
@@ -132,13 +134,13 @@ def _describe(owner: dict | None) -> str:
     return f"pid {owner['pid']} on host {owner['host']!r} since {since}"
 
 
-def lock_run_dir(run_dir: str | os.PathLike = ".") -> RunLock:
-    """Take ``run_dir``'s lock for the rest of this process (released at exit, and by the
-    kernel whenever the process ends).
+def lock_run_dir(run_dir: str | os.PathLike = ".", name: str = LOCK_NAME) -> RunLock:
+    """Take ``run_dir``'s lock (``name`` in it) for the rest of this process (released at exit,
+    and by the kernel whenever the process ends).
 
     Raises:
         RunLockError: another process holds it.
     """
-    lock = RunLock(run_dir).acquire()
+    lock = RunLock(run_dir, name).acquire()
     atexit.register(lock.release)
     return lock

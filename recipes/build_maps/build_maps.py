@@ -27,6 +27,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 from utils import (
+    Plan,
     check_config,
     exemplars_path,
     format_table,
@@ -67,6 +68,7 @@ from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.latent_map.decoder import LatentDecoder
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.paths import resolve_path
+from sbp_rl.run_lock import RunLock
 from sbp_rl.runs import make_logger, resolve_device, write_json
 from sbp_rl.train.schemas import register_schemas
 
@@ -77,6 +79,12 @@ register_schemas()  # the config's types: defaults: [build_maps_schema] in confi
 def main(cfg: DictConfig) -> None:
     start = time.perf_counter()
     plan = check_config(cfg)  # every config problem surfaces here, before any scene is built
+    with RunLock("."):  # one run per run dir (two would overwrite each other's maps)
+        build(cfg, plan, start)
+
+
+def build(cfg: DictConfig, plan: Plan, start: float) -> None:
+    """Scan, fit and save every scene's map, then the pictures and the summary."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -17,6 +17,7 @@ end; an interrupted run (Ctrl-C, SIGTERM, an error) leaves what it had collected
 from __future__ import annotations
 
 import logging
+import re
 import signal
 import sys
 import time
@@ -28,6 +29,7 @@ from tqdm import tqdm
 from utils import check_config, finalize, make_env, partial_path, run_expert, temp_name
 
 from sbp_rl.data import trajectory_paths
+from sbp_rl.run_lock import lock_run_dir
 from sbp_rl.runs import write_json
 from sbp_rl.train.schemas import register_schemas
 
@@ -49,6 +51,13 @@ def main(cfg: DictConfig) -> None:
     # Env, recorded under a temporary name beside the output
     # ----------------------------------------------------------------------------------------- #
     plan.output.parent.mkdir(parents=True, exist_ok=True)
+    # one run per output file (two runs of one output.path would replace each other's episodes);
+    # holding it, the hidden files of a run killed while recording are nobody's: removed
+    lock_run_dir(plan.output.parent, f".{plan.output.name}.lock")
+    hidden = re.compile(rf"\.{re.escape(plan.output.stem)}\.[0-9a-f]{{32}}\.tmp\.(h5|json)")
+    for stale in plan.output.parent.iterdir():
+        if hidden.fullmatch(stale.name):
+            stale.unlink(missing_ok=True)
     name = temp_name(plan.output)
     tmp_h5 = plan.output.parent / f"{name}.h5"
     t = time.perf_counter()

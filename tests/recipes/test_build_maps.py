@@ -212,6 +212,16 @@ def test_a_config_error_stops_the_script_before_any_work(tmp_path, monkeypatch, 
     assert "scan:" not in err  # no scanning started
 
 
+def test_a_run_dir_in_use_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    from sbp_rl.run_lock import RunLock
+
+    with RunLock(tmp_path), pytest.raises(SystemExit) as info:
+        run_recipe(tmp_path, *TINY, monkeypatch=monkeypatch)
+    err = capsys.readouterr().err
+    assert info.value.code != 0 and f"run dir {str(tmp_path)!r} is in use" in err
+    assert not (tmp_path / "maps").exists() and "scan:" not in err
+
+
 @pytest.mark.maniskill
 def test_the_readmes_latent_map_example_runs_on_maps_where_the_main_job_writes_them(
     tiny_run, tmp_path

@@ -168,6 +168,27 @@ def test_config_errors_name_the_problem(tmp_path):
     assert plan.scene_ids == tuple(range(20))
 
 
+def test_one_run_per_output_and_a_killed_runs_hidden_files_are_removed(tmp_path):
+    """Two runs of one output.path (from any run dirs) would replace each other's episodes: the
+    second is refused while the first lives. The hidden recording of a run killed outright
+    (kill -9) is removed by the next run of that output, and nothing else is."""
+    from sbp_rl.run_lock import RunLock
+
+    output = tmp_path / "demos" / "spp.h5"
+    output.parent.mkdir()
+    killed = [output.parent / f".spp.{'a' * 32}.tmp.{ext}" for ext in ("h5", "json")]
+    other = output.parent / f".spp.partial.{'b' * 32}.tmp.h5"  # another output's recording
+    for path in (*killed, other):
+        path.write_bytes(b"x")
+    with RunLock(output.parent, ".spp.h5.lock"):
+        proc = run_recipe(tmp_path / "run", f"output.path={output}", check=False)
+    assert proc.returncode != 0 and f"run dir {str(output.parent)!r} is in use" in proc.stderr
+    assert all(p.exists() for p in killed)
+    run_recipe(tmp_path / "run2", f"output.path={output}")
+    assert not any(p.exists() for p in killed) and other.exists()
+    assert output.is_file() and not (output.parent / ".spp.h5.lock").exists()
+
+
 def test_sigterm_keeps_the_finished_episodes(tmp_path):
     output = tmp_path / "demos" / "cut.h5"
     proc = subprocess.Popen(
