@@ -93,6 +93,19 @@ def init_parameters(cls: type) -> set[str]:
     return names
 
 
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _span(cfg: DictConfig, key: str) -> tuple[float, float]:
+    """``[lo, hi]`` at ``key``: two finite numbers, ``lo <= hi``."""
+    span = OmegaConf.select(cfg, key)
+    pair = list(span) if OmegaConf.is_list(span) else []
+    if len(pair) != 2 or not all(map(_number, pair)) or pair[0] > pair[1]:
+        raise ConfigError(f"{key} must be [lo, hi], two finite numbers with lo <= hi, got {span!r}")
+    return float(pair[0]), float(pair[1])
+
+
 def check_config(cfg: DictConfig) -> Plan:
     """Check everything that can be checked without building a scene; return the run's plan.
 
@@ -100,6 +113,29 @@ def check_config(cfg: DictConfig) -> Plan:
         ConfigError: naming the key and the problem (unknown task, missing scene, incompatible
             or unreadable decoder file, bad scan or grid settings).
     """
+    check_values(
+        cfg,
+        {
+            "fit.pretrain_steps": (int, 0, None),
+            "fit.new_steps": (int, 0, None),
+            "fit.batch_size": (int, 1, None),
+            "decoder.hidden_dim": (int, 1, None),
+            "decoder.num_layers": (int, 1, None),
+            "scan.num_views": (int, 1, None),
+            "dataset.min_valid_fraction": (float, 0.0, 1.0),
+        },
+    )
+    for key in ("fit.grid_lr", "fit.decoder_lr", "dataset.far", "scan.target_jitter"):
+        value = OmegaConf.select(cfg, key)
+        if not _number(value) or value < 0 or (value == 0 and key != "scan.target_jitter"):
+            limit = ">= 0" if key == "scan.target_jitter" else "> 0"
+            raise ConfigError(f"{key} must be a finite number {limit}, got {value!r}")
+    if _span(cfg, "scan.radius")[0] <= 0:
+        raise ConfigError(f"scan.radius must lie above 0 m, got {list(cfg.scan.radius)}")
+    low, high = _span(cfg, "scan.elevation_deg")
+    if low < -90 or high > 90:
+        raise ConfigError(f"scan.elevation_deg must lie in [-90, 90], got {[low, high]}")
+    _span(cfg, "scan.azimuth_deg")
     task = cfg.env.task
     params = init_parameters(task_spec(task, "env.task").cls)
     scene_kwargs = "scene_id" in params and "split" in params

@@ -173,6 +173,14 @@ def test_config_errors_name_the_problem(tmp_path):
             r"dataset.max_excluded_fraction must be a number in",
         ),
         (["logger.backend=mlflow"], "logger.backend must be"),
+        (["fit.batch_size=0"], r"fit.batch_size must be an integer >= 1, got 0"),
+        (["fit.grid_lr=-1"], r"fit.grid_lr must be a finite number > 0"),
+        (["fit.decoder_lr=0"], r"fit.decoder_lr must be a finite number > 0"),
+        (["fit.pretrain_steps=-5"], r"fit.pretrain_steps must be an integer >= 0"),
+        (["decoder.hidden_dim=0"], r"decoder.hidden_dim must be an integer >= 1"),
+        (["scan.radius=[-0.1,0.5]"], r"scan.radius must lie above 0 m"),
+        (["scan.radius=[0.9,0.5]"], r"scan.radius must be \[lo, hi\]"),
+        (["scan.elevation_deg=[10,100]"], r"scan.elevation_deg must lie in \[-90, 90\]"),
     ):
         with pytest.raises(utils.ConfigError, match=match):
             check(config(*overrides))
