@@ -33,6 +33,7 @@ __all__ = [
     "eval_only_config",
     "check_device",
     "check_fresh_checkpoint_dir",
+    "check_known_keys",
     "check_resume",
     "check_values",
     "video_paths",
@@ -160,6 +161,49 @@ def check_values(
             what = "an integer" if kind is int else "a number"
             span = f" in [{lo}, {hi}]" if hi is not None else f" >= {lo}" if lo is not None else ""
             raise ConfigError(f"{key} must be {what}{span}, got {value!r}")
+
+
+def check_known_keys(cfg: DictConfig, recipe: str) -> None:
+    """Refuse keys that the recipe's schema (:data:`sbp_rl.train.schemas.SCHEMAS`) does not
+    declare: Hydra's ``+key=value`` adds any key, so ``+loss.gama=0.5`` would run with the
+    default ``gamma`` and say nothing. Free-form groups (``env.kwargs``, a ``dict`` field)
+    take any key.
+
+    Raises:
+        ConfigError: naming each unknown key, with the declared key it is closest to.
+
+    Examples:
+        >>> cfg = OmegaConf.create({"loss": {"gama": 0.5}})
+        >>> try:
+        ...     check_known_keys(cfg, "ppo")
+        ... except ConfigError as err:
+        ...     print(err)
+        unknown config key loss.gama (did you mean loss.gamma?)
+    """
+    import difflib
+
+    from sbp_rl.train.schemas import SCHEMAS
+
+    unknown: list[tuple[str, list[str]]] = []
+
+    def walk(node: Any, ref: Any, prefix: str) -> None:
+        if ref._metadata.object_type in (None, dict):  # a free-form dict: any key
+            return
+        declared = list(ref.keys())  # (`in` on a DictConfig is False for a MISSING value)
+        for key in node.keys() if isinstance(node, DictConfig) else ():
+            if key not in declared:
+                near = difflib.get_close_matches(str(key), [str(k) for k in declared], 1)
+                unknown.append((f"{prefix}{key}", [f"{prefix}{k}" for k in near]))
+                continue
+            child, schema = node._get_node(key), ref._get_node(key)
+            if isinstance(child, DictConfig) and isinstance(schema, DictConfig):
+                walk(child, schema, f"{prefix}{key}.")
+
+    walk(cfg, OmegaConf.structured(SCHEMAS[recipe]), "")
+    if unknown:
+        parts = [f"{k} (did you mean {n[0]}?)" if n else k for k, n in unknown]
+        keys = "keys" if len(parts) > 1 else "key"
+        raise ConfigError(f"unknown config {keys} {', '.join(parts)}")
 
 
 def check_device(key: str, device: str | None) -> None:

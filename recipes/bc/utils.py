@@ -18,7 +18,7 @@ from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.modules.points.registry import AGGREGATORS
-from sbp_rl.runs import SEED_MAX, check_seed_list, check_values
+from sbp_rl.runs import SEED_MAX, check_known_keys, check_seed_list, check_values
 from sbp_rl.train.bc_data import (
     demo_meta,
     key_path,
@@ -167,6 +167,7 @@ def check_config(cfg: DictConfig, *, train: bool = True) -> None:
     every entry the method reads); for Map-BC every map file of the training and evaluated
     splits (present, matching the grid, the encoder and the decoder).
     """
+    check_known_keys(cfg, "bc")
     check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps", "data.num_episodes"])
     check_seed_list(cfg, "eval.seeds")
     m = cfg.model

@@ -34,6 +34,7 @@ import hydra
 from omegaconf import DictConfig
 
 from sbp_rl.mapping.map_set import MAP_FILE
+from sbp_rl.runs import check_known_keys
 from sbp_rl.train import paper
 from sbp_rl.train.eval_files import BC_METHODS, RANDOM
 from sbp_rl.train.schemas import register_schemas
@@ -72,6 +73,7 @@ cost of an evaluation)."""
 def check_methods(cfg: DictConfig) -> list[str]:
     """The configured ``methods``, checked against recipes/bc's, with the other keys a run of
     the study would only trip over at its end (seeds, jobs, the SR metric)."""
+    check_known_keys(cfg, "bc_study")
     methods = list(cfg.methods)
     unknown = [m for m in methods if m not in BC_METHODS]
     if unknown or not methods:

@@ -19,7 +19,7 @@ from sbp_rl.modules.encoders.patch import PatchEncoder
 from sbp_rl.modules.latent_map.grid_config import GridConfig
 from sbp_rl.modules.latent_map.hash_grid import HashGridMap
 from sbp_rl.paths import resolve_path
-from sbp_rl.runs import check_values
+from sbp_rl.runs import check_known_keys, check_values
 
 
 @dataclass(frozen=True)
@@ -113,6 +113,7 @@ def check_config(cfg: DictConfig) -> Plan:
         ConfigError: naming the key and the problem (unknown task, missing scene, incompatible
             or unreadable decoder file, bad scan or grid settings).
     """
+    check_known_keys(cfg, "build_maps")
     check_values(
         cfg,
         {

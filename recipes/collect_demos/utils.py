@@ -19,7 +19,7 @@ from sbp_rl.envs.registry import Expert, task_expert, task_spec, task_splits
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.map_set import MapSet
 from sbp_rl.paths import resolve_path
-from sbp_rl.runs import write_json
+from sbp_rl.runs import check_known_keys, write_json
 
 # ManiSkill observation modes: a named mode, or "+"-joined image textures (e.g. rgb+depth+segmentation).
 OBS_MODES = ("none", "state", "state_dict", "sensor_data", "rgbd", "pointcloud")
@@ -78,6 +78,7 @@ def check_config(cfg: DictConfig) -> Plan:
             scene the task lacks, a control mode the expert cannot drive, an existing output file
             without ``output.overwrite=true``, a missing map dir or map file, bad counts).
     """
+    check_known_keys(cfg, "collect_demos")
     env_id = cfg.env.env_id
     task_spec(env_id, "env.env_id")
     if cfg.expert.name != "auto":

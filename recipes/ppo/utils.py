@@ -21,7 +21,14 @@ from sbp_rl.envs.config import RGB_OBS_MODES
 from sbp_rl.errors import ConfigError
 from sbp_rl.mapping.config import grid_config, make_decoder
 from sbp_rl.modules.points.registry import AGGREGATORS
-from sbp_rl.runs import SEED_MAX, check_device, check_seed_list, check_values, resolve_checkpoint
+from sbp_rl.runs import (
+    SEED_MAX,
+    check_device,
+    check_known_keys,
+    check_seed_list,
+    check_values,
+    resolve_checkpoint,
+)
 from sbp_rl.train import collectors, eval_files
 from sbp_rl.train.evaluation import EvalStats
 from sbp_rl.train.models import check_semantic_heads
@@ -110,6 +117,7 @@ def check_config(cfg: DictConfig) -> None:
     Also checks every prior map file (present, and matching the grid, the encoder and the
     decoder) and the stage-1 checkpoint of stage 2.
     """
+    check_known_keys(cfg, "ppo")
     check_values(cfg, VALUE_RULES, optional=["env.max_episode_steps"])
     check_seed_list(cfg, "eval.seeds")
     for key in ("optim.device", "collector.device", "env.device"):

@@ -51,6 +51,7 @@ import hydra
 from omegaconf import DictConfig
 
 from sbp_rl.mapping.map_set import MAP_FILE
+from sbp_rl.runs import check_known_keys
 from sbp_rl.train import paper
 from sbp_rl.train.schemas import register_schemas
 from sbp_rl.train.stages import (
@@ -110,6 +111,7 @@ def row_names(cfg: DictConfig) -> dict[str, str]:
 
 def check_methods(cfg: DictConfig) -> list[str]:
     """The configured ``methods``, checked: known names, and what each needs."""
+    check_known_keys(cfg, "quickstart")
     methods = list(cfg.methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
