@@ -248,13 +248,28 @@ def check_fresh_checkpoint_dir(folder: str | os.PathLike, resume: bool) -> None:
     """Refuse to start a run afresh in a ``checkpoint.dir`` that holds an earlier run's
     checkpoints (its rotation would delete them, or a later resume would continue the wrong run).
 
+    Also makes sure checkpoints can be written there at all (a read-only or impossible folder
+    failed only at the first save, after a batch of work).
+
     Raises:
-        ConfigError: ``resume`` is false and ``folder`` holds checkpoints.
+        ConfigError: ``resume`` is false and ``folder`` holds checkpoints, or ``folder`` cannot
+            be written.
 
     Examples:
         >>> import tempfile
         >>> check_fresh_checkpoint_dir(tempfile.mkdtemp(), resume=False)  # empty: fine
     """
+    import tempfile
+
+    try:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as err:
+        raise ConfigError(
+            f"checkpoint.dir {os.fspath(folder)!r} cannot be written ({type(err).__name__}: "
+            f"{err.strerror or err})"
+        ) from err
     if resume:
         return
     found = list_checkpoints(folder)

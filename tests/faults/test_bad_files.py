@@ -65,3 +65,22 @@ def test_singular_camera_intrinsics_are_named():
     depth = torch.full((2, 2, 1), 1000, dtype=torch.int16)
     with pytest.raises(ValueError, match="intrinsic_cv is singular"):
         backproject(depth, torch.zeros(3, 3), extrinsic_cv=torch.eye(4)[:3])
+
+
+def test_a_checkpoint_dir_that_cannot_be_written_fails_before_any_work(tmp_path):
+    import os
+
+    from sbp_rl.errors import ConfigError
+    from sbp_rl.runs import check_fresh_checkpoint_dir
+
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    with pytest.raises(ConfigError, match=r"checkpoint.dir '.*a_file/ckpt' cannot be written"):
+        check_fresh_checkpoint_dir(blocked / "ckpt", resume=True)
+    if os.geteuid() != 0:  # root writes in read-only folders anyway
+        read_only = tmp_path / "ro"
+        read_only.mkdir(mode=0o555)
+        with pytest.raises(ConfigError, match="cannot be written"):
+            check_fresh_checkpoint_dir(read_only, resume=False)
+    check_fresh_checkpoint_dir(tmp_path / "new" / "ckpt", resume=False)  # made, written, fine
+    assert not any((tmp_path / "new" / "ckpt").iterdir())
