@@ -214,7 +214,9 @@ def main(cfg: DictConfig) -> None:
             "final": final,
         }
         path = checkpoint_path(cfg.checkpoint.dir, step)
-        return save_checkpoint(path, state, keep=cfg.checkpoint.keep)
+        # the evaluated weights stay, so that eval.json names a file that exists
+        protect = [eval_path] if eval_path is not None else []
+        return save_checkpoint(path, state, keep=cfg.checkpoint.keep, protect=protect)
 
     train_module = loss_module
     if world > 1:

@@ -193,6 +193,16 @@ def test_resume_continues_identically(demos, map_bc_run, tmp_path):
     assert {p.name: p.read_bytes() for p in (run_dir / ".hydra").iterdir()} == record
 
 
+def test_pruning_keeps_the_checkpoint_eval_json_names(demos, tmp_path):
+    """Evaluated at step 4, saved at 4 and at the end (5) with keep=1: the step-4 file stays."""
+    run_dir = tmp_path / "run"
+    prune = ["optim.total_steps=5", "eval.interval_steps=4", "checkpoint.keep=1"]
+    run_recipe(demos, run_dir, *prune, "checkpoint.interval=4", "model.method=proprio_bc")
+    named = Path(json.loads((run_dir / "eval.json").read_text())["checkpoint"])
+    assert named.name == "checkpoint_000000004.pt" and named.is_file()
+    assert (run_dir / "checkpoints" / "checkpoint_000000005.pt").is_file()
+
+
 def test_eval_only_writes_eval_json(demos, map_bc_run, tmp_path):
     ckpts = map_bc_run / "checkpoints"
     # only eval.* (and logger.*, seed) on the command line: the checkpoint's config is the rest
