@@ -186,9 +186,12 @@ def _hydra_job_name(run_dir: Path | None) -> str | None:
 def run_config(located: Located) -> dict[str, Any] | None:
     """The run's config: ``.hydra/config.yaml`` of its run dir, else the one saved in its checkpoint."""
     if located.config is None and located.checkpoint is not None:
-        from sbp_rl.checkpoint import load_checkpoint
+        from sbp_rl.checkpoint import CheckpointError, load_checkpoint
 
-        located.config = load_checkpoint(located.checkpoint).get("config")
+        try:
+            located.config = load_checkpoint(located.checkpoint).get("config")
+        except (CheckpointError, OSError) as err:
+            raise EvaluateError(f"{located.spec.label}: {err}") from err
     return located.config
 
 

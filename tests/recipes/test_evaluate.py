@@ -229,6 +229,11 @@ def test_checkpoint_paths_and_recipe_detection(tmp_path):
     save_checkpoint(checkpoint_path(bare, 1), {"config": {"curriculum": {"stage": 1}}})
     loc = U.locate(U.expand_runs([str(bare)], None, tmp_path)[0])
     assert loc.run_dir is None and U.detect_recipe(loc) == "ppo"
+    junk = tmp_path / "junk"
+    (junk / "checkpoints").mkdir(parents=True)
+    (junk / "checkpoints" / "checkpoint_000000001.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(U.EvaluateError, match=r"runs\[0\]: .*checkpoint_000000001.pt"):
+        U.detect_recipe(U.locate(U.expand_runs([str(junk)], None, tmp_path)[0]))
     cmd = U.eval_command("ppo", loc.checkpoint, tmp_path / "o", ["eval.seeds=[1]"], "py")
     assert cmd[1] == str(ROOT / "recipes" / "ppo" / "ppo.py")
     assert cmd[2:] == [
