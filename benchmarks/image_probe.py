@@ -7,8 +7,8 @@ scenes. It prints the mean offset error and the share within the success radius 
 frames it fitted, on the training scenes it did not see, and on the validation scenes, for:
 
 - no image (the task id and the TCP position alone: what a blind policy can do at best);
-- an MLP over the frozen EfficientNet-Lite0 features, average-pooled (the PPO recipe's image
-  input ``model.image.type=efficientnet_lite0`` is the stride-32 map at pool 2);
+- an MLP over the frozen EfficientNet-Lite0 features, average-pooled and standardised (the PPO
+  recipe's image input ``model.image.type=efficientnet_lite0`` is the stride-32 map at pool 2);
 - an MLP over the raw pixels, average-pooled (no backbone);
 - spatial-softmax keypoints (a trainable 1x1 projection, softmax over the grid, expected
   coordinates and peak logits) over the backbone's stride-8 map or over the raw pixels.
@@ -94,20 +94,38 @@ def pixel_grid(rgb: torch.Tensor) -> torch.Tensor:
 
 
 class Pooled(nn.Module):
-    """An MLP over a grid average-pooled to ``pool x pool`` and flattened, with the state."""
+    """An MLP over a grid average-pooled to ``pool x pool`` and flattened, with the state; its
+    inputs standardised per value with the fitted frames' statistics (:meth:`standardise`),
+    dropout 0.2 on them while fitting."""
 
     def __init__(self, channels: int, pool: int, state_dim: int) -> None:
         super().__init__()
         self.pool = pool
         width = channels * pool * pool + state_dim
-        self.norm = nn.LayerNorm(width)
+        self.register_buffer("mean", torch.zeros(width))
+        self.register_buffer("std", torch.ones(width))
         self.mlp = nn.Sequential(
-            nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 3)
+            nn.Dropout(0.2),
+            nn.Linear(width, 256),
+            nn.ReLU(),
+            nn.Linear(256, 256),
+            nn.ReLU(),
+            nn.Linear(256, 3),
         )
 
-    def forward(self, grid: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def inputs(self, grid: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         x = F.adaptive_avg_pool2d(grid.permute(0, 3, 1, 2), self.pool).flatten(1)
-        return self.mlp(self.norm(torch.cat([x, state], -1)))
+        return torch.cat([x, state], -1)
+
+    def standardise(self, grid: torch.Tensor, state: torch.Tensor) -> None:
+        x = torch.cat(
+            [self.inputs(grid[i : i + 512], state[i : i + 512]) for i in range(0, len(grid), 512)]
+        )
+        self.mean.copy_(x.mean(0))
+        self.std.copy_(x.std(0) + 1e-6)
+
+    def forward(self, grid: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.mlp((self.inputs(grid, state) - self.mean) / self.std)
 
 
 class Keypoints(nn.Module):
@@ -138,6 +156,9 @@ class Keypoints(nn.Module):
 
 def fit(model: nn.Module, grid, state, target, epochs: int, seed: int) -> nn.Module:
     torch.manual_seed(seed)
+    if isinstance(model, Pooled):
+        model.standardise(grid, state)
+    model.train()
     opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=1e-2)
     for _ in range(epochs):
         perm = torch.randperm(len(target))
@@ -147,7 +168,7 @@ def fit(model: nn.Module, grid, state, target, epochs: int, seed: int) -> nn.Mod
             opt.zero_grad()
             loss.backward()
             opt.step()
-    return model
+    return model.eval()
 
 
 def score(model: nn.Module, grid, state, target) -> str:

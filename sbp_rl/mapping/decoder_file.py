@@ -166,6 +166,19 @@ def load_decoder(
             differences[key] = (want, found[key])
     if differences:
         raise DecoderMismatchError(path, differences)
+    with torch.device("meta"):  # the recorded architecture's shapes, with nothing allocated
+        shapes = {k: tuple(v.shape) for k, v in LatentDecoder(**arch).state_dict().items()}
+    saved = {
+        k: tuple(v.shape)
+        for k, v in (state.items() if isinstance(state, Mapping) else ())
+        if isinstance(v, torch.Tensor)
+    }
+    if saved != shapes:
+        raise DecoderFileError(
+            f"decoder file {os.fspath(path)!r}: its weights do not fit its recorded architecture "
+            f"{arch} (weights {sorted(saved.items())[:4]}..., the architecture needs "
+            f"{sorted(shapes.items())[:4]}...)"
+        )
     decoder = LatentDecoder(**arch)
     bad = [
         k

@@ -73,5 +73,11 @@ def test_bad_files_fail_clearly(tmp_path):
     torch.save({**payload, "state_dict": tampered}, tmp_path / "tampered.pt")
     with pytest.raises(DecoderFileError, match="fingerprint"):
         load_decoder(tmp_path / "tampered.pt")
+    # an architecture that the weights do not fit (hidden_dim=200000 would first allocate
+    # hundreds of GB): refused before anything is built
+    huge = {**payload["architecture"], "hidden_dim": 200000}
+    torch.save({**payload, "architecture": huge}, tmp_path / "huge.pt")
+    with pytest.raises(DecoderFileError, match="do not fit its recorded architecture"):
+        load_decoder(tmp_path / "huge.pt")
     with pytest.raises(TypeError, match="LatentDecoder"):
         save_decoder(tmp_path / "x.pt", torch.nn.Linear(2, 2), encoder_name="e")
