@@ -24,6 +24,11 @@ register_schemas()  # the config's types: defaults: [ppo_schema] in config.yaml
 
 @hydra.main(config_path="", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from sbp_rl.run_lock import lock_run_dir
+
+    # one run per run dir (Hydra runs this inside it), taken before the heavy imports: a second
+    # launch is refused at once, not 15 s later
+    lock_run_dir()
     import contextlib
     import signal
     import sys
@@ -60,7 +65,6 @@ def main(cfg: DictConfig) -> None:
         save_checkpoint,
         set_rng_state,
     )
-    from sbp_rl.run_lock import lock_run_dir
     from sbp_rl.runs import (
         check_fresh_checkpoint_dir,
         check_resume,
@@ -99,7 +103,6 @@ def main(cfg: DictConfig) -> None:
     # Checks first: a bad config fails here, before any env, model or worker exists.
     check_config(cfg)
     resume = cfg.checkpoint.resume and eval_from is None
-    lock_run_dir()  # one run per run dir (Hydra runs this inside it)
     # SIGTERM (a scheduler's stop, a job runner ending its stage): exit through the cleanup below,
     # which shuts the collector's workers down; a resume continues from the newest checkpoint
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
