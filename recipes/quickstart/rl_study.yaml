@@ -22,6 +22,9 @@ image:
 ppo:
   stage1_frames: 20000         # Image-RL (stage 1)
   stage2_frames: 20000         # then each: Image-RL continued, the Map-RL variants
+  overrides: ['model.image.out_dim=16']  # the image feature's width, chosen on val (part 3 of
+                               # docs/results/rl: at 128 nothing learnt; at 16 Map-RL reached
+                               # 38 % on val); every run alike
 eval:
   interval_frames: 10000       # evaluations while training (on the validation scenes)
 
