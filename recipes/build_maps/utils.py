@@ -124,13 +124,13 @@ def check_config(cfg: DictConfig) -> Plan:
             "decoder.num_layers": (int, 1, None),
             "scan.num_views": (int, 1, None),
             "dataset.min_valid_fraction": (float, 0.0, 1.0),
+            "scan.target_jitter": (float, 0.0, None),
         },
     )
-    for key in ("fit.grid_lr", "fit.decoder_lr", "dataset.far", "scan.target_jitter"):
+    for key in ("fit.grid_lr", "fit.decoder_lr", "dataset.far"):  # strictly positive
         value = OmegaConf.select(cfg, key)
-        if not _number(value) or value < 0 or (value == 0 and key != "scan.target_jitter"):
-            limit = ">= 0" if key == "scan.target_jitter" else "> 0"
-            raise ConfigError(f"{key} must be a finite number {limit}, got {value!r}")
+        if not _number(value) or value <= 0:
+            raise ConfigError(f"{key} must be a finite number > 0, got {value!r}")
     if _span(cfg, "scan.radius")[0] <= 0:
         raise ConfigError(f"scan.radius must lie above 0 m, got {list(cfg.scan.radius)}")
     low, high = _span(cfg, "scan.elevation_deg")
